@@ -1,0 +1,20 @@
+"""Refuse a pycolmap outside the tested range with a clear message (its rig API moves)."""
+
+from __future__ import annotations
+
+SUPPORTED = ((4, 2), (4, 3))  # [min, max)
+
+
+def check_pycolmap() -> str:
+    """Return pycolmap's version; raise ImportError naming the supported range otherwise."""
+    try:
+        import pycolmap
+    except ImportError as exc:  # pragma: no cover - exercised only on broken installs
+        raise ImportError("colmap-rig needs pycolmap>=4.2,<4.3: pip install 'pycolmap>=4.2,<4.3'") from exc
+    version = getattr(pycolmap, "__version__", "0")
+    parts = tuple(int(p) for p in version.split(".")[:2] if p.isdigit())
+    if not (SUPPORTED[0] <= parts < SUPPORTED[1]):
+        raise ImportError(
+            f"colmap-rig is tested with pycolmap>=4.2,<4.3 but pycolmap {version} is installed: "
+            "pip install 'pycolmap>=4.2,<4.3'")
+    return version

@@ -1,0 +1,1 @@
+"""Camera models as chains of modules that return their own Jacobians (DBAT)."""

@@ -1,0 +1,220 @@
+"""Options of every stage as frozen kw_only dataclasses, and strict YAML loading.
+
+One sectioned YAML schema (``configs/default.yaml`` documents it): ``grouping``, ``averaging``,
+``solver``, ``sensors``. Unknown and duplicate keys are errors naming the key and the file;
+relative paths are relative to the YAML file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from colmap_rig.errors import InputError
+
+
+class Mode(enum.StrEnum):
+    CONSTRAINED = "constrained"      # CRO-BBA: shared sensor_from_rig, one pose per exposure
+    UNCONSTRAINED = "unconstrained"  # classic BBA: every image its own pose
+    FIXED_RIG = "fixed-rig"          # relative orientations held
+
+
+class Refine(enum.StrEnum):
+    """Which part of a sensor's ``sensor_from_rig`` is adjusted."""
+
+    BOTH = "both"
+    ROTATION = "rotation"
+    TRANSLATION = "translation"
+    NONE = "none"
+
+
+class Loss(enum.StrEnum):
+    TRIVIAL = "trivial"
+    HUBER = "huber"
+    CAUCHY = "cauchy"
+    SOFT_L1 = "soft_l1"
+
+
+@dataclass(frozen=True, kw_only=True)
+class GroupingOptions:
+    """Where the rig/exposure grouping comes from: at most one of the three sources;
+    none of them means the rigs and frames already in the model."""
+
+    rig_config: Path | None = None        # COLMAP rig_configurator JSON
+    frame_pattern: str | None = None      # regex with named groups `sensor` and `frame`
+    frame_map: Path | None = None         # CSV image_name,sensor,frame[,rig]
+    ref_sensor: str | None = None         # reference sensor label (frame_pattern / frame_map)
+    merge_cameras: bool = False           # merge a sensor's per-image cameras into one
+
+
+@dataclass(frozen=True, kw_only=True)
+class AveragingOptions:
+    """Robust averaging of the initial relative orientations (geometry/averaging.py)."""
+
+    outlier_probability: float = 1e-4     # per-exposure false-rejection rate of the χ²₃ bound
+    min_rotation_sigma_deg: float = 0.01  # floor of the robust angular scale
+    min_translation_sigma: float = 1e-3   # floor of the robust centre scale, relative to the lever arm scale
+    min_exposures: int = 5                # fewer kept exposures: no rejection at all
+
+
+@dataclass(frozen=True, kw_only=True)
+class SensorOptions:
+    """Per-sensor adjustment options, addressed by sensor name (prefix) or camera id."""
+
+    refine: Refine = Refine.BOTH
+    image_sigma_px: float | None = None                       # overrides the global σ
+    prior_rotation_sigma_deg: tuple[float, float, float] | None = None   # soft rig constraint
+    prior_translation_sigma: tuple[float, float, float] | None = None    # model units
+
+
+@dataclass(frozen=True, kw_only=True)
+class SolverOptions:
+    """Levenberg–Marquardt with Schur complement (solve/lm.py)."""
+
+    max_iterations: int = 100
+    function_tolerance: float = 1e-10     # Gauss–Newton predicted relative decrease
+    gradient_tolerance: float = 1e-10     # scaled gradient (max-norm)
+    parameter_tolerance: float = 1e-10    # relative step size
+    initial_lambda: float = 1e-4
+    loss: Loss = Loss.TRIVIAL
+    loss_scale_px: float = 1.0
+    dense_max_unknowns: int = 6000        # reduced systems up to this size use dense Cholesky
+
+
+@dataclass(frozen=True, kw_only=True)
+class RefineOptions:
+    """Everything ``colmap_rig.refine`` and ``colmap-rig refine`` take."""
+
+    mode: Mode = Mode.CONSTRAINED
+    image_sigma_px: float = 1.0
+    grouping: GroupingOptions = field(default_factory=GroupingOptions)
+    averaging: AveragingOptions = field(default_factory=AveragingOptions)
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    sensors: dict[str, SensorOptions] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------- strict YAML loading
+
+
+class _UniqueKeyLoader:
+    """Built lazily: a yaml SafeLoader that rejects duplicate keys."""
+
+    _cls = None
+
+    @classmethod
+    def get(cls):
+        if cls._cls is None:
+            import yaml
+
+            class Loader(yaml.SafeLoader):
+                pass
+
+            def construct_mapping(loader, node, deep=False):
+                seen = set()
+                for key_node, _ in node.value:
+                    key = loader.construct_object(key_node, deep=deep)
+                    if key in seen:
+                        raise yaml.constructor.ConstructorError(
+                            None, None, f"duplicate key {key!r}", key_node.start_mark)
+                    seen.add(key)
+                return yaml.SafeLoader.construct_mapping(loader, node, deep)
+
+            Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, construct_mapping)
+            cls._cls = Loader
+        return cls._cls
+
+
+def _convert(value, hint, where: str, path: Path, base: Path):
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _convert(value, inner, where, path, base)
+    if dataclasses.is_dataclass(hint):
+        return _build(hint, value, where, path, base)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise InputError(path, f"{where} must be a mapping")
+        return {str(k): _convert(v, args[1], f"{where}.{k}", path, base) for k, v in value.items()}
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)) or len(value) != len(args):
+            raise InputError(path, f"{where} must be a list of {len(args)} values")
+        return tuple(_convert(v, a, f"{where}[{i}]", path, base) for i, (v, a) in enumerate(zip(value, args)))
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        try:
+            return hint(value)
+        except ValueError:
+            allowed = ", ".join(m.value for m in hint)
+            raise InputError(path, f"{where}: {value!r} is not one of {allowed}") from None
+    if hint is Path:
+        if not isinstance(value, str):
+            raise InputError(path, f"{where} must be a path string")
+        p = Path(value)
+        return p if p.is_absolute() else (base / p)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise InputError(path, f"{where} must be true or false")
+        return value
+    if hint in (int, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (hint is int and not isinstance(value, int)):
+            raise InputError(path, f"{where} must be a number ({hint.__name__})")
+        return hint(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise InputError(path, f"{where} must be a string")
+        return value
+    return value
+
+
+def _build(cls, data, where: str, path: Path, base: Path):
+    if not isinstance(data, dict):
+        raise InputError(path, f"{where or 'top level'} must be a mapping")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(map(str, data)) - names)
+    if unknown:
+        raise InputError(path, f"unknown key {(where + '.') if where else ''}{unknown[0]} "
+                               f"(allowed: {', '.join(sorted(names))})")
+    kwargs = {k: _convert(v, hints[k], f"{where}.{k}" if where else k, path, base) for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise InputError(path, f"{where or 'top level'}: {exc}") from None
+
+
+def load_options(path: str | Path, overrides: dict | None = None) -> RefineOptions:
+    """Read a sectioned YAML file into RefineOptions; ``overrides`` (CLI flags) win over it."""
+    import yaml
+
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise InputError(path, f"cannot read config: {exc.strerror}") from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader.get()) or {}
+    except yaml.YAMLError as exc:
+        raise InputError(path, f"invalid YAML: {str(exc).splitlines()[0]} {getattr(exc, 'problem_mark', '') or ''}".strip()) from None
+    options = _build(RefineOptions, data, "", path, path.parent.resolve())
+    return apply_overrides(options, overrides or {})
+
+
+def apply_overrides(options: RefineOptions, overrides: dict) -> RefineOptions:
+    """Replace fields by dotted keys, e.g. ``{"solver.max_iterations": 20, "mode": "fixed-rig"}``;
+    values that are None are skipped (a CLI flag not given)."""
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        section, _, name = key.rpartition(".")
+        if section:
+            sub = getattr(options, section)
+            options = dataclasses.replace(options, **{section: dataclasses.replace(sub, **{name: value})})
+        else:
+            options = dataclasses.replace(options, **{name: value})
+    return options

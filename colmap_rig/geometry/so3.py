@@ -1,0 +1,127 @@
+"""Rotations as batches of 3x3 matrices: exp/log maps, quaternions, projection onto SO(3).
+
+Conventions: rotation vectors are axis·angle (N, 3); matrices are (N, 3, 3); quaternions in
+this module are **[w, x, y, z]** (the order of every file colmap-rig writes). pycolmap's
+[x, y, z, w] is converted in ``colmap_rig.io`` only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_SMALL = 1e-8
+
+
+def _as_batch(x: np.ndarray, tail: tuple[int, ...], name: str) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape[-len(tail):] != tail:
+        raise ValueError(f"{name}.shape={x.shape} but expected (N,{','.join(map(str, tail))})")
+    return x
+
+
+def hat(v: np.ndarray) -> np.ndarray:
+    """Skew-symmetric matrices [v]x: (N, 3) -> (N, 3, 3), so that hat(v) @ w = v x w."""
+    v = _as_batch(v, (3,), "v")
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -v[..., 2]
+    out[..., 0, 2] = v[..., 1]
+    out[..., 1, 0] = v[..., 2]
+    out[..., 1, 2] = -v[..., 0]
+    out[..., 2, 0] = -v[..., 1]
+    out[..., 2, 1] = v[..., 0]
+    return out
+
+
+def exp(rotvec: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula: rotation vectors (N, 3) -> matrices (N, 3, 3); Taylor branch near 0."""
+    rotvec = _as_batch(rotvec, (3,), "rotvec")
+    theta2 = np.sum(rotvec * rotvec, axis=-1)
+    theta = np.sqrt(theta2)
+    small = theta < _SMALL
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    K = hat(rotvec)
+    eye = np.broadcast_to(np.eye(3), K.shape)
+    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def log(R: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`exp`: matrices (N, 3, 3) -> rotation vectors (N, 3), angle in [0, π].
+
+    Uses the quaternion route (robust near 0 and near π, where the antisymmetric part vanishes).
+    """
+    q = quat_from_matrix(R)
+    w = q[..., 0]
+    xyz = q[..., 1:]
+    # make w >= 0 so that the angle lies in [0, π]
+    sign = np.where(w < 0, -1.0, 1.0)
+    w = w * sign
+    xyz = xyz * sign[..., None]
+    s = np.linalg.norm(xyz, axis=-1)
+    angle = 2.0 * np.arctan2(s, w)
+    small = s < _SMALL
+    # angle / s -> 2 / w as s -> 0 (w -> 1)
+    scale = np.where(small, 2.0 / np.where(small, w, 1.0), angle / np.where(small, 1.0, s))
+    return xyz * scale[..., None]
+
+
+def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions [w, x, y, z] (N, 4) with w >= 0 from rotation matrices (N, 3, 3).
+
+    Shepperd's method: pivots on the largest of w², x², y², z² for full precision everywhere.
+    """
+    R = _as_batch(R, (3, 3), "R")
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = m00 + m11 + m22
+    cand = np.stack([tr, m00, m11, m22], axis=-1)
+    pivot = np.argmax(cand, axis=-1)
+    q = np.empty(R.shape[:-2] + (4,))
+    # pivot w
+    s = np.sqrt(np.maximum(1.0 + tr, 1e-300)) * 2.0
+    qw = np.stack([0.25 * s, (R[..., 2, 1] - R[..., 1, 2]) / s,
+                   (R[..., 0, 2] - R[..., 2, 0]) / s, (R[..., 1, 0] - R[..., 0, 1]) / s], -1)
+    s = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 1e-300)) * 2.0
+    qx = np.stack([(R[..., 2, 1] - R[..., 1, 2]) / s, 0.25 * s,
+                   (R[..., 0, 1] + R[..., 1, 0]) / s, (R[..., 0, 2] + R[..., 2, 0]) / s], -1)
+    s = np.sqrt(np.maximum(1.0 - m00 + m11 - m22, 1e-300)) * 2.0
+    qy = np.stack([(R[..., 0, 2] - R[..., 2, 0]) / s, (R[..., 0, 1] + R[..., 1, 0]) / s,
+                   0.25 * s, (R[..., 1, 2] + R[..., 2, 1]) / s], -1)
+    s = np.sqrt(np.maximum(1.0 - m00 - m11 + m22, 1e-300)) * 2.0
+    qz = np.stack([(R[..., 1, 0] - R[..., 0, 1]) / s, (R[..., 0, 2] + R[..., 2, 0]) / s,
+                   (R[..., 1, 2] + R[..., 2, 1]) / s, 0.25 * s], -1)
+    choices = np.stack([qw, qx, qy, qz], axis=-2)
+    q = np.take_along_axis(choices, pivot[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def matrix_from_quat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) from quaternions [w, x, y, z] (N, 4); q is normalised first."""
+    q = _as_batch(q, (4,), "q")
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(n < 1e-12):
+        raise ValueError("quaternion of zero norm")
+    w, x, y, z = np.moveaxis(q / n, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def project_to_so3(M: np.ndarray) -> np.ndarray:
+    """Nearest rotation (Frobenius) to each 3x3 matrix (N, 3, 3), via SVD with det = +1."""
+    M = _as_batch(M, (3, 3), "M")
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.zeros(M.shape[:-2] + (3, 3))
+    D[..., 0, 0] = 1.0
+    D[..., 1, 1] = 1.0
+    D[..., 2, 2] = d
+    return U @ D @ Vt
+
+
+def angle_between(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """Geodesic angle (rad) between rotation batches (N, 3, 3), (N, 3, 3) -> (N,)."""
+    return np.linalg.norm(log(np.swapaxes(R_a, -1, -2) @ R_b), axis=-1)

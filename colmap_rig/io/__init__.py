@@ -1,0 +1,1 @@
+"""The only package that touches pycolmap's model layer: COLMAP models, rig configs, CSVs."""

@@ -1,0 +1,1 @@
+"""Parameter blocks, residual blocks, losses, priors, gauge/datum."""

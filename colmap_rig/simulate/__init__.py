@@ -1,0 +1,1 @@
+"""Seeded synthetic blocks with ground truth (Maltese cross, forward-moving rig, generic rigs)."""

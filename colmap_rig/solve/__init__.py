@@ -1,0 +1,1 @@
+"""Levenberg–Marquardt with the points eliminated by the Schur complement."""

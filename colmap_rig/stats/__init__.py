@@ -1,0 +1,1 @@
+"""Residual statistics, covariances, outlier tests."""
