@@ -55,10 +55,13 @@ class GroupingOptions:
 class AveragingOptions:
     """Robust averaging of the initial relative orientations (geometry/averaging.py)."""
 
-    outlier_probability: float = 1e-4     # per-exposure false-rejection rate of the χ²₃ bound
+    outlier_probability: float = 1e-6     # per-exposure false-rejection rate of the χ²₃-type bound
     min_rotation_sigma_deg: float = 0.01  # floor of the robust angular scale
     min_translation_sigma: float = 1e-3   # floor of the robust centre scale, relative to the lever arm scale
-    min_exposures: int = 5                # fewer kept exposures: no rejection at all
+    min_exposures: int = 5                # fewer exposures posed with the reference: no rejection at all
+    estimate_scale: bool = True           # given (rig config) lever arms fix the model-to-rig scale
+    min_lever_arm_snr: float = 10.0       # averaged lever arm / its standard error, to enter the scale
+    max_scale_dispersion: float = 0.05    # robust relative dispersion of the per-sensor scale ratios
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -1,0 +1,408 @@
+"""Robust averaging of the initial relative orientations of a rig from an unconstrained SfM model.
+
+Per non-reference sensor, every exposure where it and the reference are both posed gives one
+``sensor_from_ref = cam_from_world(sensor) ∘ cam_from_world(ref)⁻¹``. A robust pass (geodesic
+median on SO(3) by Weiszfeld, geometric median of the sensor centre in the reference frame,
+a MAD-based scatter with a floor) flags outlier exposures by a χ²₃-type bound; the estimate over
+the kept exposures is the chordal L2 (Markley quaternion eigenvector) rotation mean and the
+arithmetic mean of the centre — on clean data COLMAP's ``apply_rig_config`` average.
+
+Scale: when a rig config gives sensor poses with translations, ``scale`` (model → rig units) is
+the median ratio of given to averaged lever-arm lengths. Every returned pose is already in rig
+units; the caller must scale the model's points (and any pose it keeps) by the same factor,
+see :func:`scale_points_and_poses`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
+from scipy import stats
+
+from colmap_rig.config import AveragingOptions
+from colmap_rig.errors import InputError
+from colmap_rig.geometry import so3
+from colmap_rig.geometry.se3 import Rigid
+
+if TYPE_CHECKING:
+    from colmap_rig.scene.grouping import GivenRigPoses
+    from colmap_rig.scene.types import RigLayout
+
+log = logging.getLogger(__name__)
+
+_ARCSEC = 180.0 / np.pi * 3600.0
+_MAD_TO_SIGMA = 1.4826          # σ of a normal from its median absolute deviation
+_MAD_EFFICIENCY = 0.37          # degrees of freedom of a MAD variance per sample (normal data)
+_WEISZFELD_ITERATIONS = 200
+_WEISZFELD_TOL = 1e-14
+_FULL_SCATTER_MIN = 20          # fewer exposures: per-axis scales only (a 3×3 scatter needs more)
+_CHI2_3_MEDIAN = float(stats.chi2.ppf(0.5, 3))
+_TRIM_Q = float(stats.chi2.ppf(0.975, 3))
+_TRIM_CORRECTION = float(stats.chi2.cdf(_TRIM_Q, 5) / 0.975)   # E[vvᵀ | d² ≤ q] = Σ · this
+
+
+@dataclass(frozen=True, kw_only=True)
+class AveragingResult:
+    """Initial rig parametrisation: S sensors, F frames, poses in rig units (model × ``scale``)."""
+
+    sensor_from_rig: Rigid    # (S,) identity for reference sensors
+    rig_from_world: Rigid     # (F,) identity where not posed
+    frame_posed: np.ndarray   # (F,) bool
+    scale: float | None       # model-to-rig scale applied (None when no translations are given)
+    report: dict              # JSON-serialisable, see average_rig
+
+
+# ---------------------------------------------------------------- batched robust means
+
+
+def chordal_mean(R: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Chordal L2 rotation mean (Markley: top eigenvector of Σ q qᵀ): R (B, K, 3, 3), mask (B, K) -> (B, 3, 3).
+
+    Every batch row needs at least one True in ``mask``.
+    """
+    q = so3.quat_from_matrix(R)                                    # (B, K, 4)
+    M = np.einsum("bk,bki,bkj->bij", mask.astype(np.float64), q, q)
+    _, vecs = np.linalg.eigh(M)
+    return so3.matrix_from_quat(vecs[..., :, -1])
+
+
+def geodesic_median(R: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Geodesic L1 median on SO(3) by Weiszfeld / IRLS: R (B, K, 3, 3), mask (B, K) -> (B, 3, 3).
+
+    Starts from the chordal mean; steps in the tangent space at the current estimate.
+    """
+    Rm = chordal_mean(R, mask)
+    w_mask = mask.astype(np.float64)
+    for _ in range(_WEISZFELD_ITERATIONS):
+        v = so3.log(np.swapaxes(Rm, -1, -2)[:, None] @ R)          # (B, K, 3)
+        d = np.linalg.norm(v, axis=-1)
+        w = w_mask / np.maximum(d, 1e-12)
+        step = np.einsum("bk,bki->bi", w, v) / np.sum(w, axis=1)[:, None]
+        Rm = Rm @ so3.exp(step)
+        if np.max(np.abs(step)) < _WEISZFELD_TOL:
+            break
+    return Rm
+
+
+def geometric_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Geometric (L1) median by Weiszfeld: x (B, K, 3), mask (B, K) -> (B, 3)."""
+    w_mask = mask.astype(np.float64)
+    m = np.einsum("bk,bki->bi", w_mask, x) / np.sum(w_mask, axis=1)[:, None]
+    scale = max(float(np.max(np.abs(x - m[:, None]) * w_mask[..., None], initial=0.0)), 1e-300)
+    for _ in range(_WEISZFELD_ITERATIONS):
+        d = np.linalg.norm(x - m[:, None], axis=-1)
+        w = w_mask / np.maximum(d, 1e-12 * scale)
+        new = np.einsum("bk,bki->bi", w, x) / np.sum(w, axis=1)[:, None]
+        done = np.max(np.abs(new - m)) < _WEISZFELD_TOL * scale
+        m = new
+        if done:
+            break
+    return m
+
+
+def outlier_bound2(n: int, probability: float) -> float:
+    """Squared bound on the Mahalanobis distance vᵀS⁻¹v of 3-DoF residuals, S a MAD-based scatter from n samples.
+
+    3·F(3, ν) with ν = 0.37 n (the MAD's degrees of freedom), so that the rate of false rejections
+    stays at or below ``probability`` also for few exposures (checked by simulation, isotropic and
+    anisotropic errors); tends to the χ²₃ quantile as n grows.
+    """
+    nu = max(_MAD_EFFICIENCY * n, 1.0)
+    return float(3.0 * stats.f.ppf(1.0 - probability, 3, nu))
+
+
+def _classify(v: np.ndarray, floor: float, bound2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals about the robust centre (n, 3) -> (outlier (n,) bool, per-axis σ (3,)).
+
+    Scatter: per-axis MAD scales (floored); from ``_FULL_SCATTER_MIN`` exposures on, refined to a
+    full 3×3 scatter by trimmed reweighting (97.5 % χ²₃ cut, median-consistency rescaling,
+    eigenvalues floored), so that anisotropic errors in any direction keep the χ²₃ calibration.
+    """
+    S = np.diag(np.maximum(_MAD_TO_SIGMA * np.median(np.abs(v), axis=0), floor) ** 2)
+    if len(v) >= _FULL_SCATTER_MIN:
+        for _ in range(3):
+            d2 = np.einsum("ni,ij,nj->n", v, np.linalg.inv(S), v)
+            keep = d2 <= _TRIM_Q / _CHI2_3_MEDIAN * max(float(np.median(d2)), 1e-300)
+            S = v[keep].T @ v[keep] / keep.sum() / _TRIM_CORRECTION
+            lam, V = np.linalg.eigh(S)
+            S = (V * np.maximum(lam, floor ** 2)) @ V.T
+    d2 = np.einsum("ni,ij,nj->n", v, np.linalg.inv(S), v)
+    return d2 > bound2, np.sqrt(np.diag(S))
+
+
+def _dispersion(values: np.ndarray, factor: float = 1.0) -> dict:
+    if values.size == 0:
+        return {"median": None, "max": None}
+    return {"median": float(np.median(values) * factor), "max": float(np.max(values) * factor)}
+
+
+def _robust_poses(R: np.ndarray, centre: np.ndarray, mask: np.ndarray) -> Rigid:
+    """Robust mean of B sets of K ``b_from_a`` poses given as rotation (B,K,3,3), centre of b in a (B,K,3)."""
+    Rm = geodesic_median(R, mask)
+    c = geometric_median(centre, mask)
+    return Rigid(Rm, -np.einsum("bij,bj->bi", Rm, c))
+
+
+# ---------------------------------------------------------------- main entry
+
+
+def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayout", given: "GivenRigPoses | None",
+                options: AveragingOptions, *, image_name: Sequence[str] = (),
+                source: str | Path | None = None) -> AveragingResult:
+    """Initial ``sensor_from_rig`` (S,) and ``rig_from_world`` (F,) from per-image poses.
+
+    cam_from_world (I,) and image_posed (I,) bool come from an unconstrained model; ``layout``
+    groups the images. ``given`` (or None) has ``sensor_from_rig`` (S,) and ``given`` (S,) bool:
+    sensor poses from a rig config, used as initial values and, with ``options.estimate_scale``,
+    to fix the scale. ``image_name`` (I,) names rejected images in the report; ``source`` (the
+    model's path) names the file in errors. Raises InputError for a sensor never posed with its
+    reference (and not given) and for an ill-determined scale.
+
+    All returned poses are in rig units (model × ``scale`` when a scale was estimated, else model
+    units; given poses are taken as they are): the caller scales the model with
+    :func:`scale_points_and_poses`. A frame's rig pose is its reference image's pose, unless that
+    image is missing or bad — bad when at least two sensors were compared with it in that frame
+    and most of them were flagged — then the robust mean (geodesic median, geometric median of the
+    centres) of ``sensor_from_rig⁻¹ ∘ cam_from_world`` over its other posed members.
+
+    ``report``: ``units``, ``scale``, ``outlier_probability``, ``frames_from_other_members``,
+    ``frames_unposed`` and ``sensors``: per sensor name, rig, reference, exposures_used /
+    exposures_rejected (frame names), images_rejected (the sensor's own image judged off),
+    rotation_dispersion_arcsec {median,max}
+    and centre_dispersion {median,max} (model units) over the kept and over all exposures,
+    the bounds used, the lever arm (−Rᵀt, rig frame, output units), sensor_from_rig as
+    quaternion [w,x,y,z] and t, and for given sensors the given-vs-averaged difference.
+    """
+    n_img = len(cam_from_world)
+    image_posed = np.asarray(image_posed, dtype=bool)
+    if image_posed.shape != (n_img,):
+        raise ValueError(f"{image_posed.shape=} but expected ({n_img},)")
+    if layout.image_sensor.shape != (n_img,) or layout.image_frame.shape != (n_img,):
+        raise ValueError(f"{layout.image_sensor.shape=} but expected ({n_img},)")
+    if image_name and len(image_name) != n_img:
+        raise ValueError(f"len(image_name)={len(image_name)} but expected {n_img}")
+    n_sensors, n_frames = layout.num_sensors, layout.num_frames
+    given_mask = np.zeros(n_sensors, dtype=bool)
+    if given is not None:
+        given_mask = np.asarray(given.given, dtype=bool)
+        if given_mask.shape != (n_sensors,) or len(given.sensor_from_rig) != n_sensors:
+            raise ValueError(f"{given_mask.shape=} but expected ({n_sensors},)")
+    is_ref = layout.sensor_is_ref
+    given_mask = given_mask & ~is_ref
+
+    # (F, S) table of posed image indices, -1 where none
+    table = np.full((n_frames, n_sensors), -1, dtype=np.int64)
+    posed_idx = np.flatnonzero(image_posed)
+    cell = layout.image_frame[posed_idx] * n_sensors + layout.image_sensor[posed_idx]
+    if np.unique(cell).size != cell.size:
+        raise ValueError("layout has two posed images of one sensor in one frame")
+    table[layout.image_frame[posed_idx], layout.image_sensor[posed_idx]] = posed_idx
+    centres = cam_from_world.target_origin_in_source()
+    extent = float(np.median(np.linalg.norm(centres[posed_idx] - np.median(centres[posed_idx], axis=0), axis=1))) \
+        if posed_idx.size else 0.0
+
+    p_half = 0.5 * options.outlier_probability   # rotation and centre tests share the rate
+    floor_rot = np.deg2rad(options.min_rotation_sigma_deg)
+    avg_R = np.broadcast_to(np.eye(3), (n_sensors, 3, 3)).copy()
+    avg_c = np.zeros((n_sensors, 3))
+    averaged = np.zeros(n_sensors, dtype=bool)
+    centre_sem = np.full(n_sensors, np.inf)      # standard error of the mean centre
+    flagged = np.zeros((n_frames, n_sensors), dtype=bool)
+    compared = np.zeros((n_frames, n_sensors), dtype=bool)
+    sensor_report: dict[int, dict] = {}
+    rejected_frames: dict[int, np.ndarray] = {}
+
+    for r in range(len(layout.rig_id)):
+        ref = int(layout.rig_ref_sensor[r])
+        frames = np.flatnonzero(layout.frame_rig == r)
+        sensors = [s for s in np.flatnonzero(layout.sensor_rig == r) if s != ref]
+        rel: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        for s in sensors:
+            both = frames[(table[frames, s] >= 0) & (table[frames, ref] >= 0)]
+            if both.size == 0:
+                if not given_mask[s]:
+                    raise InputError(source, f"sensor {layout.sensor_name[s]!r} is never posed in the same exposure "
+                                             f"as its reference sensor {layout.sensor_name[ref]!r}; give its pose "
+                                             f"in a rig config")
+                continue
+            sensor_from_ref = cam_from_world[table[both, s]].compose(cam_from_world[table[both, ref]].inverse())
+            rel[s] = (both, sensor_from_ref.rotation, sensor_from_ref.target_origin_in_source())
+        lever = [np.linalg.norm(c, axis=1) for _, _, c in rel.values()]
+        length_scale = max(float(np.median(np.concatenate(lever))) if lever else 0.0, 1e-6 * extent, 1e-300)
+        floor_ctr = options.min_translation_sigma * length_scale
+
+        for s, (both, R_e, c_e) in rel.items():
+            n = both.size
+            outlier = np.zeros(n, dtype=bool)
+            bounds: dict = {"applied": False}
+            if n >= options.min_exposures:
+                ones = np.ones((1, n), dtype=bool)
+                R_med = geodesic_median(R_e[None], ones)[0]
+                c_med = geometric_median(c_e[None], ones)[0]
+                bound2 = outlier_bound2(n, p_half)
+                out_rot, sig_rot = _classify(so3.log(R_med.T @ R_e), floor_rot, bound2)
+                out_ctr, sig_ctr = _classify(c_e - c_med, floor_ctr, bound2)
+                outlier = out_rot | out_ctr
+                bounds = {"applied": True, "bound_sigma": float(np.sqrt(bound2)),
+                          "rotation_sigma_arcsec": (sig_rot * _ARCSEC).tolist(),
+                          "centre_sigma": sig_ctr.tolist()}
+            if 2 * outlier.sum() > n:
+                log.warning("sensor %s: the robust pass flags %d of %d exposures; none rejected",
+                            layout.sensor_name[s], outlier.sum(), n)
+                outlier[:] = False
+            keep = ~outlier
+            R_mean = chordal_mean(R_e[None], keep[None])[0]
+            c_mean = c_e[keep].mean(axis=0)
+            avg_R[s], avg_c[s], averaged[s] = R_mean, c_mean, True
+            flagged[both, s] = outlier
+            rejected_frames[s] = both[outlier]
+            compared[both, s] = True
+            ang = np.linalg.norm(so3.log(R_mean.T @ R_e), axis=1)
+            dist = np.linalg.norm(c_e - c_mean, axis=1)
+            if keep.sum() > 1:
+                centre_sem[s] = np.sqrt(np.sum(dist[keep] ** 2) / (keep.sum() - 1) / keep.sum())
+            sensor_report[s] = {
+                "exposures_used": [layout.frame_name[f] for f in both[keep]],
+                "exposures_rejected": [layout.frame_name[f] for f in both[outlier]],
+                "rotation_dispersion_arcsec": _dispersion(ang[keep], _ARCSEC),
+                "centre_dispersion": _dispersion(dist[keep]),
+                "rotation_dispersion_all_arcsec": _dispersion(ang, _ARCSEC),
+                "centre_dispersion_all": _dispersion(dist),
+                "outlier_test": bounds,
+            }
+            if outlier.any():
+                log.info("sensor %s: %d of %d exposures rejected", layout.sensor_name[s], outlier.sum(), n)
+
+    scale = _estimate_scale(given, given_mask & averaged, avg_R, avg_c, centre_sem, layout, options, source) \
+        if options.estimate_scale and given_mask.any() else None
+    factor = 1.0 if scale is None else scale
+
+    sensor_R = avg_R.copy()
+    sensor_t = -np.einsum("sij,sj->si", avg_R, avg_c) * factor
+    if given_mask.any():
+        sensor_R[given_mask] = given.sensor_from_rig.rotation[given_mask]
+        sensor_t[given_mask] = given.sensor_from_rig.translation[given_mask]
+    sensor_from_rig = Rigid(sensor_R, sensor_t)
+
+    rig_from_world, frame_posed, from_others = _rig_poses(cam_from_world, table, layout, sensor_from_rig,
+                                                          flagged, compared, factor)
+    ref_bad = from_others & (table[np.arange(n_frames), layout.rig_ref_sensor[layout.frame_rig]] >= 0)
+
+    lever_arm = sensor_from_rig.target_origin_in_source()
+    quat = sensor_from_rig.quat_wxyz()
+    sensors_out = []
+    for s in range(n_sensors):
+        entry = {"name": layout.sensor_name[s], "rig": int(layout.rig_id[layout.sensor_rig[s]]),
+                 "reference": bool(is_ref[s]), "given": bool(given_mask[s])}
+        if is_ref[s]:
+            mine = np.flatnonzero(layout.frame_rig == layout.sensor_rig[s])
+            posed_ref = mine[table[mine, s] >= 0]
+            entry["exposures_used"] = [layout.frame_name[f] for f in posed_ref[~ref_bad[posed_ref]]]
+            entry["exposures_rejected"] = [layout.frame_name[f] for f in posed_ref[ref_bad[posed_ref]]]
+            entry["images_rejected"] = [image_name[i] for i in table[posed_ref[ref_bad[posed_ref]], s]] \
+                if image_name else []
+        else:
+            entry.update(sensor_report.get(s, {"exposures_used": [], "exposures_rejected": []}))
+            own = rejected_frames.get(s, np.zeros(0, dtype=np.int64))
+            own = own[~ref_bad[own]]                       # the sensor's image, not the reference, is off
+            entry["images_rejected"] = [image_name[i] for i in table[own, s]] if image_name else []
+        entry["lever_arm"] = lever_arm[s].tolist()
+        entry["sensor_from_rig"] = {"quat_wxyz": quat[s].tolist(), "t": sensor_from_rig.translation[s].tolist()}
+        if given_mask[s] and averaged[s]:
+            entry["given_vs_averaged"] = {
+                "rotation_arcsec": float(so3.angle_between(avg_R[s][None], sensor_R[s][None])[0] * _ARCSEC),
+                "lever_arm_difference": float(np.linalg.norm(lever_arm[s] - avg_c[s] * factor)),
+                "averaged_lever_arm": (avg_c[s] * factor).tolist(),
+            }
+        sensors_out.append(entry)
+    report = {
+        "units": "model" if scale is None else "rig (model × scale)",
+        "scale": scale,
+        "outlier_probability": options.outlier_probability,
+        "min_exposures": options.min_exposures,
+        "frames_from_other_members": [layout.frame_name[f] for f in np.flatnonzero(from_others)],
+        "frames_unposed": [layout.frame_name[f] for f in np.flatnonzero(~frame_posed)],
+        "sensors": sensors_out,
+    }
+    return AveragingResult(sensor_from_rig=sensor_from_rig, rig_from_world=rig_from_world,
+                           frame_posed=frame_posed, scale=scale, report=report)
+
+
+def _estimate_scale(given, use: np.ndarray, avg_R: np.ndarray, avg_c: np.ndarray, centre_sem: np.ndarray,
+                    layout: "RigLayout", options: AveragingOptions, source) -> float:
+    """Model-to-rig scale: median over given sensors of |given lever arm| / |averaged lever arm|."""
+    given_lever = given.sensor_from_rig.target_origin_in_source()
+    len_given = np.linalg.norm(given_lever, axis=1)
+    len_avg = np.linalg.norm(avg_c, axis=1)
+    ok = use & (len_given > 0) & (len_avg >= options.min_lever_arm_snr * centre_sem)
+    if not ok.any():
+        names = ", ".join(layout.sensor_name[s] for s in np.flatnonzero(use)) or "none averaged"
+        raise InputError(source, f"model-to-rig scale is ill-determined: no given sensor ({names}) has a non-zero "
+                                 f"given lever arm and an averaged lever arm ≥ {options.min_lever_arm_snr:g}× its "
+                                 f"standard error; give lever arms or set averaging.estimate_scale false")
+    ratio = len_given[ok] / len_avg[ok]
+    scale = float(np.median(ratio))
+    dispersion = float(_MAD_TO_SIGMA * np.median(np.abs(ratio - scale)) / scale) if ratio.size > 2 \
+        else float(np.ptp(ratio) / scale)
+    if dispersion > options.max_scale_dispersion:
+        raise InputError(source, f"model-to-rig scale is ill-determined: the ratios of given to averaged lever arms "
+                                 f"({', '.join(f'{x:.4g}' for x in ratio)}) disagree by {dispersion:.1%} "
+                                 f"> {options.max_scale_dispersion:.1%}")
+    log.info("model-to-rig scale %.6g from %d sensors (relative dispersion %.2g)", scale, ratio.size, dispersion)
+    return scale
+
+
+def _rig_poses(cam_from_world: Rigid, table: np.ndarray, layout: "RigLayout", sensor_from_rig: Rigid,
+               flagged: np.ndarray, compared: np.ndarray, factor: float):
+    """rig_from_world (F,) in output units, frame_posed (F,), from_others (F,) bool.
+
+    A frame's reference image is bad when at least two of its sensors were compared with it and
+    most of them were flagged; such frames and frames without a posed reference image take the
+    robust mean of the poses implied by their other members.
+    """
+    n_frames = table.shape[0]
+    ref = layout.rig_ref_sensor[layout.frame_rig]                  # (F,)
+    rows = np.arange(n_frames)
+    ref_img = table[rows, ref]
+    n_flag, n_cmp = flagged.sum(axis=1), compared.sum(axis=1)
+    ref_bad = (n_flag >= 2) & (2 * n_flag > n_cmp)
+    use_ref = (ref_img >= 0) & ~ref_bad
+    others = table >= 0
+    others[rows, ref] = False
+    from_others = ~use_ref & others.any(axis=1)
+    frame_posed = use_ref | from_others
+
+    R = np.broadcast_to(np.eye(3), (n_frames, 3, 3)).copy()
+    t = np.zeros((n_frames, 3))
+    R[use_ref] = cam_from_world.rotation[ref_img[use_ref]]
+    t[use_ref] = cam_from_world.translation[ref_img[use_ref]] * factor
+    fo = np.flatnonzero(from_others)
+    if fo.size:
+        mask = others[fo]                                           # (B, S)
+        img = np.where(mask, table[fo], 0)
+        sens = np.broadcast_to(np.arange(table.shape[1]), mask.shape)
+        flat_img, flat_sens = img.ravel(), sens.ravel()
+        cfw = Rigid(cam_from_world.rotation[flat_img], cam_from_world.translation[flat_img] * factor)
+        implied = sensor_from_rig[flat_sens].inverse().compose(cfw)     # rig_from_world per member
+        B, S = mask.shape
+        mean = _robust_poses(implied.rotation.reshape(B, S, 3, 3),
+                             implied.target_origin_in_source().reshape(B, S, 3), mask)
+        R[fo], t[fo] = mean.rotation, mean.translation
+    return Rigid(R, t), frame_posed, from_others
+
+
+def scale_points_and_poses(cam_from_world: Rigid, points_in_world: np.ndarray, scale: float) -> tuple[Rigid, np.ndarray]:
+    """Bring a model to rig units by the similarity x ↦ scale·x about the local origin.
+
+    cam_from_world (I,) -> translations × scale (rotations unchanged); points_in_world (P, 3) × scale.
+    """
+    points_in_world = np.asarray(points_in_world, dtype=np.float64)
+    if points_in_world.ndim != 2 or points_in_world.shape[1] != 3:
+        raise ValueError(f"{points_in_world.shape=} but expected (N,3)")
+    if not np.isfinite(scale) or scale <= 0:
+        raise ValueError(f"{scale=} but expected a positive finite scale")
+    return Rigid(cam_from_world.rotation, cam_from_world.translation * scale), points_in_world * scale
