@@ -50,6 +50,10 @@ class GroupingOptions:
     ref_sensor: str | None = None         # reference sensor label (frame_pattern / frame_map)
     merge_cameras: bool = False           # merge a sensor's per-image cameras into one
 
+    def __post_init__(self) -> None:
+        if sum(s is not None for s in (self.rig_config, self.frame_pattern, self.frame_map)) > 1:
+            raise InputError(None, "give at most one of --rig-config, --frame-pattern, --frame-map")
+
 
 @dataclass(frozen=True, kw_only=True)
 class AveragingOptions:
@@ -80,12 +84,28 @@ class SolverOptions:
 
     max_iterations: int = 100
     function_tolerance: float = 1e-10     # Gauss–Newton predicted relative decrease
-    gradient_tolerance: float = 1e-10     # scaled gradient (max-norm)
-    parameter_tolerance: float = 1e-10    # relative step size
-    initial_lambda: float = 1e-4
+    gradient_tolerance: float = 1e-10     # scaled gradient: max |J_jᵀr| / (‖J_j‖‖r‖)
+    parameter_tolerance: float = 1e-10    # relative step size: ‖D^½ δ‖ / ‖r‖ (D = diag JᵀJ)
+    initial_lambda: float = 1e-4          # Marquardt damping λ·diag(JᵀJ)
+    max_lambda: float = 1e16              # no decrease found beyond this λ: failure
+    min_diagonal: float = 1e-6            # floor of diag(JᵀJ) in the damping
     loss: Loss = Loss.TRIVIAL
     loss_scale_px: float = 1.0
     dense_max_unknowns: int = 6000        # reduced systems up to this size use dense Cholesky
+    rank_check_max_unknowns: int = 2000   # eigenvalue rank check of the reduced system up to this size
+    rank_tolerance: float = 1e-10         # eigenvalues below this × the largest (Jacobi-scaled) are deficient
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 0:
+            raise ValueError(f"max_iterations={self.max_iterations} must be >= 0")
+        for name in ("function_tolerance", "gradient_tolerance", "parameter_tolerance", "rank_tolerance"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+        for name in ("initial_lambda", "max_lambda", "min_diagonal", "loss_scale_px"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be > 0")
+        if self.dense_max_unknowns < 0 or self.rank_check_max_unknowns < 0:
+            raise ValueError("dense_max_unknowns and rank_check_max_unknowns must be >= 0")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -187,6 +207,10 @@ def _build(cls, data, where: str, path: Path, base: Path):
     kwargs = {k: _convert(v, hints[k], f"{where}.{k}" if where else k, path, base) for k, v in data.items()}
     try:
         return cls(**kwargs)
+    except InputError as exc:
+        if exc.path is not None:
+            raise
+        raise InputError(path, f"{where or 'top level'}: {exc.problem}") from None
     except (TypeError, ValueError) as exc:
         raise InputError(path, f"{where or 'top level'}: {exc}") from None
 

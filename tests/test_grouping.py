@@ -13,8 +13,14 @@ from colmap_rig.errors import InputError
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
 from colmap_rig.io.frame_map import read_frame_map
-from colmap_rig.scene.grouping import group_images
+from colmap_rig.io.grouping_sources import read_grouping_sources
+from colmap_rig.scene.grouping import group_images as _group_images
 from colmap_rig.scene.types import CameraTable, RigLayout, Scene
+
+
+def group_images(scene, options):
+    """Read the files the options name, as the pipeline does, then group."""
+    return _group_images(scene, options, **read_grouping_sources(options))
 
 SR = "SIMPLE_RADIAL"
 

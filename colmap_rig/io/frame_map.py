@@ -4,26 +4,15 @@ from __future__ import annotations
 
 import csv
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 
 from colmap_rig.errors import InputError
+from colmap_rig.scene.sources import FrameMapRow
 
 logger = logging.getLogger(__name__)
 
 _REQUIRED = ("image_name", "sensor", "frame")
 _OPTIONAL = ("rig",)
-
-
-@dataclass(frozen=True, kw_only=True)
-class FrameMapRow:
-    """One CSV row; ``line`` is its 1-based line number in the file (for error messages)."""
-
-    line: int
-    image_name: str
-    sensor: str
-    frame: str
-    rig: str | None = None      # None when the file has no rig column
 
 
 def read_frame_map(path: str | Path) -> list[FrameMapRow]:

@@ -13,46 +13,19 @@ import logging
 import math
 import os
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.scene.sources import RigConfigCamera, RigConfigRig
 from colmap_rig.scene.types import CameraTable, RigLayout
 
 logger = logging.getLogger(__name__)
 
 _CAMERA_KEYS = ("image_prefix", "ref_sensor", "cam_from_rig_rotation", "cam_from_rig_translation",
                 "camera_model_name", "camera_params")
-
-
-@dataclass(frozen=True, kw_only=True)
-class RigConfigCamera:
-    """One sensor of a rig config. Rotation is a unit quaternion [w, x, y, z] (normalised on reading)."""
-
-    image_prefix: str
-    ref_sensor: bool = False
-    cam_from_rig_rotation: tuple[float, float, float, float] | None = None   # [w, x, y, z]
-    cam_from_rig_translation: tuple[float, float, float] | None = None
-    camera_model_name: str | None = None
-    camera_params: tuple[float, ...] | None = None
-
-    @property
-    def has_pose(self) -> bool:
-        return self.cam_from_rig_rotation is not None
-
-
-@dataclass(frozen=True, kw_only=True)
-class RigConfigRig:
-    """One rig: its cameras in file order, exactly one with ``ref_sensor``."""
-
-    cameras: tuple[RigConfigCamera, ...]
-
-    @property
-    def ref_index(self) -> int:
-        return next(k for k, cam in enumerate(self.cameras) if cam.ref_sensor)
 
 
 def _num_model_params(model_name: str) -> int | None:

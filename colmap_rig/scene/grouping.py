@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,8 +22,7 @@ import numpy as np
 from colmap_rig.config import GroupingOptions
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.se3 import Rigid
-from colmap_rig.io.frame_map import read_frame_map
-from colmap_rig.io.rig_config import read_rig_config
+from colmap_rig.scene.sources import FrameMapRow, RigConfigRig
 from colmap_rig.scene.types import CameraTable, RigLayout, Scene
 
 logger = logging.getLogger(__name__)
@@ -63,8 +63,13 @@ class _Assignment:
     intrinsics: tuple[tuple[str, tuple[float, ...]] | None, ...]  # (S0,) replacement (model, params)
 
 
-def group_images(scene: Scene, options: GroupingOptions) -> Grouping:
+def group_images(scene: Scene, options: GroupingOptions, *, rig_config: Sequence[RigConfigRig] | None = None,
+                 frame_map: Sequence[FrameMapRow] | None = None) -> Grouping:
     """Group the scene's images into rigs and exposures from the source in ``options``.
+
+    The files named in ``options`` are read by the caller (``colmap_rig.io``) and passed parsed
+    (``rig_config``, ``frame_map``); the paths in ``options`` name them in errors. A parsed rig
+    config may come without a path (the Python API).
 
     Returns the new CameraTable, ``image_camera (I,)``, RigLayout (rig ids 1..R, frame ids
     1..F), the given relative orientations (S,) and a JSON-serialisable report: source, rigs,
@@ -72,18 +77,17 @@ def group_images(scene: Scene, options: GroupingOptions) -> Grouping:
     exposures_missing_sensors [{frame, frame_id, rig_id, missing}], unmatched_images,
     joined_images, camera_splits {old_id: [new ids]}, camera_merges, replaced_intrinsics.
     """
-    sources = [s for s in (options.rig_config, options.frame_pattern, options.frame_map) if s is not None]
-    if len(sources) > 1:
-        raise InputError(None, "give at most one of --rig-config, --frame-pattern, --frame-map")
-    if options.ref_sensor is not None and options.frame_pattern is None and options.frame_map is None:
+    if (options.rig_config is not None and rig_config is None) or (options.frame_map is not None and frame_map is None):
+        raise ValueError("pass the parsed rig_config / frame_map of the files named in options")
+    if options.ref_sensor is not None and options.frame_pattern is None and frame_map is None:
         raise InputError(None, "--ref-sensor applies to --frame-pattern and --frame-map only "
                                "(a rig config names its ref_sensor; a model's rigs have theirs)")
-    if options.rig_config is not None:
-        assignment = _from_rig_config(scene, Path(options.rig_config))
+    if rig_config is not None:
+        assignment = _from_rig_config(scene, rig_config, options.rig_config)
     elif options.frame_pattern is not None:
         assignment = _from_pattern(scene, options.frame_pattern, options.ref_sensor)
-    elif options.frame_map is not None:
-        assignment = _from_frame_map(scene, Path(options.frame_map), options.ref_sensor)
+    elif frame_map is not None:
+        assignment = _from_frame_map(scene, frame_map, options.frame_map, options.ref_sensor)
     else:
         assignment = None
     grouping = _from_model(scene) if assignment is None else _build(scene, assignment, options.merge_cameras)
@@ -106,8 +110,7 @@ def _from_model(scene: Scene) -> Grouping:
                     given=given, report=report)
 
 
-def _from_rig_config(scene: Scene, path: Path) -> _Assignment:
-    rigs = read_rig_config(path)
+def _from_rig_config(scene: Scene, rigs: Sequence[RigConfigRig], path: Path | None) -> _Assignment:
     names = np.array(scene.image_name, dtype=str)
     sensor_rig, sensor_name, refs, poses, given, intrinsics = [], [], [], [], [], []
     for r, rig in enumerate(rigs):
@@ -165,8 +168,8 @@ def _from_pattern(scene: Scene, pattern: str, ref_sensor: str | None) -> _Assign
                         qualify=False)
 
 
-def _from_frame_map(scene: Scene, path: Path, ref_sensor: str | None) -> _Assignment:
-    rows = read_frame_map(path)
+def _from_frame_map(scene: Scene, rows: Sequence[FrameMapRow], path: Path | None,
+                    ref_sensor: str | None) -> _Assignment:
     index = {name: i for i, name in enumerate(scene.image_name)}
     labels: list[tuple[str, str, str] | None] = [None] * scene.num_images
     for row in rows:
