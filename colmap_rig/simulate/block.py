@@ -1,0 +1,420 @@
+"""Shared machinery of the synthetic blocks: truth, visibility, point selection, perturbation, writing.
+
+A simulator designs a rig (sensors, ``sensor_from_rig``), a trajectory (``rig_from_world`` per
+exposure) and candidate object points; :func:`assemble_block` then projects the candidates into
+all images at once (vectorised, in chunks), keeps a subset so that each image sees about a target number of points,
+adds Gaussian pixel noise, perturbs the poses and triangulates initial points.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from colmap_rig.camera.models import get_model
+from colmap_rig.geometry import so3
+from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.io.colmap_model import write_model
+from colmap_rig.io.output import output_folder
+from colmap_rig.io.rig_config import write_rig_config
+from colmap_rig.scene.types import CameraTable, RigLayout, Scene
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimulatedBlock:
+    """A synthetic block: exact truth and the noisy, perturbed model an SfM run would hand over.
+
+    ``truth`` holds exact poses (with the true rig layout), points and noise-free observations;
+    ``observed`` holds noisy observations and perturbed initial values, either unconstrained (one
+    trivial rig per camera, one frame per image) or with rigs. Observations of both are in the same
+    order (``obs_*`` arrays correspond row by row) and images share ids and names.
+    """
+
+    truth: Scene
+    observed: Scene
+    layout_truth: RigLayout
+    sensor_from_rig_truth: Rigid     # (S,) identity for the reference sensor
+    metadata: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Perturbation:
+    """Gaussian perturbation of the initial values (σ per axis; rotations as rotation vectors)."""
+
+    frame_m: float                   # rig_from_world: centre in world units
+    frame_deg: float                 # rig_from_world: rotation
+    sensor_m: float                  # sensor_from_rig of non-reference sensors: lever arm
+    sensor_deg: float                # sensor_from_rig: rotation
+    image_m: float                   # every image's composed pose on top (SfM gives each its own)
+    image_deg: float
+
+
+def random_rotations(rng: np.random.Generator, n: int, sigma_deg: float) -> np.ndarray:
+    """(n, 3, 3) rotations exp(δ) with δ ~ N(0, σ²) per axis (σ in degrees)."""
+    return so3.exp(rng.normal(0.0, np.deg2rad(sigma_deg), (n, 3)))
+
+
+def perturb_pose(b_from_a: Rigid, rng: np.random.Generator, sigma_m: float, sigma_deg: float) -> Rigid:
+    """Perturb N poses ``b_from_a``: the origin of b (in frame a) by N(0, σ_m²) per axis and the
+    rotation by exp(δ) on the left, δ ~ N(0, σ²) per axis (small angles: as Euler-angle noise)."""
+    n = len(b_from_a)
+    centre = b_from_a.target_origin_in_source() + rng.normal(0.0, sigma_m, (n, 3))
+    R = random_rotations(rng, n, sigma_deg) @ b_from_a.rotation
+    return Rigid(R, -np.einsum("nij,nj->ni", R, centre))
+
+
+def rotation_about_axes(angles_rad: np.ndarray, axis: int) -> np.ndarray:
+    """(N, 3, 3) rotations by angles (N,) about coordinate axis 0 (x), 1 (y) or 2 (z)."""
+    rotvec = np.zeros((len(angles_rad), 3))
+    rotvec[:, axis] = angles_rad
+    return so3.exp(rotvec)
+
+
+def sensor_from_rig_from_lever_arms(rig_from_sensor_rotation: np.ndarray, lever_arm: np.ndarray) -> Rigid:
+    """``sensor_from_rig`` (S,) from each sensor's axes in the rig frame (S, 3, 3) and its centre
+    in the rig frame (the lever arm, (S, 3))."""
+    R = np.swapaxes(rig_from_sensor_rotation, 1, 2)
+    return Rigid(R, -np.einsum("nij,nj->ni", R, lever_arm))
+
+
+# ---------------------------------------------------------------- projection and visibility
+
+
+def _model_groups(cameras: CameraTable, camera_index: np.ndarray):
+    """For each camera model present: (model, rows of camera_index, params (len(rows), P))."""
+    models = np.asarray(cameras.model)
+    for name in np.unique(models):
+        cams = np.flatnonzero(models == name)
+        row_of = np.full(len(cameras), -1)
+        row_of[cams] = np.arange(len(cams))
+        rows = np.flatnonzero(row_of[camera_index] >= 0)
+        if rows.size:
+            table = np.stack([cameras.params[c] for c in cams])
+            yield get_model(str(name)), rows, table[row_of[camera_index[rows]]]
+
+
+def project(cameras: CameraTable, camera_index: np.ndarray, points_in_cam: np.ndarray) -> np.ndarray:
+    """Pixel coordinates (N, 2) of points (N, 3) in the frames of cameras ``camera_index`` (N,)."""
+    uv = np.empty((len(points_in_cam), 2))
+    for model, rows, params in _model_groups(cameras, camera_index):
+        uv[rows] = model.project(points_in_cam[rows], params)[0]
+    return uv
+
+
+def rays_in_cam(cameras: CameraTable, camera_index: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Rays (N, 3) with z = 1 through pixels uv (N, 2) of cameras ``camera_index`` (N,)."""
+    rays = np.empty((len(uv), 3))
+    for model, rows, params in _model_groups(cameras, camera_index):
+        rays[rows] = model.unproject(uv[rows], params)
+    return rays
+
+
+@dataclass(frozen=True, kw_only=True)
+class Visibility:
+    """When a point counts as seen: in front, inside the image by a margin, within range, and
+    (for points with a surface normal) not at grazing incidence."""
+
+    margin_px: float = 16.0
+    min_depth: float = 1e-3
+    max_range: float = np.inf
+    max_incidence_deg: float = 90.0
+
+
+def _test_pairs(cameras: CameraTable, image_camera: np.ndarray, cam_from_world: Rigid, centres: np.ndarray,
+                points: np.ndarray, normals: np.ndarray | None, visibility: Visibility,
+                ii: np.ndarray, pp: np.ndarray):
+    """The visible ones of the pairs (image ii (K,), point pp (K,)) and their pixels (K', 2)."""
+    pc = np.einsum("kab,kb->ka", cam_from_world.rotation[ii], points[pp]) + cam_from_world.translation[ii]
+    to_cam = centres[ii] - points[pp]
+    dist = np.linalg.norm(to_cam, axis=1)
+    ok = (pc[:, 2] > visibility.min_depth) & (dist <= visibility.max_range)
+    if normals is not None:
+        ok &= np.sum(to_cam * normals[pp], axis=1) >= np.cos(np.deg2rad(visibility.max_incidence_deg)) * dist
+    ii, pp, pc = ii[ok], pp[ok], pc[ok]
+    uv = project(cameras, image_camera[ii], pc)
+    m = visibility.margin_px
+    cam = image_camera[ii]
+    inside = (uv[:, 0] >= m) & (uv[:, 0] <= cameras.width[cam] - m) \
+        & (uv[:, 1] >= m) & (uv[:, 1] <= cameras.height[cam] - m)
+    return ii[inside], pp[inside], uv[inside]
+
+
+def visible_pairs(cameras: CameraTable, image_camera: np.ndarray, cam_from_world: Rigid,
+                  points_in_world: np.ndarray, visibility: Visibility, normals: np.ndarray | None = None,
+                  pairs: tuple[np.ndarray, np.ndarray] | None = None, chunk_pairs: int = 1_000_000):
+    """Project points (P, 3) into images (I) and return the visible image-point pairs.
+
+    ``pairs`` (image (K,), point (K,)) to test; None: every point in every image. ``normals``
+    (P, 3) unit surface normals (None: no incidence test). Returns ``(pair_image (K',),
+    pair_point (K',), uv (K', 2))`` sorted by image then point; vectorised over chunks of
+    ``chunk_pairs`` pairs (memory).
+    """
+    points_in_world = np.asarray(points_in_world, dtype=np.float64)
+    if points_in_world.ndim != 2 or points_in_world.shape[1] != 3:
+        raise ValueError(f"{points_in_world.shape=} but expected (N,3)")
+    n_img, n_pts = len(cam_from_world), len(points_in_world)
+    centres = cam_from_world.target_origin_in_source()
+    if pairs is None:
+        step = max(1, chunk_pairs // max(n_img, 1))
+        chunks = ((np.repeat(np.arange(n_img), min(step, n_pts - s)),
+                   np.tile(np.arange(s, min(s + step, n_pts)), n_img)) for s in range(0, n_pts, step))
+    else:
+        chunks = ((pairs[0][s:s + chunk_pairs], pairs[1][s:s + chunk_pairs])
+                  for s in range(0, len(pairs[0]), chunk_pairs))
+    found = [_test_pairs(cameras, image_camera, cam_from_world, centres, points_in_world, normals, visibility, ii, pp)
+             for ii, pp in chunks]
+    pair_image, pair_point, uv = (np.concatenate(parts) for parts in zip(*found))
+    order = np.lexsort((pair_point, pair_image))
+    return pair_image[order], pair_point[order], uv[order]
+
+
+def select_points(pair_image: np.ndarray, pair_point: np.ndarray, num_images: int, num_points: int,
+                  target_per_image: float, rng: np.random.Generator, iterations: int = 40) -> np.ndarray:
+    """Keep-mask (P,) of candidate points so that every image sees about ``target_per_image``.
+
+    Keep probabilities π_p are fitted by multiplicative updates (each point's π scaled by the
+    geometric mean of target/expected-count over the images that see it), then points are drawn
+    by Bernoulli(π_p). Points seen by fewer than two images are never kept.
+    """
+    degree = np.bincount(pair_point, minlength=num_points).astype(float)
+    prob = np.full(num_points, min(1.0, target_per_image * num_images / max(len(pair_point), 1)))
+    prob[degree < 2] = 0.0
+    for _ in range(iterations):
+        expected = np.bincount(pair_image, weights=prob[pair_point], minlength=num_images)
+        log_ratio = np.log(target_per_image / np.maximum(expected, 1e-9))
+        mean_log = np.bincount(pair_point, weights=log_ratio[pair_image], minlength=num_points) \
+            / np.maximum(degree, 1.0)
+        prob = np.clip(prob * np.exp(mean_log), 0.0, 1.0)
+    return (rng.random(num_points) < prob) & (degree >= 2)
+
+
+def prune_tracks(pair_image: np.ndarray, pair_point: np.ndarray, num_points: int,
+                 track_length: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Keep-mask (K,) of pairs: each point keeps a random subset of ``track_length[p]`` (P,) of the
+    images that see it (all of them where fewer)."""
+    order = np.argsort(pair_point + rng.random(len(pair_point)))     # by point, random within a point
+    starts = np.searchsorted(pair_point[order], np.arange(num_points))
+    rank = np.empty(len(pair_point), dtype=np.int64)
+    rank[order] = np.arange(len(pair_point)) - starts[pair_point[order]]
+    return rank < track_length[pair_point]
+
+
+def triangulate_linear(cam_from_world: Rigid, obs_image: np.ndarray, obs_point: np.ndarray,
+                       rays: np.ndarray, num_points: int) -> np.ndarray:
+    """Linear least-squares triangulation: per point the X (P, 3) minimising the summed squared
+    distances to its rays, Σ (I − d dᵀ)(X − C) = 0 (one 3×3 system per point, batched).
+
+    ``rays`` (M, 3) directions in the camera frame of ``obs_image`` (M,); ``obs_point`` (M,).
+    """
+    d = np.einsum("mji,mj->mi", cam_from_world.rotation[obs_image], rays)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    proj = np.eye(3)[None] - d[:, :, None] * d[:, None, :]                     # (M, 3, 3)
+    centres = cam_from_world.target_origin_in_source()[obs_image]
+    A = np.zeros((num_points, 3, 3))
+    b = np.zeros((num_points, 3))
+    np.add.at(A, obs_point, proj)
+    np.add.at(b, obs_point, np.einsum("mij,mj->mi", proj, centres))
+    return np.linalg.solve(A, b[..., None])[..., 0]
+
+
+# ---------------------------------------------------------------- layouts and scenes
+
+
+def single_rig_layout(sensor_name: tuple[str, ...], frame_name: tuple[str, ...],
+                      image_sensor: np.ndarray, image_frame: np.ndarray) -> RigLayout:
+    """One rig whose sensor 0 is the reference; sensor s uses camera s."""
+    n_s, n_f = len(sensor_name), len(frame_name)
+    return RigLayout(
+        rig_id=np.array([1]), rig_ref_sensor=np.array([0]), sensor_rig=np.zeros(n_s, dtype=np.int64),
+        sensor_camera=np.arange(n_s), sensor_name=sensor_name, frame_id=np.arange(1, n_f + 1),
+        frame_rig=np.zeros(n_f, dtype=np.int64), frame_name=frame_name,
+        image_sensor=np.asarray(image_sensor, dtype=np.int64), image_frame=np.asarray(image_frame, dtype=np.int64))
+
+
+def unconstrained_layout(cameras: CameraTable, image_camera: np.ndarray, image_name: tuple[str, ...]) -> RigLayout:
+    """One trivial rig per camera (its only sensor), one frame per image (as a model without rigs)."""
+    n_c, n_i = len(cameras), len(image_camera)
+    return RigLayout(
+        rig_id=np.asarray(cameras.camera_id, dtype=np.int64), rig_ref_sensor=np.arange(n_c),
+        sensor_rig=np.arange(n_c), sensor_camera=np.arange(n_c),
+        sensor_name=tuple(f"camera {int(c)}" for c in cameras.camera_id), frame_id=np.arange(1, n_i + 1),
+        frame_rig=np.asarray(image_camera, dtype=np.int64), frame_name=tuple(image_name),
+        image_sensor=np.asarray(image_camera, dtype=np.int64), image_frame=np.arange(n_i))
+
+
+def _keypoints(obs_image: np.ndarray, obs_xy: np.ndarray, num_images: int) -> tuple[np.ndarray, ...]:
+    counts = np.bincount(obs_image, minlength=num_images)
+    return tuple(np.split(obs_xy, np.cumsum(counts)[:-1]))
+
+
+def make_scene(*, cameras: CameraTable, image_id: np.ndarray, image_name: tuple[str, ...],
+               image_camera: np.ndarray, layout: RigLayout, sensor_from_rig: Rigid, rig_from_world: Rigid,
+               point_id: np.ndarray, points_in_world: np.ndarray, point_color: np.ndarray,
+               obs_image: np.ndarray, obs_point: np.ndarray, obs_xy: np.ndarray) -> Scene:
+    """A Scene whose keypoints are exactly the observations (sorted by image: point2D_idx = rank)."""
+    n_i = len(image_id)
+    starts = np.searchsorted(obs_image, np.arange(n_i))
+    return Scene(
+        cameras=cameras, image_id=image_id, image_name=image_name, image_camera=image_camera,
+        keypoints=_keypoints(obs_image, obs_xy, n_i), layout=layout, sensor_from_rig=sensor_from_rig,
+        rig_from_world=rig_from_world, frame_posed=np.ones(len(rig_from_world), dtype=bool),
+        point_id=point_id, points_in_world=points_in_world, point_color=point_color,
+        obs_image=obs_image, obs_point=obs_point, obs_keypoint=np.arange(len(obs_image)) - starts[obs_image],
+        obs_xy=obs_xy)
+
+
+def assemble_block(*, cameras_truth: CameraTable, cameras_observed: CameraTable, image_camera_observed: np.ndarray,
+                   layout: RigLayout, sensor_from_rig: Rigid, rig_from_world: Rigid, image_name: tuple[str, ...],
+                   candidates: np.ndarray, normals: np.ndarray | None, visibility: Visibility,
+                   target_per_image: float | None, noise_px: float, perturbation: Perturbation,
+                   rng: np.random.Generator, metadata: dict, with_rigs: bool = False,
+                   track_length: tuple[int, int] | None = None,
+                   images_per_point: int | None = None) -> SimulatedBlock:
+    """Truth and observed scenes from a designed rig, trajectory and candidate points.
+
+    ``layout`` (true rig layout); ``candidates`` (N, 3), ``normals`` (N, 3) or None;
+    ``target_per_image`` points per image (:func:`select_points`; None: every candidate).
+    ``track_length`` (min, max): each kept point then keeps a random subset of its visible images
+    of a length drawn uniformly in [min, max] (None: all of them). ``images_per_point``: test
+    each candidate only in that many randomly drawn images (with replacement; None: in all).
+    Observations sorted by image then point; the observed model's points are triangulated
+    linearly from the perturbed poses and the noisy observations.
+    """
+    n_i = len(layout.image_sensor)
+    cam_from_world = sensor_from_rig[layout.image_sensor].compose(rig_from_world[layout.image_frame])
+    image_camera_truth = layout.sensor_camera[layout.image_sensor]
+    pairs = None
+    if images_per_point is not None:
+        draw = rng.integers(0, n_i, (len(candidates), images_per_point))
+        key = np.unique(np.arange(len(candidates))[:, None] * n_i + draw)
+        pairs = (key % n_i, key // n_i)
+    pair_image, pair_point, uv = visible_pairs(cameras_truth, image_camera_truth, cam_from_world,
+                                               candidates, visibility, normals, pairs)
+    if target_per_image is not None:
+        keep = select_points(pair_image, pair_point, n_i, len(candidates), target_per_image, rng)
+        use = keep[pair_point]
+        pair_image, pair_point, uv = pair_image[use], pair_point[use], uv[use]
+    if track_length is not None:
+        lengths = rng.integers(track_length[0], track_length[1] + 1, len(candidates))
+        use = prune_tracks(pair_image, pair_point, len(candidates), lengths, rng)
+        pair_image, pair_point, uv = pair_image[use], pair_point[use], uv[use]
+    # drop points seen from fewer than two exposures (no baseline), renumber densely
+    exposures = np.unique(pair_point * len(rig_from_world) + layout.image_frame[pair_image]) // len(rig_from_world)
+    seen = np.bincount(exposures, minlength=len(candidates))
+    use = seen[pair_point] >= 2
+    pair_image, pair_point, uv = pair_image[use], pair_point[use], uv[use]
+    kept = np.flatnonzero(seen >= 2)
+    new_index = np.full(len(candidates), -1)
+    new_index[kept] = np.arange(len(kept))
+    obs_point = new_index[pair_point]
+    points = candidates[kept]
+    n_p = len(points)
+    point_id = np.arange(1, n_p + 1)
+    color = rng.integers(0, 256, (n_p, 3)).astype(np.uint8)
+    image_id = np.arange(1, n_i + 1)
+
+    truth = make_scene(cameras=cameras_truth, image_id=image_id, image_name=image_name,
+                       image_camera=image_camera_truth, layout=layout, sensor_from_rig=sensor_from_rig,
+                       rig_from_world=rig_from_world, point_id=point_id, points_in_world=points,
+                       point_color=color, obs_image=pair_image, obs_point=obs_point, obs_xy=uv)
+
+    noisy = uv + rng.normal(0.0, noise_px, uv.shape)
+    p = perturbation
+    frames0 = perturb_pose(rig_from_world, rng, p.frame_m, p.frame_deg)
+    sensors0 = perturb_pose(sensor_from_rig, rng, p.sensor_m, p.sensor_deg)
+    is_ref = layout.sensor_is_ref
+    sensors0 = Rigid(np.where(is_ref[:, None, None], sensor_from_rig.rotation, sensors0.rotation),
+                     np.where(is_ref[:, None], sensor_from_rig.translation, sensors0.translation))
+    init_from_world = sensors0[layout.image_sensor].compose(frames0[layout.image_frame])
+    if with_rigs:
+        obs_layout, obs_sensors, obs_frames, obs_cameras = layout, sensors0, frames0, cameras_truth
+        image_camera_observed = image_camera_truth
+    else:
+        images0 = perturb_pose(init_from_world, rng, p.image_m, p.image_deg)
+        obs_cameras = cameras_observed
+        obs_layout = unconstrained_layout(cameras_observed, image_camera_observed, image_name)
+        obs_sensors, obs_frames = Rigid.identity(len(cameras_observed)), images0
+        init_from_world = images0
+    rays = rays_in_cam(obs_cameras, np.asarray(image_camera_observed)[pair_image], noisy)
+    points0 = triangulate_linear(init_from_world, pair_image, obs_point, rays, n_p)
+    observed = make_scene(cameras=obs_cameras, image_id=image_id, image_name=image_name,
+                          image_camera=np.asarray(image_camera_observed, dtype=np.int64), layout=obs_layout,
+                          sensor_from_rig=obs_sensors, rig_from_world=obs_frames, point_id=point_id,
+                          points_in_world=points0, point_color=color, obs_image=pair_image,
+                          obs_point=obs_point, obs_xy=noisy)
+    per_image = np.bincount(pair_image, minlength=n_i)
+    metadata = dict(metadata, noise_px=noise_px, num_images=n_i, num_points3D=n_p,
+                    num_observations=len(pair_image), num_exposures=len(rig_from_world),
+                    num_sensors=len(sensor_from_rig), with_rigs=with_rigs,
+                    points_per_image_mean=float(per_image.mean()), points_per_image_min=int(per_image.min()),
+                    points_per_image_max=int(per_image.max()), perturbation=vars(perturbation).copy(),
+                    initial_points="linear least-squares triangulation from the perturbed poses and noisy observations")
+    logger.info("simulated %d images, %d points, %d observations (%.1f ± %.1f points per image)",
+                n_i, n_p, len(pair_image), per_image.mean(), per_image.std())
+    return SimulatedBlock(truth=truth, observed=observed, layout_truth=layout,
+                          sensor_from_rig_truth=sensor_from_rig, metadata=metadata)
+
+
+# ---------------------------------------------------------------- writing
+
+
+def _pose_json(b_from_a: Rigid) -> list[dict]:
+    q = b_from_a.quat_wxyz()
+    return [{"quat_wxyz": q[k].tolist(), "translation": b_from_a.translation[k].tolist()} for k in range(len(q))]
+
+
+def _to_world(b_from_local: Rigid, origin: np.ndarray) -> Rigid:
+    """``b_from_world`` from ``b_from_local`` where world = local + origin."""
+    return Rigid(b_from_local.rotation, b_from_local.translation - b_from_local.rotation @ origin)
+
+
+def truth_dict(block: SimulatedBlock) -> dict:
+    """The content of truth.json: poses (quaternions [w, x, y, z]) and points in world coordinates."""
+    t = block.truth
+    lay = block.layout_truth
+    origin = np.asarray(t.origin, dtype=float)
+    sensors = _pose_json(block.sensor_from_rig_truth)
+    lever = block.sensor_from_rig_truth.target_origin_in_source()
+    for k, entry in enumerate(sensors):
+        entry["lever_arm"] = lever[k].tolist()
+        entry["ref_sensor"] = bool(lay.sensor_is_ref[k])
+    points = t.points_in_world + origin
+    return {
+        "description": "colmap-rig synthetic block ground truth; quaternions [w, x, y, z]; world coordinates",
+        "settings": block.metadata,
+        "rig_from_world": dict(zip(lay.frame_name, _pose_json(_to_world(t.rig_from_world, origin)))),
+        "sensor_from_rig": dict(zip(lay.sensor_name, sensors)),
+        "cam_from_world": dict(zip(t.image_name, _pose_json(_to_world(t.cam_from_world(), origin)))),
+        "points3D": {str(int(i)): points[k].tolist() for k, i in enumerate(t.point_id)},
+    }
+
+
+def _write_into(block: SimulatedBlock, folder: Path) -> None:
+    write_model(block.observed, folder / "model")
+    write_rig_config(folder / "rig_config.json", block.layout_truth, block.truth.cameras,
+                     block.sensor_from_rig_truth, with_poses=True)
+    (folder / "truth.json").write_text(json.dumps(truth_dict(block), indent=1, default=_json_default))
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+def write_block(block: SimulatedBlock, out_dir: Path, *, overwrite: bool = False) -> Path:
+    """Write OUT/model/ (observed, via write_model), OUT/rig_config.json (true rig, metric) and
+    OUT/truth.json atomically (``io.output.output_folder``). Returns out_dir."""
+    with output_folder(Path(out_dir), overwrite=overwrite) as tmp:
+        _write_into(block, tmp)
+    return Path(out_dir)
