@@ -186,7 +186,7 @@ def test_truth_json_and_rig_config(maltese, maltese_dir):
     np.testing.assert_allclose(pts, t.points_in_world)
     assert truth["settings"]["noise_px"] == 0.5 and truth["settings"]["num_images"] == 400
     assert truth["sensor_from_rig"]["nadir/"]["ref_sensor"] is True
-    # the rig config, read by COLMAP, holds the true relative orientations
+    # the rig config, read by COLMAP, holds the initial (perturbed) relative orientations
     rigs = pycolmap.read_rig_config(maltese_dir / "rig_config.json")
     assert len(rigs) == 1 and len(rigs[0].cameras) == 5
     for cam in rigs[0].cameras:
@@ -194,8 +194,12 @@ def test_truth_json_and_rig_config(maltese, maltese_dir):
         if cam.ref_sensor:
             assert s == 0
             continue
+        initial = maltese.sensor_from_rig_initial
         np.testing.assert_allclose(cam.cam_from_rig.matrix(), np.column_stack(
-            [maltese.sensor_from_rig_truth.rotation[s], maltese.sensor_from_rig_truth.translation[s]]), atol=1e-12)
+            [initial.rotation[s], initial.translation[s]]), atol=1e-12)
+        # ... which are the truth perturbed by the paper's 0.05 m / 0.05°
+        offset = np.linalg.norm(initial.translation[s] - maltese.sensor_from_rig_truth.translation[s])
+        assert 0 < offset < 0.25
 
 
 def test_shared_camera_and_overwrite(tmp_path):

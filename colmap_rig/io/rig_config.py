@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -171,14 +169,6 @@ def write_rig_config(path: Path, layout: RigLayout, cameras: CameraTable, sensor
             entry["camera_params"] = [float(v) for v in cameras.params[c]]
             entries.append(entry)
         out.append({"cameras": entries})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(out, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    # callers write into an io.output.output_folder, which makes the whole output atomic
+    Path(path).write_text(json.dumps(out, indent=2) + "\n")
     logger.info("wrote %d rigs to %s", len(out), path)

@@ -40,6 +40,7 @@ class SimulatedBlock:
     observed: Scene
     layout_truth: RigLayout
     sensor_from_rig_truth: Rigid     # (S,) identity for the reference sensor
+    sensor_from_rig_initial: Rigid   # (S,) the truth perturbed once per sensor: what rig_config.json gives
     metadata: dict = field(default_factory=dict)
 
 
@@ -358,7 +359,8 @@ def assemble_block(*, cameras_truth: CameraTable, cameras_observed: CameraTable,
     logger.info("simulated %d images, %d points, %d observations (%.1f ± %.1f points per image)",
                 n_i, n_p, len(pair_image), per_image.mean(), per_image.std())
     return SimulatedBlock(truth=truth, observed=observed, layout_truth=layout,
-                          sensor_from_rig_truth=sensor_from_rig, metadata=metadata)
+                          sensor_from_rig_truth=sensor_from_rig, sensor_from_rig_initial=sensors0,
+                          metadata=metadata)
 
 
 # ---------------------------------------------------------------- writing
@@ -398,7 +400,7 @@ def truth_dict(block: SimulatedBlock) -> dict:
 def _write_into(block: SimulatedBlock, folder: Path) -> None:
     write_model(block.observed, folder / "model")
     write_rig_config(folder / "rig_config.json", block.layout_truth, block.truth.cameras,
-                     block.sensor_from_rig_truth, with_poses=True)
+                     block.sensor_from_rig_initial, with_poses=True)
     (folder / "truth.json").write_text(json.dumps(truth_dict(block), indent=1, default=_json_default))
 
 
@@ -413,8 +415,14 @@ def _json_default(value):
 
 
 def write_block(block: SimulatedBlock, out_dir: Path, *, overwrite: bool = False) -> Path:
-    """Write OUT/model/ (observed, via write_model), OUT/rig_config.json (true rig, metric) and
-    OUT/truth.json atomically (``io.output.output_folder``). Returns out_dir."""
+    """Write OUT/model/ (observed, via write_model), OUT/rig_config.json and OUT/truth.json
+    atomically (``io.output.output_folder``). Returns out_dir.
+
+    rig_config.json holds the *initial* relative orientations (metric): the truth perturbed once per
+    sensor, as paper 000 §5.1 starts CRO-BBA from perturbed relative orientations; the same
+    perturbed rig underlies the observed model's per-image poses, so the two agree up to the
+    per-image jitter. The truth is in truth.json only.
+    """
     with output_folder(Path(out_dir), overwrite=overwrite) as tmp:
         _write_into(block, tmp)
     return Path(out_dir)

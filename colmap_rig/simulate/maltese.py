@@ -63,7 +63,7 @@ def maltese_block(*, noise_px: float = 0.5, seed: int = 0, shared_camera: bool =
                   offset_m: float = 0.20, relief_m: float = 40.0, attitude_sigma_deg: float = 1.0,
                   points_per_image: float = 30.0, nadir_sigma_m: float = 0.20, nadir_sigma_deg: float = 0.2,
                   relative_sigma_m: float = 0.05, relative_sigma_deg: float = 0.05,
-                  image_jitter_m: float = 0.02, image_jitter_deg: float = 0.01) -> SimulatedBlock:
+                  image_jitter_m: float = 0.005, image_jitter_deg: float = 0.005) -> SimulatedBlock:
     """The paper's Maltese-cross block (defaults: 4 strips × 20 exposures = 400 images).
 
     The true attitude varies by ``attitude_sigma_deg`` per axis about the ideal flight plan.
