@@ -170,5 +170,7 @@ def write_rig_config(path: Path, layout: RigLayout, cameras: CameraTable, sensor
             entries.append(entry)
         out.append({"cameras": entries})
     # callers write into an io.output.output_folder, which makes the whole output atomic
-    Path(path).write_text(json.dumps(out, indent=2) + "\n")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2) + "\n")
     logger.info("wrote %d rigs to %s", len(out), path)
