@@ -1,0 +1,208 @@
+"""``colmap-rig`` command line: argparse subcommands, each a thin call into ``pipeline``.
+
+The only place where logging is configured. stdout carries results (or only the JSON document
+with ``--json``); logs and progress go to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from colmap_rig import __version__
+from colmap_rig.errors import ColmapRigError
+
+log = logging.getLogger(__name__)
+
+
+def _add_grouping(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("grouping (at most one source; none = the rigs and frames in the model)")
+    g.add_argument("--rig-config", type=Path, help="COLMAP rig config JSON (rig_configurator format)")
+    g.add_argument("--frame-pattern", help="regex with named groups 'sensor' and 'frame', matched on image names")
+    g.add_argument("--frame-map", type=Path, help="CSV with columns image_name,sensor,frame[,rig]")
+    g.add_argument("--ref-sensor", help="reference sensor label for --frame-pattern / --frame-map")
+    g.add_argument("--merge-cameras", action="store_true", default=None,
+                   help="merge each sensor's per-image cameras into one (median intrinsics)")
+    p.add_argument("--config", type=Path, help="sectioned YAML options (configs/default.yaml); flags override it")
+
+
+def _add_adjustment(p: argparse.ArgumentParser) -> None:
+    from colmap_rig.config import Loss, Mode
+
+    g = p.add_argument_group("adjustment")
+    g.add_argument("--mode", type=Mode, choices=list(Mode), help="constrained (CRO-BBA, default) | unconstrained | fixed-rig")
+    g.add_argument("--image-sigma-px", type=float, help="a-priori σ of image coordinates in pixels (default 1)")
+    g.add_argument("--loss", type=Loss, choices=list(Loss), help="robust loss (default trivial)")
+    g.add_argument("--loss-scale", type=float, help="robust loss scale in pixels (default 1)")
+    g.add_argument("--max-iterations", type=int, help="Levenberg–Marquardt iterations at most (default 100)")
+
+
+def _options(args: argparse.Namespace):
+    from colmap_rig.config import RefineOptions, apply_overrides, load_options
+
+    overrides = {
+        "grouping.rig_config": args.rig_config,
+        "grouping.frame_pattern": args.frame_pattern,
+        "grouping.frame_map": args.frame_map,
+        "grouping.ref_sensor": args.ref_sensor,
+        "grouping.merge_cameras": args.merge_cameras,
+    }
+    for key, attr in (("mode", "mode"), ("image_sigma_px", "image_sigma_px"),
+                      ("solver.max_iterations", "max_iterations"), ("solver.loss", "loss"),
+                      ("solver.loss_scale_px", "loss_scale")):
+        if hasattr(args, attr):
+            overrides[key] = getattr(args, attr)
+    if args.config is not None:
+        return load_options(args.config, overrides)
+    return apply_overrides(RefineOptions(), overrides)
+
+
+def _print_json(doc: dict) -> None:
+    json.dump(doc, sys.stdout, indent=2, default=_json_default)
+    sys.stdout.write("\n")
+
+
+def _json_default(x):
+    import numpy as np
+
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from colmap_rig import pipeline
+    from colmap_rig.report import summary
+
+    report = pipeline.inspect_model(args.model, _options(args))
+    if args.json:
+        _print_json(report)
+    else:
+        print(summary.grouping_summary(report))
+    return 0
+
+
+def cmd_group(args: argparse.Namespace) -> int:
+    from colmap_rig import pipeline
+    from colmap_rig.report import summary
+
+    report = pipeline.group_model(args.model, args.out, _options(args), overwrite=args.overwrite, text=args.text)
+    print(summary.grouping_summary(report))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from colmap_rig.simulate.forward_rig import simulate_forward_rig
+    from colmap_rig.simulate.maltese import simulate_maltese
+
+    simulate_fn = {"maltese": simulate_maltese, "forward": simulate_forward_rig}[args.kind]
+    block = simulate_fn(args.out, noise_px=args.noise_px, seed=args.seed, shared_camera=args.shared_camera,
+                        overwrite=args.overwrite)
+    obs = block.observed
+    print(f"wrote {args.out}: model/ ({obs.num_images} images, {len(obs.cameras)} cameras, "
+          f"{len(obs.point_id)} points, {len(obs.obs_image)} image points, σ = {args.noise_px} px), "
+          "rig_config.json, truth.json")
+    return 0
+
+
+def _progress_bar():
+    """A tqdm bar over LM iterations on stderr (the solver calls it once per trial step)."""
+    from tqdm import tqdm
+
+    bar = tqdm(desc="adjusting", unit="it", file=sys.stderr, leave=False, disable=None)
+
+    def update(record) -> None:
+        bar.update(1)
+        bar.set_postfix(cost=f"{record.cost:.6g}", lam=f"{record.lam:.1e}", refresh=False)
+
+    return bar, update
+
+
+def cmd_refine(args: argparse.Namespace) -> int:
+    from colmap_rig import pipeline
+    from colmap_rig.report import summary
+
+    bar, update = _progress_bar()
+    try:
+        outcome = pipeline.refine_model(args.input, args.output, _options(args), overwrite=args.overwrite,
+                                        text=args.text, progress=update)
+    finally:
+        bar.close()
+    print(summary.refine_summary(outcome.report))
+    print(f"wrote {args.output} (COLMAP model, rig_config.json, report.json)")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from colmap_rig import demo
+
+    print(demo.run_demo(args.out, noise_px=args.noise_px, seed=args.seed))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="colmap-rig", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"colmap-rig {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors on stderr")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("inspect", help="counts, rig/exposure grouping and averaging report of a model")
+    p.add_argument("model", type=Path, help="COLMAP model folder (binary or text)")
+    _add_grouping(p)
+    p.add_argument("--json", action="store_true", help="print only the JSON report on stdout")
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("group", help="write the rig model (averaged relative orientations), no adjustment")
+    p.add_argument("model", type=Path)
+    p.add_argument("out", type=Path)
+    _add_grouping(p)
+    p.add_argument("--text", action="store_true", help="write the COLMAP text format")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    p.set_defaults(func=cmd_group)
+
+    p = sub.add_parser("refine", help="rig-constrained bundle adjustment: group → average → adjust → write")
+    p.add_argument("input", type=Path, help="COLMAP model folder (unconstrained SfM model or one with rigs)")
+    p.add_argument("output", type=Path, help="output folder: COLMAP model, rig_config.json, report.json")
+    _add_grouping(p)
+    _add_adjustment(p)
+    p.add_argument("--text", action="store_true", help="write the COLMAP text format")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    p.set_defaults(func=cmd_refine)
+
+    p = sub.add_parser("demo", help="simulate the Maltese-cross block, refine it and compare with the truth")
+    p.add_argument("out", type=Path, nargs="?", default=Path("colmap-rig-demo"),
+                   help="working folder (default ./colmap-rig-demo; replaced if it exists)")
+    p.add_argument("--noise-px", type=float, default=0.5)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("simulate", help="write a synthetic block with ground truth")
+    p.add_argument("kind", choices=["maltese", "forward"], help="maltese: paper 000 §5.1; forward: street rig")
+    p.add_argument("out", type=Path)
+    p.add_argument("--noise-px", type=float, default=0.5, help="image noise σ in pixels (default 0.5)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--shared-camera", action="store_true", help="one camera for all heads (as COLMAP's importer)")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_simulate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1 else logging.INFO)
+    logging.basicConfig(level=level, format="%(levelname).1s %(name)s: %(message)s", stream=sys.stderr, force=True)
+    try:
+        return args.func(args)
+    except ColmapRigError as exc:
+        print(f"colmap-rig: error: {exc}", file=sys.stderr)
+        return 2

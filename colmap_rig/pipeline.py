@@ -1,0 +1,170 @@
+"""The whole flow, in order: read → group → average → build → solve → stats → write.
+
+Every CLI subcommand is one function here; the Python API (``colmap_rig.refine``) calls
+:func:`refine_scene`. Nothing below this module knows the order of the stages.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from colmap_rig.config import Mode, RefineOptions
+from colmap_rig.geometry.averaging import AveragingResult, average_rig
+from colmap_rig.io import colmap_model, rig_config
+from colmap_rig.io.grouping_sources import read_grouping_sources
+from colmap_rig.io.output import output_folder
+from colmap_rig.problem import Problem, build_problem
+from colmap_rig.report.refine_report import refine_report, write_json
+from colmap_rig.scene.grouping import Grouping, group_images
+from colmap_rig.scene.types import Scene
+from colmap_rig.solve.lm import SolveResult, solve
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class GroupedScene:
+    """A scene regrouped into rigs and exposures, with averaged initial rig poses."""
+
+    scene: Scene
+    grouping: Grouping
+    averaging: AveragingResult
+    report: dict
+
+
+def group_scene(scene: Scene, options: RefineOptions, *, source: Path | None = None,
+                parsed_rig_config: list | None = None) -> GroupedScene:
+    """Group images into rigs/exposures and average the relative orientations; apply the
+    model-to-rig scale (a similarity about the local origin) when a metric rig config gives it.
+
+    ``parsed_rig_config``: a rig config as COLMAP's JSON list (the Python API), instead of a file.
+    """
+    t0 = time.perf_counter()
+    sources = read_grouping_sources(options.grouping)
+    if parsed_rig_config is not None:
+        sources["rig_config"] = rig_config.read_rig_config(parsed_rig_config)
+    grouping = group_images(scene, options.grouping, **sources)
+    t1 = time.perf_counter()
+    averaging = average_rig(scene.cam_from_world(), scene.image_posed, grouping.layout, grouping.given,
+                            options.averaging, image_name=scene.image_name, source=source)
+    t2 = time.perf_counter()
+    s = 1.0 if averaging.scale is None else float(averaging.scale)  # poses come back already scaled
+    grouped = scene.with_changes(
+        cameras=grouping.cameras,
+        image_camera=grouping.image_camera,
+        layout=grouping.layout,
+        sensor_from_rig=averaging.sensor_from_rig,
+        rig_from_world=averaging.rig_from_world,
+        frame_posed=averaging.frame_posed,
+        points_in_world=scene.points_in_world * s,
+    )
+    report = {
+        "grouping": grouping.report,
+        "averaging": averaging.report,
+        "scale": averaging.scale,
+        "timing_s": {"grouping": t1 - t0, "averaging": t2 - t1},
+    }
+    log.info("grouped %d images into %d rigs, %d sensors, %d exposures",
+             scene.num_images, len(grouping.layout.rig_id), grouping.layout.num_sensors, grouping.layout.num_frames)
+    return GroupedScene(scene=grouped, grouping=grouping, averaging=averaging, report=report)
+
+
+def inspect_model(model: Path, options: RefineOptions) -> dict:
+    """``colmap-rig inspect``: counts, grouping and averaging report of a model folder."""
+    scene = colmap_model.read_model(model)
+    grouped = group_scene(scene, options, source=model)
+    return {"model": str(model), "counts": _counts(grouped.scene), **grouped.report}
+
+
+def group_model(model: Path, out: Path, options: RefineOptions, *, overwrite: bool = False, text: bool = False) -> dict:
+    """``colmap-rig group``: write the rig model (averaged rigs, frames, exposure poses), no adjustment,
+    plus ``rig_config.json``."""
+    scene = colmap_model.read_model(model)
+    grouped = group_scene(scene, options, source=model)
+    with output_folder(out, overwrite=overwrite, inputs=[model]) as tmp:
+        colmap_model.write_model_files(grouped.scene, tmp, text=text)
+        rig_config.write_rig_config(tmp / "rig_config.json", grouped.scene.layout, grouped.scene.cameras,
+                                    grouped.scene.sensor_from_rig)
+    return {"model": str(model), "output": str(out), "counts": _counts(grouped.scene), **grouped.report}
+
+
+@dataclass(frozen=True, kw_only=True)
+class RefineOutcome:
+    """The refined scene, its view on the rig layout, the grouped input, the solver's result, the report.
+
+    ``rig_scene`` is the result on the grouped rig layout: the refined scene itself, or in
+    unconstrained mode the grouped layout with the relative orientations the refined images imply.
+    """
+
+    scene: Scene
+    rig_scene: Scene
+    grouped: GroupedScene
+    problem: Problem
+    solution: SolveResult
+    report: dict
+
+
+def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = None,
+                 parsed_rig_config: list | None = None, progress=None) -> RefineOutcome:
+    """group → average → build → solve → figures."""
+    t0 = time.perf_counter()
+    grouped = group_scene(scene, options, source=source, parsed_rig_config=parsed_rig_config)
+    t1 = time.perf_counter()
+    problem = build_problem(grouped.scene, options)
+    initial_image, _ = problem.residuals(problem.initial_state)
+    t2 = time.perf_counter()
+    solution = solve(problem, problem.initial_state, options.solver, progress=progress)
+    t3 = time.perf_counter()
+    refined = problem.to_scene(solution.state, grouped.scene)
+    if Mode(options.mode) == Mode.UNCONSTRAINED:
+        implied = average_rig(refined.cam_from_world(), refined.image_posed, grouped.scene.layout, None,
+                              options.averaging, image_name=refined.image_name, source=source)
+        rig_scene = grouped.scene.with_changes(sensor_from_rig=implied.sensor_from_rig,
+                                               rig_from_world=implied.rig_from_world,
+                                               frame_posed=implied.frame_posed,
+                                               points_in_world=refined.points_in_world)
+    else:
+        rig_scene = refined
+    report = refine_report(rig_scene, problem, solution, options, initial_image_residual=initial_image)
+    report.update({k: v for k, v in grouped.report.items() if k != "timing_s"})
+    t4 = time.perf_counter()
+    timings = solution.summary.timings
+    report["timing_s"] = {
+        "total": t4 - t0, **grouped.report["timing_s"], "build": t2 - t1, "solve": t3 - t2, "statistics": t4 - t3,
+        "solve_stages": {"linearize": timings.linearize, "schur": timings.schur, "factorize": timings.factorize,
+                         "evaluate": timings.evaluate},
+    }
+    return RefineOutcome(scene=refined, rig_scene=rig_scene, grouped=grouped, problem=problem,
+                         solution=solution, report=report)
+
+
+def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: bool = False, text: bool = False,
+                 progress=None) -> RefineOutcome:
+    """``colmap-rig refine``: read, refine, write the COLMAP model, ``rig_config.json`` and ``report.json``."""
+    scene = colmap_model.read_model(model)
+    outcome = refine_scene(scene, options, source=model, progress=progress)
+    outcome.report.update({"input": str(model), "output": str(out)})
+    with output_folder(out, overwrite=overwrite, inputs=[model]) as tmp:
+        colmap_model.write_model_files(outcome.scene, tmp, text=text)
+        rs = outcome.rig_scene
+        rig_config.write_rig_config(tmp / "rig_config.json", rs.layout, rs.cameras, rs.sensor_from_rig)
+        write_json(tmp / "report.json", outcome.report)
+    return outcome
+
+
+def _counts(scene: Scene) -> dict:
+    lay = scene.layout
+    return {
+        "images": int(scene.num_images),
+        "registered_images": int(np.count_nonzero(scene.image_posed)),
+        "rigs": int(len(lay.rig_id)),
+        "sensors": int(lay.num_sensors),
+        "exposures": int(lay.num_frames),
+        "points": int(len(scene.point_id)),
+        "image_points": int(len(scene.obs_image)),
+    }

@@ -1,0 +1,137 @@
+"""report.json of an adjustment: counts (ℓ, p, d, r), σ0, RMSRE, termination, per-sensor figures.
+
+All figures as defined in DESIGN.md "Counting": RMSRE per scalar coordinate (paper 000 eq. 19),
+σ0 = sqrt(vᵀPv / r) unit weight, ``sigma0_px`` = σ0 · image_sigma_px where that σ is uniform.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from colmap_rig.config import Loss, RefineOptions
+from colmap_rig.problem import Problem
+from colmap_rig.scene.types import Scene
+from colmap_rig.solve.lm import SolveResult
+from colmap_rig.solve.loss import RobustLoss
+from colmap_rig.stats.residuals import grouped_rms, grouped_robust, rmsre, sigma0
+
+RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
+
+
+def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, options: RefineOptions, *,
+                  initial_image_residual: np.ndarray) -> dict:
+    """The report dict. ``rig_scene``: the result on the grouped rig layout (in unconstrained mode the
+    relative orientations implied by the refined images); ``initial_image_residual`` (M, 2) whitened."""
+    summary = solution.summary
+    image_r, prior_r = problem.residuals(solution.state)
+    sigma_px = problem.obs_sigma_px
+    v_px = -image_r * sigma_px[:, None]
+    v0_px = -initial_image_residual * sigma_px[:, None]
+    counts = dict(problem.counts)
+    redundancy = int(counts["redundancy"])
+
+    if Loss(options.solver.loss) == Loss.TRIVIAL:
+        vtpv = float(np.sum(image_r ** 2) + np.sum(prior_r ** 2))
+        sigma0_note = "vᵀPv / r with the a-priori weights"
+    else:
+        loss = RobustLoss.from_pixels(options.solver.loss, options.solver.loss_scale_px, sigma_px)
+        _, weights = loss.cost_and_weights(image_r)
+        vtpv = float(np.sum(weights[:, None] * image_r ** 2) + np.sum(prior_r ** 2))
+        sigma0_note = f"vᵀPv / r with the final IRLS weights of the {options.solver.loss} loss"
+    s0 = sigma0(vtpv, redundancy)
+    uniform = bool(np.all(sigma_px == sigma_px[0])) if sigma_px.size else False
+
+    lay = rig_scene.layout
+    obs_sensor = lay.image_sensor[problem.obs_image]
+    n_obs, rms = grouped_rms(v_px, obs_sensor, lay.num_sensors)
+    median_norm, mad_sigma = grouped_robust(v_px, obs_sensor, lay.num_sensors)
+    is_ref = lay.sensor_is_ref
+    sfr = rig_scene.sensor_from_rig
+    q = sfr.quat_wxyz()
+    lever = sfr.target_origin_in_source()
+    sensors = [{
+        "rig_id": int(lay.rig_id[lay.sensor_rig[s]]),
+        "camera_id": int(rig_scene.cameras.camera_id[lay.sensor_camera[s]]),
+        "name": lay.sensor_name[s],
+        "is_reference": bool(is_ref[s]),
+        "sensor_from_rig": {"rotation_wxyz": q[s].tolist(), "translation": sfr.translation[s].tolist()},
+        "lever_arm": lever[s].tolist(),
+        "num_observations": int(n_obs[s]),
+        "rms_px": _finite(rms[s]),
+        "median_residual_px": _finite(median_norm[s]),
+        "mad_sigma_px": _finite(mad_sigma[s]),
+    } for s in range(lay.num_sensors)]
+
+    cheirality = problem.cheirality(solution.state)
+    return {
+        "mode": str(options.mode),
+        "counts": {
+            "images": int(rig_scene.num_images),
+            "exposures": int(lay.num_frames),
+            "sensors": int(lay.num_sensors),
+            "points": int(len(rig_scene.point_id)),
+            "observations": int(counts["observations"]),
+            "parameters": int(counts["parameters"]),
+            "datum_defect": int(counts["datum_defect"]),
+            "redundancy": redundancy,
+            "image_points": int(problem.num_observations),
+            "gauge": counts.get("gauge"),
+        },
+        "rmsre_px": rmsre(v_px),
+        "initial_rmsre_px": rmsre(v0_px),
+        "sigma0": s0,
+        "sigma0_px": s0 * float(sigma_px[0]) if uniform else None,
+        "sigma0_definition": sigma0_note,
+        "image_sigma_px": float(sigma_px[0]) if uniform else None,
+        "iterations": int(summary.iterations),
+        "termination": {"status": str(summary.status), "message": summary.message,
+                        "converged": bool(summary.status.converged)},
+        "solver": {
+            "initial_cost": summary.initial_cost, "final_cost": summary.final_cost,
+            "cost_history": list(summary.cost_history), "linear_solver": str(summary.linear_solver),
+            "reduced_unknowns": int(summary.num_columns), "rejected_steps": int(summary.num_rejected_steps),
+            "cheirality_rejections": int(summary.num_cheirality_rejections),
+            "rank_deficiency": summary.rank_deficiency,
+            "loss": str(summary.loss), "loss_scale_px": summary.loss_scale_px,
+            "inliers_initial": int(summary.num_inliers_initial), "inliers_final": int(summary.num_inliers_final),
+        },
+        "behind_camera": {"initial": int(problem.initial_behind_camera),
+                          "final": int(np.count_nonzero(~cheirality))},
+        "sensors": sensors,
+    }
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def _json_default(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def write_json(path: Path, doc: dict) -> None:
+    """Write a report dict as indented JSON (NaN written as null)."""
+    text = json.dumps(_nan_to_none(doc), indent=2, default=_json_default, allow_nan=False)
+    Path(path).write_text(text + "\n")
+
+
+def _nan_to_none(x):
+    if isinstance(x, dict):
+        return {k: _nan_to_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_nan_to_none(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, np.floating) and not np.isfinite(x):
+        return None
+    return x

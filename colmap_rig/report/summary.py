@@ -1,0 +1,90 @@
+"""Short human summaries of reports for the terminal (the full report is JSON)."""
+
+from __future__ import annotations
+
+import math
+
+
+def _fmt(x, spec: str = ".3g") -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    line = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    return "\n".join([line(header), line(["-" * w for w in widths]), *map(line, rows)])
+
+
+def _angle_deg(quat_wxyz: list[float]) -> float:
+    w = min(1.0, abs(quat_wxyz[0]))
+    return math.degrees(2.0 * math.acos(w))
+
+
+def grouping_summary(report: dict) -> str:
+    """Counts, grouping and the per-sensor averaging table of an ``inspect`` / ``group`` report."""
+    c = report["counts"]
+    g = report["grouping"]
+    a = report["averaging"]
+    lines = [
+        f"model {report['model']}",
+        f"images {c['images']} ({c['registered_images']} registered) · rigs {c['rigs']} · sensors {c['sensors']} · "
+        f"exposures {c['exposures']} · points {c['points']} · image points {c['image_points']}",
+        f"grouping from {g['source']}: unmatched images {len(g['unmatched_images'])} · "
+        f"exposures missing sensors {len(g['exposures_missing_sensors'])}",
+    ]
+    if g.get("camera_splits"):
+        lines.append("cameras split per sensor: " + ", ".join(f"{k} → {v}" for k, v in g["camera_splits"].items()))
+    if report.get("scale") is not None:
+        lines.append(f"model → rig scale {report['scale']:.6g} (from the rig config's lever arms)")
+    if a.get("units"):
+        lines.append(f"centre dispersion in {a['units']} units")
+    rows = []
+    for gs, s in zip(g["sensors"], a["sensors"]):
+        rot, ctr = s.get("rotation_dispersion_arcsec") or {}, s.get("centre_dispersion") or {}
+        rows.append([
+            s["name"], str(s["rig"]), "*" if s["reference"] else "", str(gs["camera_id"]),
+            str(len(s.get("exposures_used", []))), str(len(s.get("exposures_rejected", []))),
+            f"{_fmt(rot.get('median'), '.1f')}/{_fmt(rot.get('max'), '.1f')}",
+            f"{_fmt(ctr.get('median'))}/{_fmt(ctr.get('max'))}",
+            " ".join(f"{v:+.4f}" for v in s["lever_arm"]),
+        ])
+    lines += ["", _table(["sensor", "rig", "ref", "camera", "used", "rejected", 'rot. disp. med/max ["]',
+                          "centre disp. med/max", "lever arm (x y z)"], rows)]
+    return "\n".join(lines)
+
+
+def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
+    """σ0, RMSRE, counts, termination and the per-sensor table of a ``refine`` report.
+
+    ``truth_errors``: per sensor {rotation_arcsec, lever_arm_error} against a known truth (demo).
+    """
+    c = report["counts"]
+    t = report["termination"]
+    lines = [
+        f"mode {report['mode']} · images {c['images']} · exposures {c['exposures']} · sensors {c['sensors']} · "
+        f"points {c['points']}",
+        f"ℓ = {c['observations']} observations · p = {c['parameters']} unknowns · d = {c['datum_defect']} · "
+        f"r = {c['redundancy']}",
+        f"σ0 = {_fmt(report['sigma0'], '.4f')} (σ0_px = {_fmt(report['sigma0_px'], '.4f')} px) · "
+        f"RMSRE {_fmt(report['initial_rmsre_px'], '.4f')} → {_fmt(report['rmsre_px'], '.4f')} px",
+        f"{report['iterations']} iterations, {t['status']}: {t['message']} · "
+        f"{report['timing_s']['total']:.2f} s ({report['solver']['linear_solver']}, "
+        f"{report['solver']['reduced_unknowns']} reduced unknowns)",
+    ]
+    bc = report.get("behind_camera", {})
+    if bc.get("initial") or bc.get("final"):
+        lines.append(f"observations behind their camera: {bc['initial']} at start, {bc['final']} at the end")
+    header = ["sensor", "rig", "ref", "obs", "rms [px]", "angle [deg]", "lever arm (x y z)"]
+    if truth_errors is not None:
+        header += ['Δrot vs truth ["]', "Δlever arm"]
+    rows = []
+    for k, s in enumerate(report["sensors"]):
+        row = [s["name"], str(s["rig_id"]), "*" if s["is_reference"] else "", str(s["num_observations"]),
+               _fmt(s["rms_px"], ".4f"), f"{_angle_deg(s['sensor_from_rig']['rotation_wxyz']):.4f}",
+               " ".join(f"{v:+.4f}" for v in s["lever_arm"])]
+        if truth_errors is not None:
+            e = truth_errors[k]
+            row += [_fmt(e.get("rotation_arcsec"), ".2f"), _fmt(e.get("lever_arm_error"), ".2e")]
+        rows.append(row)
+    lines += ["", _table(header, rows)]
+    return "\n".join(lines)
