@@ -239,9 +239,12 @@ def apply_overrides(options: RefineOptions, overrides: dict) -> RefineOptions:
         if value is None:
             continue
         section, _, name = key.rpartition(".")
-        if section:
-            sub = getattr(options, section)
-            options = dataclasses.replace(options, **{section: dataclasses.replace(sub, **{name: value})})
-        else:
-            options = dataclasses.replace(options, **{name: value})
+        try:
+            if section:
+                sub = getattr(options, section)
+                options = dataclasses.replace(options, **{section: dataclasses.replace(sub, **{name: value})})
+            else:
+                options = dataclasses.replace(options, **{name: value})
+        except ValueError as exc:
+            raise InputError(None, f"--{name.replace('_', '-')}: {exc}") from None
     return options

@@ -1,0 +1,62 @@
+"""Strict YAML options: the documented defaults, unknown/duplicate keys, types, overrides."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from colmap_rig.config import Loss, Mode, Refine, RefineOptions, apply_overrides, load_options
+from colmap_rig.errors import InputError
+
+DEFAULT_YAML = Path(__file__).resolve().parents[1] / "configs" / "default.yaml"
+
+
+def test_default_yaml_is_the_builtin_defaults():
+    assert load_options(DEFAULT_YAML) == RefineOptions()
+
+
+def _write(tmp_path, text: str) -> Path:
+    path = tmp_path / "c.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_sections_enums_paths_and_sensors(tmp_path):
+    path = _write(tmp_path, """
+mode: fixed-rig
+grouping: {rig_config: rigs/r.json}
+solver: {loss: huber, loss_scale_px: 2.5, max_iterations: 7}
+sensors:
+  forward/: {refine: rotation, prior_rotation_sigma_deg: [0.1, 0.1, 0.2]}
+""")
+    opt = load_options(path)
+    assert opt.mode is Mode.FIXED_RIG and opt.solver.loss is Loss.HUBER and opt.solver.max_iterations == 7
+    assert opt.grouping.rig_config == tmp_path.resolve() / "rigs" / "r.json"   # relative to the YAML file
+    assert opt.sensors["forward/"].refine is Refine.ROTATION
+    assert opt.sensors["forward/"].prior_rotation_sigma_deg == (0.1, 0.1, 0.2)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("solver: {max_iteration: 3}", "unknown key solver.max_iteration"),
+    ("mode: constrained\nmode: fixed-rig\n", "duplicate key 'mode'"),
+    ("mode: rigid", "mode: 'rigid' is not one of"),
+    ("solver: {max_iterations: many}", "solver.max_iterations must be a number"),
+    ("solver: {loss_scale_px: -1}", "loss_scale_px=-1.0 must be > 0"),
+    ("grouping: {rig_config: a.json, frame_pattern: x}", "give at most one of"),
+    ("sensors: {a: {prior_rotation_sigma_deg: [1, 2]}}", "must be a list of 3 values"),
+    ("mode: [", "invalid YAML"),
+])
+def test_errors_name_the_file_and_key(tmp_path, text, message):
+    path = _write(tmp_path, text)
+    with pytest.raises(InputError, match=message) as exc:
+        load_options(path)
+    assert exc.value.path == path
+
+
+def test_cli_overrides_win_and_are_checked(tmp_path):
+    path = _write(tmp_path, "solver: {max_iterations: 7}\nimage_sigma_px: 2.0\n")
+    opt = load_options(path, {"solver.max_iterations": 3, "image_sigma_px": None})
+    assert opt.solver.max_iterations == 3 and opt.image_sigma_px == 2.0
+    with pytest.raises(InputError, match="--max-iterations"):
+        apply_overrides(RefineOptions(), {"solver.max_iterations": -1})
