@@ -1,0 +1,252 @@
+"""Levenberg–Marquardt on the reduced camera system (points eliminated by the Schur complement).
+
+Marquardt scaling λ·diag(JᵀJ) (floored), gain ratio ρ = actual / predicted decrease, Nielsen's
+λ update (×max(1/3, 1 − (2ρ − 1)³) on success, ×ν with ν doubling on failure). Termination:
+
+- gradient: max_j |J_jᵀ r| / (‖J_j‖ ‖r‖) ≤ gradient_tolerance (MINPACK's cosine, scale free);
+- function: the *Gauss–Newton* predicted relative decrease ≤ function_tolerance. When the damped
+  step predicts little, the step at λ ≈ 0 is computed: if it also predicts little the solve has
+  converged, otherwise it is tried (a large λ on an ill-conditioned block — a forward-moving rig —
+  makes damped steps, and actual decreases, small long before the minimum);
+- parameter: scaled step ‖D^½ δ‖ ≤ parameter_tolerance · ‖r‖ (D = diag JᵀJ: the step in residual units);
+- max_iterations (trial steps, accepted or not).
+
+A trial that makes an observation newly fail the cheirality test (point behind its camera) is
+rejected like a cost increase. Robust losses enter as IRLS weights recomputed at every
+linearisation.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from colmap_rig.config import SolverOptions
+from colmap_rig.problem.linearization import Linearization
+from colmap_rig.solve.linear import Factorization, LinearSolver, choose_solver, factorize, rank_deficiency
+from colmap_rig.solve.loss import RobustLoss
+from colmap_rig.solve.schur import Reduced, ReducedSystem, SchurStructure
+from colmap_rig.solve.summary import IterationRecord, SolveSummary, Status, Timings
+
+logger = logging.getLogger(__name__)
+
+_GAUSS_NEWTON_LAMBDA = 1e-9   # damping at which a step counts as Gauss–Newton
+_MIN_LAMBDA = 1e-12
+
+
+class Problem(Protocol):
+    """What the solver needs from a problem (colmap_rig.problem.Problem, or a test problem)."""
+
+    obs_sigma_px: np.ndarray   # (M,) a-priori σ of each image observation, px (robust loss scale)
+
+    def linearize(self, state: Any) -> Linearization: ...
+
+    def residuals(self, state: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Whitened image residuals (M, 2) and prior residuals (Q,)."""
+
+    def retract(self, state: Any, delta_columns: np.ndarray, delta_points: np.ndarray) -> Any:
+        """The state moved by delta_columns (n,) and delta_points (P, 3)."""
+
+    def cheirality(self, state: Any) -> np.ndarray:
+        """(M,) bool: point in front of its camera."""
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """The solution, its summary, the Linearization and weighted normal blocks at it, and the
+    undamped reduced system there (factorised when positive definite, else None: gauge freedom)."""
+
+    state: Any
+    summary: SolveSummary
+    linearization: Linearization
+    system: ReducedSystem
+    reduced: Reduced
+    factorization: Factorization | None
+
+
+@dataclass(frozen=True)
+class _Step:
+    delta_columns: np.ndarray
+    delta_points: np.ndarray
+    predicted: float
+    lam: float
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.totals = dict(linearize=0.0, schur=0.0, factorize=0.0, evaluate=0.0)
+
+    def __call__(self, stage: str, fn: Callable, *args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self.totals[stage] += time.perf_counter() - t
+
+
+def _step(system: ReducedSystem, lam: float, sparse: bool, clock: _Clock) -> _Step | None:
+    """The damped step at λ, or None when the reduced system is not positive definite."""
+    reduced = clock("schur", system.reduce, lam, sparse)
+    factor = clock("factorize", factorize, reduced.matrix, overwrite=True)
+    if factor is None:
+        return None
+    dc = clock("factorize", factor.solve, reduced.rhs)
+    dp = clock("schur", system.back_substitute, dc, reduced)
+    if not (np.all(np.isfinite(dc)) and np.all(np.isfinite(dp))):
+        return None
+    return _Step(dc, dp, system.predicted_decrease(lam, dc, dp), lam)
+
+
+def _gauss_newton_step(system: ReducedSystem, lam: float, sparse: bool, clock: _Clock) -> _Step | None:
+    """The step at λ ≈ 0: the smallest of 1e-9, 1e-7, … below ``lam`` whose system factorises."""
+    trial = _GAUSS_NEWTON_LAMBDA
+    while trial < lam:
+        step = _step(system, trial, sparse, clock)
+        if step is not None:
+            return step
+        trial *= 100.0
+    return None
+
+
+def _scaled_step(system: ReducedSystem, step: _Step) -> float:
+    dp = step.delta_points[system.structure.eliminated]
+    return float(np.sqrt(system.D_columns @ step.delta_columns ** 2 + np.sum(system.D_points * dp * dp)))
+
+
+def solve(problem: Problem, initial_state: Any, options: SolverOptions, *,
+          progress: Callable[[IterationRecord], None] | None = None) -> SolveResult:
+    """Minimise ½Σρ(‖r_m‖²) + ½‖r_prior‖² from ``initial_state``; see the module docstring."""
+    t_start = time.perf_counter()
+    clock = _Clock()
+    loss = RobustLoss.from_pixels(options.loss, options.loss_scale_px, problem.obs_sigma_px)
+
+    def cost_of(image: np.ndarray, prior: np.ndarray) -> tuple[float, np.ndarray]:
+        c, w = loss.cost_and_weights(image)
+        return c + 0.5 * float(prior @ prior), w
+
+    state = initial_state
+    lin = clock("linearize", problem.linearize, state)
+    if lin.residual.shape[0] != loss.scale.shape[0]:
+        raise ValueError(f"{problem.obs_sigma_px.shape=} but the linearization has {lin.residual.shape[0]} observations")
+    structure = clock("schur", SchurStructure, lin)
+    cost, weights = cost_of(lin.residual, lin.prior_residual)
+    system = clock("schur", ReducedSystem, structure, lin, weights, options.min_diagonal)
+    front = clock("evaluate", problem.cheirality, state)
+    kind = choose_solver(lin.num_columns, options.dense_max_unknowns)
+    sparse = kind is LinearSolver.SPARSE
+    inliers_initial = int(np.count_nonzero(loss.inliers(lin.residual)))
+    initial_cost = cost
+    history = [cost]
+    lam, nu = float(options.initial_lambda), 2.0
+    rejected = cheirality_rejected = iteration = 0
+    gauss_newton_rejected = False   # at the current linearisation: then the damped prediction decides
+    logger.info("LM: %d observations, %d points eliminated, %d reduced unknowns (%s), loss %s, cost %.6e",
+                lin.residual.shape[0], structure.num_eliminated, lin.num_columns, kind.value,
+                loss.kind.value, cost)
+
+    def record(accepted: bool, cost_change: float, step_norm: float, note: str) -> None:
+        logger.info("iter %4d  cost %.6e  dcost %+.3e  |step| %.3e  lambda %.2e  %s",
+                    iteration, cost, cost_change, step_norm, lam, note)
+        if progress is not None:
+            progress(IterationRecord(iteration=iteration, cost=cost, cost_change=cost_change,
+                                     step_norm=step_norm, lam=lam, accepted=accepted, note=note))
+
+    status, message = None, ""
+    if not np.isfinite(cost):
+        status, message = Status.FAILURE, "initial cost is not finite"
+    while status is None:
+        cosine = system.gradient_cosine()
+        if cosine <= options.gradient_tolerance:
+            status, message = Status.CONVERGENCE_GRADIENT, \
+                f"scaled gradient {cosine:.3e} <= gradient_tolerance {options.gradient_tolerance:g}"
+            break
+        if iteration >= options.max_iterations:
+            status, message = Status.MAX_ITERATIONS, f"{options.max_iterations} iterations"
+            break
+        if lam > options.max_lambda:
+            status, message = Status.FAILURE, f"no decrease found: lambda {lam:.1e} > max_lambda {options.max_lambda:g}"
+            break
+        step = _step(system, lam, sparse, clock)
+        if step is None:
+            iteration += 1
+            rejected += 1
+            lam, nu = lam * nu, nu * 2.0
+            record(False, float("nan"), float("nan"), "reduced system not positive definite")
+            continue
+        note = ""
+        if cost > 0 and step.predicted / cost <= options.function_tolerance:
+            gn = step if lam <= _GAUSS_NEWTON_LAMBDA else \
+                None if gauss_newton_rejected else _gauss_newton_step(system, lam, sparse, clock)
+            if gn is None or gn.predicted / cost <= options.function_tolerance:
+                kind_of = "damped (Gauss-Newton step rejected)" if gauss_newton_rejected else "Gauss-Newton"
+                status, message = Status.CONVERGENCE_FUNCTION, \
+                    f"{kind_of} predicted relative decrease {(gn or step).predicted / cost:.3e} <= " \
+                    f"function_tolerance {options.function_tolerance:g}"
+                break
+            step, note = gn, "Gauss-Newton step "
+        scaled = _scaled_step(system, step)
+        if scaled <= options.parameter_tolerance * system.residual_norm:
+            status, message = Status.CONVERGENCE_PARAMETER, \
+                f"scaled step {scaled:.3e} <= parameter_tolerance {options.parameter_tolerance:g} x |r| " \
+                f"{system.residual_norm:.3e}"
+            break
+        iteration += 1
+        step_norm = float(np.sqrt(step.delta_columns @ step.delta_columns + np.sum(step.delta_points ** 2)))
+        new_state = clock("evaluate", problem.retract, state, step.delta_columns, step.delta_points)
+        new_front = clock("evaluate", problem.cheirality, new_state)
+        if np.any(front & ~new_front):
+            rejected += 1
+            cheirality_rejected += 1
+            gauss_newton_rejected |= bool(note)
+            lam, nu = lam * nu, nu * 2.0
+            record(False, float("nan"), step_norm,
+                   note + f"rejected: {int(np.count_nonzero(front & ~new_front))} observations behind the camera")
+            continue
+        image, prior = clock("evaluate", problem.residuals, new_state)
+        new_cost = clock("evaluate", lambda: cost_of(image, prior)[0])
+        change = cost - new_cost
+        rho = change / step.predicted if (np.isfinite(new_cost) and step.predicted > 0) else -np.inf
+        if rho > 0:
+            state, front, cost = new_state, new_front, new_cost
+            lam = max(step.lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), _MIN_LAMBDA)
+            nu = 2.0
+            gauss_newton_rejected = False
+            history.append(cost)
+            lin = clock("linearize", problem.linearize, state)
+            _, weights = cost_of(lin.residual, lin.prior_residual)
+            system = clock("schur", ReducedSystem, structure, lin, weights, options.min_diagonal)
+            record(True, change, step_norm, note + f"rho {rho:.3f}")
+        else:
+            rejected += 1
+            gauss_newton_rejected |= bool(note)
+            lam, nu = lam * nu, nu * 2.0
+            record(False, change, step_norm, note + ("rejected: cost not finite" if not np.isfinite(new_cost)
+                                                     else f"rejected: rho {rho:.3f}"))
+
+    reduced = clock("schur", system.reduce, 0.0, sparse)
+    deficiency, smallest, factorization = None, (), None
+    finite = bool(np.isfinite(cost)) and bool(np.all(np.isfinite(reduced.rhs)))
+    if finite and not sparse and lin.num_columns <= options.rank_check_max_unknowns:
+        deficiency, eig = clock("factorize", rank_deficiency, reduced.matrix, options.rank_tolerance)
+        smallest = tuple(float(e) for e in eig)
+    if finite:
+        factorization = clock("factorize", factorize, reduced.matrix)
+    summary = SolveSummary(
+        status=status, message=message, iterations=iteration, initial_cost=initial_cost, final_cost=cost,
+        cost_history=tuple(history),
+        timings=Timings(total=time.perf_counter() - t_start, **clock.totals),
+        num_rejected_steps=rejected, num_cheirality_rejections=cheirality_rejected,
+        num_observations=int(lin.residual.shape[0]), num_inliers_initial=inliers_initial,
+        num_inliers_final=int(np.count_nonzero(loss.inliers(lin.residual))),
+        loss=loss.kind, loss_scale_px=float(options.loss_scale_px), linear_solver=kind,
+        num_columns=int(lin.num_columns), num_eliminated_points=int(structure.num_eliminated),
+        num_degenerate_points=reduced.num_degenerate_points, final_lambda=lam,
+        final_gradient_cosine=system.gradient_cosine(), rank_deficiency=deficiency, smallest_eigenvalues=smallest)
+    logger.info("LM %s after %d iterations: %s; cost %.6e -> %.6e", status.value, iteration, message,
+                initial_cost, cost)
+    return SolveResult(state=state, summary=summary, linearization=lin, system=system, reduced=reduced,
+                       factorization=factorization)
