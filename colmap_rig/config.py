@@ -32,6 +32,13 @@ class Refine(enum.StrEnum):
     NONE = "none"
 
 
+class Gauge(enum.StrEnum):
+    """How the free-network gauge picks the frame whose translation component fixes the scale."""
+
+    FARTHEST = "farthest"   # the frame farthest from the first: a well-conditioned scale
+    COLMAP = "colmap"       # COLMAP's TWO_CAMS_FROM_WORLD exactly (side-by-side comparisons)
+
+
 class Loss(enum.StrEnum):
     TRIVIAL = "trivial"
     HUBER = "huber"
@@ -114,6 +121,7 @@ class RefineOptions:
 
     mode: Mode = Mode.CONSTRAINED
     image_sigma_px: float = 1.0
+    gauge: Gauge = Gauge.FARTHEST
     grouping: GroupingOptions = field(default_factory=GroupingOptions)
     averaging: AveragingOptions = field(default_factory=AveragingOptions)
     solver: SolverOptions = field(default_factory=SolverOptions)

@@ -4,6 +4,7 @@
 
 mode: constrained            # constrained (CRO-BBA) | unconstrained (classic BBA) | fixed-rig
 image_sigma_px: 1.0          # a-priori σ of an image coordinate, pixels (weights P = 1/σ²)
+gauge: farthest              # free network: scale held along the baseline to the farthest frame | colmap
 
 grouping:                    # at most one source; none = the rigs and frames already in the model
   rig_config: null           # COLMAP rig_configurator JSON (image prefixes, ref_sensor, cam_from_rig)

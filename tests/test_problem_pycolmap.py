@@ -4,7 +4,7 @@ the same held dofs and the same optimum, for rig-constrained and per-image (triv
 import numpy as np
 import pytest
 
-from colmap_rig.config import Mode, RefineOptions
+from colmap_rig.config import Gauge, Mode, RefineOptions
 from colmap_rig.problem import build_problem
 from test_problem import gauss_newton, make_scene, perturbed_state
 
@@ -81,7 +81,7 @@ def colmap_adjust(scene):
 @pytest.mark.parametrize("mode", [Mode.CONSTRAINED, Mode.UNCONSTRAINED])
 def test_same_gauge_and_optimum_as_pycolmap(mode):
     scene = make_scene(20, n_frames=4, n_points=40, noise_px=0.5)
-    problem = build_problem(scene, RefineOptions(mode=mode))
+    problem = build_problem(scene, RefineOptions(mode=mode, gauge=Gauge.COLMAP))
     start = perturbed_state(problem, 20, rot=0.003, trans=0.01, pts=0.02)
     start_scene = problem.to_scene(start, scene)
     R, t, X, sensor_t = colmap_adjust(start_scene)
@@ -101,7 +101,7 @@ def test_same_gauge_and_optimum_as_pycolmap(mode):
 def test_fixed_rig_gauge_is_colmaps_minus_its_redundant_scale_dof():
     """COLMAP holds a 7th dof even when held lever arms fix the scale; our minimal gauge holds its first 6."""
     scene = make_scene(21, n_frames=4, n_points=40, noise_px=0.5)
-    problem = build_problem(scene, RefineOptions(mode=Mode.FIXED_RIG))
+    problem = build_problem(scene, RefineOptions(mode=Mode.FIXED_RIG, gauge=Gauge.COLMAP))
     start = perturbed_state(problem, 21, rot=0.003, trans=0.01, pts=0.02)
     rec = to_reconstruction(problem.to_scene(start, scene))
     options = pycolmap.BundleAdjustmentOptions()

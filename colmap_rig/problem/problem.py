@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from colmap_rig.config import Mode, Refine, RefineOptions, SensorOptions
+from colmap_rig.config import Gauge, Mode, Refine, RefineOptions, SensorOptions
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.se3 import Rigid
 from colmap_rig.problem.chain import compose_with_jacobians, points_in_cam
@@ -226,12 +226,16 @@ def _select_observations(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 def _choose_gauge(image_order: np.ndarray, image_sensor: np.ndarray, image_frame: np.ndarray,
                   const_sensor: np.ndarray, frame_free: np.ndarray, image_used: np.ndarray,
-                  rig_from_world: Rigid, datum_defect: int) -> tuple[int, int, int]:
-    """COLMAP's TWO_CAMS_FROM_WORLD choice: (frame1, frame2, axis) with −1 where none.
+                  rig_from_world: Rigid, datum_defect: int, rule: Gauge) -> tuple[int, int, int]:
+    """A minimal gauge on well-conditioned parameters: (frame1, frame2, axis) with −1 where none.
 
-    frame1: frame of the first image (by image id) of a held sensor; frame2, axis: the first later
-    such image in another frame whose baseline frame1_from_frame2 has a component > 1e-9, and the
-    largest component's axis. frame2 is only chosen when the scale is free (datum_defect 7).
+    frame1: frame of the first image (by image id) of a held sensor, as COLMAP's
+    TWO_CAMS_FROM_WORLD; frame2, axis: with ``Gauge.FARTHEST`` the frame of such an image farthest
+    from frame1, with ``Gauge.COLMAP`` (COLMAP's exact choice) the first later such image in another
+    frame whose baseline has a component > 1e-9 — in a rig block often a neighbour a few decimetres
+    away, over which a held scale lets the block's scale drift and slows convergence (measured on the
+    Maltese block: 41–100+ iterations unconstrained vs 8–9); axis: the largest component of that
+    baseline (frame1_from_frame2's translation). frame2 only when the scale is free (datum_defect 7).
     """
     ok = const_sensor[image_sensor[image_order]] & frame_free[image_frame[image_order]] & image_used[image_order]
     candidates = image_order[ok]
@@ -247,7 +251,8 @@ def _choose_gauge(image_order: np.ndarray, image_sensor: np.ndarray, image_frame
     big = np.flatnonzero(np.max(np.abs(baseline), axis=1) > _GAUGE_BASELINE_MIN)
     if big.size == 0:
         return frame1, -1, -1
-    return frame1, int(frames2[big[0]]), int(np.argmax(np.abs(baseline[big[0]])))
+    k = big[0] if rule == Gauge.COLMAP else int(np.argmax(np.linalg.norm(baseline, axis=1)))
+    return frame1, int(frames2[k]), int(np.argmax(np.abs(baseline[k])))
 
 
 def _sensor_priors(sensor_name: tuple[str, ...], sensor_options: list[SensorOptions], mode: Mode,
@@ -360,7 +365,7 @@ def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig
         const_sensor = sensor_is_ref | ~sensor_mask.any(axis=1)
         frame1, frame2, axis = _choose_gauge(np.argsort(scene.image_id, kind="stable"), image_sensor,
                                              image_frame, const_sensor, frame_free, image_used,
-                                             state.rig_from_world, datum_defect)
+                                             state.rig_from_world, datum_defect, Gauge(options.gauge))
         if frame1 >= 0:
             frame_mask[frame1] = False
             gauge.append(f"rig_from_world of frame {frame_name[frame1]!r}: rotation and translation")
