@@ -77,7 +77,8 @@ def factorize(S: np.ndarray | sp.spmatrix, *, overwrite: bool = False) -> Factor
 
 
 def rank_deficiency(S: np.ndarray, rtol: float) -> tuple[int, np.ndarray]:
-    """Numerical rank deficiency of a dense symmetric PSD S (n × n) and its 10 smallest eigenvalues.
+    """Numerical rank deficiency of a dense symmetric PSD S (n × n) and its 10 smallest eigenvalues
+    (none when a condition estimate already proves full rank).
 
     Eigenvalues of the Jacobi-scaled matrix D^-½ S D^-½ (D = diag S, zeros left unscaled) below
     ``rtol`` times the largest count as deficient.
@@ -89,5 +90,16 @@ def rank_deficiency(S: np.ndarray, rtol: float) -> tuple[int, np.ndarray]:
         return 0, np.zeros(0)
     d = np.diagonal(S)
     scale = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
-    eig = scipy.linalg.eigvalsh(S * scale[:, None] * scale[None, :], check_finite=False)
+    scaled = S * scale[:, None] * scale[None, :]
+    # fast path: a Cholesky factor and LAPACK's 1-norm condition estimate prove full rank in O(n³/3)
+    # where the eigenvalues cost ~10× more; the estimate is within a small factor of the truth, so
+    # only a clearly well-conditioned matrix (rcond ≥ 100·rtol) skips the eigenvalues
+    try:
+        factor = scipy.linalg.cholesky(scaled, lower=False, check_finite=False)
+        rcond, info = scipy.linalg.lapack.dpocon(factor, np.abs(scaled).sum(axis=0).max())
+        if info == 0 and rcond >= 100.0 * rtol:
+            return 0, np.zeros(0)
+    except np.linalg.LinAlgError:
+        pass
+    eig = scipy.linalg.eigvalsh(scaled, check_finite=False)
     return int(np.count_nonzero(eig <= rtol * eig[-1])), eig[:10]
