@@ -7,7 +7,6 @@ with ``--json``); logs and progress go to stderr.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path
@@ -61,20 +60,9 @@ def _options(args: argparse.Namespace):
 
 
 def _print_json(doc: dict) -> None:
-    json.dump(doc, sys.stdout, indent=2, default=_json_default)
-    sys.stdout.write("\n")
+    from colmap_rig.jsonio import dumps
 
-
-def _json_default(x):
-    import numpy as np
-
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+    sys.stdout.write(dumps(doc) + "\n")
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:

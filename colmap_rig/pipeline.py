@@ -19,7 +19,8 @@ from colmap_rig.io import colmap_model, rig_config
 from colmap_rig.io.grouping_sources import read_grouping_sources
 from colmap_rig.io.output import output_folder
 from colmap_rig.problem import Problem, build_problem
-from colmap_rig.report.refine_report import refine_report, write_json
+from colmap_rig.jsonio import write_json
+from colmap_rig.report.refine_report import refine_report
 from colmap_rig.scene.grouping import Grouping, group_images
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult, solve

@@ -6,9 +6,6 @@ All figures as defined in DESIGN.md "Counting": RMSRE per scalar coordinate (pap
 
 from __future__ import annotations
 
-import json
-import math
-from pathlib import Path
 
 import numpy as np
 
@@ -19,7 +16,6 @@ from colmap_rig.solve.lm import SolveResult
 from colmap_rig.solve.loss import RobustLoss
 from colmap_rig.stats.residuals import grouped_rms, grouped_robust, rmsre, sigma0
 
-RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
 
 
 def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, options: RefineOptions, *,
@@ -107,31 +103,3 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
 
 def _finite(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
-
-
-def _json_default(x):
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
-
-
-def write_json(path: Path, doc: dict) -> None:
-    """Write a report dict as indented JSON (NaN written as null)."""
-    text = json.dumps(_nan_to_none(doc), indent=2, default=_json_default, allow_nan=False)
-    Path(path).write_text(text + "\n")
-
-
-def _nan_to_none(x):
-    if isinstance(x, dict):
-        return {k: _nan_to_none(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_nan_to_none(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, np.floating) and not np.isfinite(x):
-        return None
-    return x

@@ -8,7 +8,6 @@ adds Gaussian pixel noise, perturbs the poses and triangulates initial points.
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ from colmap_rig.camera.models import get_model
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
 from colmap_rig.io.colmap_model import write_model
+from colmap_rig.jsonio import write_json
 from colmap_rig.io.output import output_folder
 from colmap_rig.io.rig_config import write_rig_config
 from colmap_rig.scene.types import CameraTable, RigLayout, Scene
@@ -401,17 +401,7 @@ def _write_into(block: SimulatedBlock, folder: Path) -> None:
     write_model(block.observed, folder / "model")
     write_rig_config(folder / "rig_config.json", block.layout_truth, block.truth.cameras,
                      block.sensor_from_rig_initial, with_poses=True)
-    (folder / "truth.json").write_text(json.dumps(truth_dict(block), indent=1, default=_json_default))
-
-
-def _json_default(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+    write_json(folder / "truth.json", truth_dict(block), indent=1)
 
 
 def write_block(block: SimulatedBlock, out_dir: Path, *, overwrite: bool = False) -> Path:
