@@ -74,6 +74,8 @@ class _Step:
     delta_points: np.ndarray
     predicted: float
     lam: float
+    reduced: Reduced | None = None            # kept for an undamped (λ = 0) step: reusable at the solution
+    factorization: Factorization | None = None
 
 
 class _Clock:
@@ -89,26 +91,32 @@ class _Clock:
 
 
 def _step(system: ReducedSystem, lam: float, sparse: bool, clock: _Clock) -> _Step | None:
-    """The damped step at λ, or None when the reduced system is not positive definite."""
+    """The damped step at λ, or None when the reduced system is not positive definite.
+
+    At λ = 0 the reduced system and its factorisation are kept (the matrix is not overwritten):
+    when the solver stops there they are the undamped system at the solution.
+    """
     reduced = clock("schur", system.reduce, lam, sparse)
-    factor = clock("factorize", factorize, reduced.matrix, overwrite=True)
+    keep = lam == 0.0
+    factor = clock("factorize", factorize, reduced.matrix, overwrite=not keep)
     if factor is None:
         return None
     dc = clock("factorize", factor.solve, reduced.rhs)
     dp = clock("schur", system.back_substitute, dc, reduced)
     if not (np.all(np.isfinite(dc)) and np.all(np.isfinite(dp))):
         return None
-    return _Step(dc, dp, system.predicted_decrease(lam, dc, dp), lam)
+    return _Step(dc, dp, system.predicted_decrease(lam, dc, dp), lam,
+                 reduced if keep else None, factor if keep else None)
 
 
 def _gauss_newton_step(system: ReducedSystem, lam: float, sparse: bool, clock: _Clock) -> _Step | None:
-    """The step at λ ≈ 0: the smallest of 1e-9, 1e-7, … below ``lam`` whose system factorises."""
-    trial = _GAUSS_NEWTON_LAMBDA
+    """The step at λ ≈ 0: the smallest of 0, 1e-9, 1e-7, … below ``lam`` whose system factorises."""
+    trial = 0.0
     while trial < lam:
         step = _step(system, trial, sparse, clock)
         if step is not None:
             return step
-        trial *= 100.0
+        trial = _GAUSS_NEWTON_LAMBDA if trial == 0.0 else trial * 100.0
     return None
 
 
@@ -156,6 +164,7 @@ def solve(problem: Problem, initial_state: Any, options: SolverOptions, *,
                                      step_norm=step_norm, lam=lam, accepted=accepted, note=note))
 
     status, message = None, ""
+    final_step: _Step | None = None     # an undamped step at the final linearisation, if one was computed
     if not np.isfinite(cost):
         status, message = Status.FAILURE, "initial cost is not finite"
     while status is None:
@@ -182,6 +191,7 @@ def solve(problem: Problem, initial_state: Any, options: SolverOptions, *,
             gn = step if lam <= _GAUSS_NEWTON_LAMBDA else \
                 None if gauss_newton_rejected else _gauss_newton_step(system, lam, sparse, clock)
             if gn is None or gn.predicted / cost <= options.function_tolerance:
+                final_step = gn
                 kind_of = "damped (Gauss-Newton step rejected)" if gauss_newton_rejected else "Gauss-Newton"
                 status, message = Status.CONVERGENCE_FUNCTION, \
                     f"{kind_of} predicted relative decrease {(gn or step).predicted / cost:.3e} <= " \
@@ -227,13 +237,16 @@ def solve(problem: Problem, initial_state: Any, options: SolverOptions, *,
             record(False, change, step_norm, note + ("rejected: cost not finite" if not np.isfinite(new_cost)
                                                      else f"rejected: rho {rho:.3f}"))
 
-    reduced = clock("schur", system.reduce, 0.0, sparse)
-    deficiency, smallest, factorization = None, (), None
+    if final_step is not None and final_step.reduced is not None:       # the undamped system is at hand
+        reduced, factorization = final_step.reduced, final_step.factorization
+    else:
+        reduced, factorization = clock("schur", system.reduce, 0.0, sparse), None
+    deficiency, smallest = None, ()
     finite = bool(np.isfinite(cost)) and bool(np.all(np.isfinite(reduced.rhs)))
     if finite and not sparse and lin.num_columns <= options.rank_check_max_unknowns:
         deficiency, eig = clock("factorize", rank_deficiency, reduced.matrix, options.rank_tolerance)
         smallest = tuple(float(e) for e in eig)
-    if finite:
+    if finite and factorization is None:
         factorization = clock("factorize", factorize, reduced.matrix)
     summary = SolveSummary(
         status=status, message=message, iterations=iteration, initial_cost=initial_cost, final_cost=cost,
