@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+# Load the system zlib before pycolmap: pycolmap 4.2.1's _core exports its bundled zlib-ng symbols
+# (deflate, deflateInit2_, ...), and a zlib first loaded after it (Pillow writing matplotlib's PNGs,
+# zlib.compress) resolved to them and corrupted the heap — the process aborted.
+import zlib  # noqa: F401
+
 SUPPORTED = ((4, 2), (4, 3))  # [min, max)
 
 

@@ -121,11 +121,12 @@ def cmd_refine(args: argparse.Namespace) -> int:
     bar, update = _progress_bar()
     try:
         outcome = pipeline.refine_model(args.input, args.output, _options(args), overwrite=args.overwrite,
-                                        text=args.text, progress=update)
+                                        text=args.text, html=not args.no_html, progress=update)
     finally:
         bar.close()
     print(summary.refine_summary(outcome.report))
-    print(f"wrote {args.output} (COLMAP model, rig_config.json, report.json)")
+    print(f"wrote {args.output} (COLMAP model, rig_config.json, report.json"
+          f"{'' if args.no_html else ', report.html'})")
     return 0
 
 
@@ -164,6 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_adjustment(p)
     p.add_argument("--text", action="store_true", help="write the COLMAP text format")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    p.add_argument("--no-html", action="store_true", help="skip report.html and its figures (faster)")
     p.set_defaults(func=cmd_refine)
 
     p = sub.add_parser("demo", help="simulate the Maltese-cross block, refine it and compare with the truth")

@@ -20,6 +20,7 @@ from colmap_rig.io.grouping_sources import read_grouping_sources
 from colmap_rig.io.output import output_folder
 from colmap_rig.problem import Problem, build_problem
 from colmap_rig.jsonio import write_json
+from colmap_rig.report.html import write_report_html
 from colmap_rig.report.refine_report import refine_report
 from colmap_rig.scene.grouping import Grouping, group_images
 from colmap_rig.scene.types import Scene
@@ -104,6 +105,7 @@ class RefineOutcome:
 
     scene: Scene
     rig_scene: Scene
+    input_scene: Scene
     grouped: GroupedScene
     problem: Problem
     solution: SolveResult
@@ -140,13 +142,14 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
         "solve_stages": {"linearize": timings.linearize, "schur": timings.schur, "factorize": timings.factorize,
                          "evaluate": timings.evaluate},
     }
-    return RefineOutcome(scene=refined, rig_scene=rig_scene, grouped=grouped, problem=problem,
+    return RefineOutcome(scene=refined, rig_scene=rig_scene, input_scene=scene, grouped=grouped, problem=problem,
                          solution=solution, report=report)
 
 
 def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: bool = False, text: bool = False,
-                 progress=None) -> RefineOutcome:
-    """``colmap-rig refine``: read, refine, write the COLMAP model, ``rig_config.json`` and ``report.json``."""
+                 html: bool = True, progress=None) -> RefineOutcome:
+    """``colmap-rig refine``: read, refine, write the COLMAP model, ``rig_config.json``, ``report.json``
+    and (``html``) the self-contained ``report.html`` with its figures."""
     scene = colmap_model.read_model(model)
     outcome = refine_scene(scene, options, source=model, progress=progress)
     outcome.report.update({"input": str(model), "output": str(out)})
@@ -155,6 +158,8 @@ def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: b
         rs = outcome.rig_scene
         rig_config.write_rig_config(tmp / "rig_config.json", rs.layout, rs.cameras, rs.sensor_from_rig)
         write_json(tmp / "report.json", outcome.report)
+        if html:
+            write_report_html(tmp / "report.html", outcome, input_scene=outcome.input_scene)
     return outcome
 
 

@@ -1,0 +1,317 @@
+"""Figures of an adjustment report, each returned as PNG bytes.
+
+matplotlib is imported inside the drawing functions (object API, Agg canvas, no pyplot state),
+so that importing this module — and the CLI — does not pay for it. Data preparation is
+vectorised over observations; loops run over sensors (panels) only.
+
+Residuals ``v`` are measured − projected, in pixels (DESIGN.md "Counting").
+"""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import scipy.sparse as sp
+
+from colmap_rig.geometry import so3
+from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.scene.types import RigLayout
+
+RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
+_PANEL_W, _PANEL_H = 3.9, 3.0     # inches per per-sensor panel
+_DPI = 100
+
+
+def _figure(width_in: float, height_in: float):
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(width_in, height_in), dpi=_DPI, layout="constrained")
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=_DPI)
+    return buf.getvalue()
+
+
+def _panels(num: int, max_cols: int = 3):
+    """A figure with one axes per sensor (at least one panel): (fig, axes list of length max(num, 1))."""
+    n = max(num, 1)
+    cols = min(n, max_cols)
+    rows = math.ceil(n / cols)
+    fig = _figure(_PANEL_W * cols, _PANEL_H * rows)
+    grid = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax in grid[n:]:
+        ax.set_axis_off()
+    return fig, list(grid[:n])
+
+
+def _empty(ax, text: str = "no observations") -> None:
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="0.4")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def _check_rows(name: str, x: np.ndarray, width: int) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != width:
+        raise ValueError(f"{name}.shape={x.shape} but expected (M,{width})")
+    return x
+
+
+def _nice(x: float) -> float:
+    """The largest of 1, 2, 5 × 10ⁿ not above x (x > 0)."""
+    e = math.floor(math.log10(x))
+    m = x / 10 ** e
+    return (5 if m >= 5 else 2 if m >= 2 else 1) * 10.0 ** e
+
+
+# ---------------------------------------------------------------- residual histograms
+
+
+def residual_histograms(v_px: np.ndarray, obs_sensor: np.ndarray, sensor_names: list[str],
+                        sigma0_px: float | None) -> bytes:
+    """Per sensor, histograms of the x and y residuals v (M, 2) px with the N(0, σ0_px) density
+    scaled to the counts (no curve when ``sigma0_px`` is None); ``obs_sensor`` (M,) sensor index."""
+    v_px = _check_rows("v_px", v_px, 2)
+    obs_sensor = np.asarray(obs_sensor, dtype=np.int64)
+    S = len(sensor_names)
+    finite = np.isfinite(v_px).all(axis=1)
+    span = np.abs(v_px[finite]).max() if finite.any() else 1.0
+    if sigma0_px:
+        span = min(span, 6.0 * sigma0_px) if span > 0 else 4.0 * sigma0_px
+    span = max(float(span), 1e-6)
+    edges = np.linspace(-span, span, 41)
+    width = edges[1] - edges[0]
+    fig, axes = _panels(S)
+    if not S:
+        _empty(axes[0], "no sensors")
+    for s, ax in enumerate(axes[:S]):
+        v = v_px[(obs_sensor == s) & finite]
+        ax.set_title(f"{sensor_names[s]} — {len(v)} obs", fontsize=10)
+        if len(v) == 0:
+            _empty(ax)
+            continue
+        clipped = np.clip(v, edges[0], edges[-1])
+        ax.hist(clipped[:, 0], bins=edges, histtype="step", lw=1.4, color="tab:blue", label="x")
+        ax.hist(clipped[:, 1], bins=edges, histtype="step", lw=1.4, color="tab:orange", label="y")
+        if sigma0_px:
+            xs = np.linspace(edges[0], edges[-1], 200)
+            pdf = np.exp(-0.5 * (xs / sigma0_px) ** 2) / (sigma0_px * math.sqrt(2 * math.pi))
+            ax.plot(xs, pdf * len(v) * width, "k--", lw=1.0, label=f"N(0, {sigma0_px:.3g})")
+        ax.set_xlabel("residual [px]")
+        ax.set_ylabel("count")
+        ax.legend(fontsize=8, loc="upper right")
+    return _png(fig)
+
+
+# ---------------------------------------------------------------- residual vectors
+
+
+def _cell_means(p: np.ndarray, v: np.ndarray, w: float, h: float, grid_cells: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean residual (K, 2) at the centres (K, 2) of the grid cells holding ≥ 3 of the points p (n, 2)."""
+    cell = max(w, h) / grid_cells
+    nx, ny = max(1, math.ceil(w / cell)), max(1, math.ceil(h / cell))
+    ix = np.clip((p[:, 0] / w * nx).astype(np.int64), 0, nx - 1)
+    iy = np.clip((p[:, 1] / h * ny).astype(np.int64), 0, ny - 1)
+    k = iy * nx + ix
+    cnt = np.bincount(k, minlength=nx * ny)
+    total = np.stack([np.bincount(k, weights=v[:, c], minlength=nx * ny) for c in (0, 1)], 1)
+    cells = np.flatnonzero(cnt >= 3)
+    centres = np.stack([(cells % nx + 0.5) * w / nx, (cells // nx + 0.5) * h / ny], 1)
+    return centres, total[cells] / cnt[cells, None]
+
+
+def residual_vectors(xy_px: np.ndarray, v_px: np.ndarray, obs_sensor: np.ndarray, sensor_names: list[str],
+                     image_size: np.ndarray, *, max_arrows: int = 1500, grid_cells: int = 16) -> bytes:
+    """Residual vectors v (M, 2) px at the measured points xy (M, 2) over each sensor's image
+    plane (``image_size`` (S, 2) width, height), exaggerated by one stated factor for all panels
+    (chosen from the 95th percentile of the drawn vectors' lengths).
+
+    A sensor with more than ``max_arrows`` observations is drawn as mean vectors on a grid of
+    ``grid_cells`` cells along the long side (cells with ≥ 3 observations).
+    """
+    xy_px = _check_rows("xy_px", xy_px, 2)
+    v_px = _check_rows("v_px", v_px, 2)
+    obs_sensor = np.asarray(obs_sensor, dtype=np.int64)
+    size = np.asarray(image_size, dtype=np.float64).reshape(-1, 2)
+    S = len(sensor_names)
+    finite = np.isfinite(v_px).all(axis=1) & np.isfinite(xy_px).all(axis=1)
+    drawn = []                                        # per sensor: (points, vectors, n obs, binned)
+    for s in range(S):
+        mine = (obs_sensor == s) & finite
+        p, v, n = xy_px[mine], v_px[mine], int(mine.sum())
+        if n > max_arrows:
+            p, v = _cell_means(p, v, size[s, 0], size[s, 1], grid_cells)
+        drawn.append((p, v, n, n > max_arrows))
+    lengths = np.concatenate([np.linalg.norm(v, axis=1) for _, v, _, _ in drawn]) if drawn else np.zeros(0)
+    p95 = float(np.percentile(lengths, 95)) if lengths.size else 0.0
+    long_side = float(size.max()) if size.size else 1.0
+    gain = _nice(0.05 * long_side / p95) if p95 > 0 else 1.0
+
+    fig, axes = _panels(S)
+    fig.suptitle(f"residual vectors × {gain:g} (a 1 px residual is drawn {gain:g} px long)", fontsize=10)
+    if not S:
+        _empty(axes[0], "no sensors")
+    for s, (ax, (p, v, n, binned)) in enumerate(zip(axes, drawn)):
+        w, h = size[s]
+        ax.set_xlim(0, w)
+        ax.set_ylim(h, 0)
+        ax.set_aspect("equal")
+        ax.tick_params(labelsize=7)
+        ax.set_title(f"{sensor_names[s]} — {n} obs" + (", mean per cell" if binned else ""), fontsize=10)
+        if n == 0:
+            _empty(ax)
+            continue
+        ax.plot(p[:, 0], p[:, 1], ".", ms=1.5, color="0.5")
+        ax.quiver(p[:, 0], p[:, 1], v[:, 0] * gain, v[:, 1] * gain, angles="xy", scale_units="xy", scale=1.0,
+                  width=0.004, color="tab:red")
+    return _png(fig)
+
+
+# ---------------------------------------------------------------- relative-orientation offsets
+
+
+def exposure_offsets(cam_from_world: Rigid, image_posed: np.ndarray, layout: RigLayout, sensor_from_rig: Rigid,
+                     *, scale: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per exposure and non-reference sensor, the implied ``sensor_from_rig`` of an unconstrained model
+    (cam_from_world(sensor) ∘ cam_from_world(ref)⁻¹, images (I,) grouped by ``layout``, translations
+    × ``scale``) minus ``sensor_from_rig`` (S,).
+
+    Returns sensor (N,) int64, frame (N,) int64, rotation offset (N, 3) arcsec — rotation vector of
+    R_implied · R_refᵀ, sensor frame — and centre offset (N, 3): implied − given lever arm, rig frame.
+    """
+    image_posed = np.asarray(image_posed, dtype=bool)
+    S, F = layout.num_sensors, layout.num_frames
+    if image_posed.shape != (len(cam_from_world),) or layout.image_sensor.shape != image_posed.shape:
+        raise ValueError(f"{image_posed.shape=} but expected ({len(layout.image_sensor)},)")
+    table = np.full((F, S), -1, dtype=np.int64)
+    posed = np.flatnonzero(image_posed)
+    table[layout.image_frame[posed], layout.image_sensor[posed]] = posed
+    ref_img = table[np.arange(F), layout.rig_ref_sensor[layout.frame_rig]]          # (F,)
+    frame, sensor = np.nonzero((table >= 0) & (ref_img >= 0)[:, None] & ~layout.sensor_is_ref[None, :])
+    factor = 1.0 if scale is None else float(scale)
+    cfw = Rigid(cam_from_world.rotation, cam_from_world.translation * factor)
+    implied = cfw[table[frame, sensor]].compose(cfw[ref_img[frame]].inverse())
+    given = sensor_from_rig[sensor]
+    rot = so3.log(implied.rotation @ np.swapaxes(given.rotation, 1, 2)) * RAD_TO_ARCSEC
+    ctr = implied.target_origin_in_source() - given.target_origin_in_source()
+    return sensor.astype(np.int64), frame.astype(np.int64), rot, ctr
+
+
+def orientation_offsets(sensor: np.ndarray, rotation_arcsec: np.ndarray, centre_offset: np.ndarray,
+                        sensor_names: list[str], sensor_is_ref: np.ndarray, *, units: str = "model") -> bytes:
+    """Box plots per non-reference sensor of the per-exposure offsets (from :func:`exposure_offsets`):
+    rotation (arcsec) and projection centre (``units``), each as norm and x, y, z components."""
+    sensor = np.asarray(sensor, dtype=np.int64)
+    rot = _check_rows("rotation_arcsec", rotation_arcsec, 3)
+    ctr = _check_rows("centre_offset", centre_offset, 3)
+    from matplotlib.patches import Patch
+
+    others = np.flatnonzero(~np.asarray(sensor_is_ref, dtype=bool))
+    fig = _figure(max(7.0, 1.6 * len(others) + 2.0), 6.8)
+    axes = fig.subplots(2, 1)
+    parts = (("norm", "k"), ("x", "tab:red"), ("y", "tab:green"), ("z", "tab:blue"))
+    for ax, values, label in ((axes[0], rot, "rotation offset [arcsec]"),
+                              (axes[1], ctr, f"projection-centre offset [{units} units]")):
+        ax.set_ylabel(label, fontsize=9)
+        ax.axhline(0.0, color="0.7", lw=0.8)
+        if not others.size:
+            _empty(ax, "no non-reference sensors")
+            continue
+        stack = np.concatenate([np.linalg.norm(values, axis=1)[:, None], values], axis=1)   # (N, 4)
+        for c, (name, colour) in enumerate(parts):
+            pos = np.arange(len(others)) * 5.0 + c
+            data = [stack[sensor == s, c] for s in others]
+            filled = [k for k, d in enumerate(data) if d.size]
+            if filled:
+                bp = ax.boxplot([data[k] for k in filled], positions=pos[filled], widths=0.8, patch_artist=True,
+                                manage_ticks=False, flierprops={"markersize": 3})
+                for box in bp["boxes"]:
+                    box.set(facecolor=colour, alpha=0.35, edgecolor=colour)
+                for med in bp["medians"]:
+                    med.set(color=colour)
+        counts = np.bincount(sensor, minlength=len(sensor_names))
+        ax.set_xticks(np.arange(len(others)) * 5.0 + 1.5,
+                      [f"{sensor_names[s]}\n({counts[s]} exp.)" for s in others], fontsize=8)
+        ax.set_xlim(-1.0, len(others) * 5.0 - 1.0)
+    handles = [Patch(facecolor=colour, alpha=0.35, edgecolor=colour, label=name) for name, colour in parts]
+    fig.legend(handles=handles, loc="outside upper center", ncol=4, fontsize=8,
+               title="per-exposure relative orientation (initial images) − adjusted", title_fontsize=10)
+    return _png(fig)
+
+
+# ---------------------------------------------------------------- matches distribution
+
+
+def covisibility(obs_image: np.ndarray, obs_point: np.ndarray, num_images: int, num_points: int) -> sp.csr_matrix:
+    """(I, I) sparse matrix: cell (i, j) = number of points observed in both images i and j
+    (diagonal: points of image i); from observations obs_image (M,), obs_point (M,)."""
+    obs_image = np.asarray(obs_image, dtype=np.int64)
+    obs_point = np.asarray(obs_point, dtype=np.int64)
+    A = sp.csr_matrix((np.ones(len(obs_image)), (obs_image, obs_point)), shape=(num_images, num_points))
+    A.data[:] = 1.0                                   # a point seen twice in one image counts once
+    return (A @ A.T).tocsr()
+
+
+def matches_matrix(obs_image: np.ndarray, obs_point: np.ndarray, image_sensor: np.ndarray,
+                   image_frame: np.ndarray, sensor_names: list[str], num_points: int, *,
+                   max_cells: int = 800) -> bytes:
+    """Matches distribution (paper 000 Figs. 4, 11): images sorted by sensor then exposure, cell
+    (i, j) = points shared by images i and j (log colour), sensor boundaries drawn. Above
+    ``max_cells`` images, consecutive images are pooled (sums) into ``max_cells`` bins."""
+    image_sensor = np.asarray(image_sensor, dtype=np.int64)
+    image_frame = np.asarray(image_frame, dtype=np.int64)
+    from matplotlib.colors import LogNorm
+
+    I = len(image_sensor)
+    fig = _figure(7.6, 6.4)
+    ax = fig.subplots()
+    if I == 0 or len(obs_image) == 0:
+        _empty(ax)
+        return _png(fig)
+    order = np.lexsort((image_frame, image_sensor))
+    rank = np.empty(I, dtype=np.int64)
+    rank[order] = np.arange(I)
+    C = covisibility(rank[np.asarray(obs_image, dtype=np.int64)], obs_point, I, num_points).tocoo()
+    bins = min(I, max_cells)
+    b_row, b_col = C.row * bins // I, C.col * bins // I
+    dense = sp.coo_matrix((C.data, (b_row, b_col)), shape=(bins, bins)).toarray()
+    masked = np.ma.masked_less_equal(dense, 0.0)
+    im = ax.imshow(masked, norm=LogNorm(vmin=max(masked.min(), 1.0), vmax=max(masked.max(), 2.0)),
+                   cmap="viridis", interpolation="nearest", extent=(0, I, I, 0))
+    fig.colorbar(im, ax=ax, label="points shared" + (" (pooled)" if bins < I else ""))
+    counts = np.bincount(image_sensor, minlength=len(sensor_names))
+    bounds = np.cumsum(counts)
+    for b in bounds[:-1]:
+        ax.axhline(b, color="red", lw=0.8)
+        ax.axvline(b, color="red", lw=0.8)
+    mids = bounds - counts / 2.0
+    shown = counts > 0
+    ax.set_xticks(mids[shown], [n for n, k in zip(sensor_names, shown) if k], rotation=45, ha="right", fontsize=8)
+    ax.set_yticks(mids[shown], [n for n, k in zip(sensor_names, shown) if k], fontsize=8)
+    ax.set_title(f"{I} images, sorted by sensor then exposure", fontsize=10)
+    return _png(fig)
+
+
+# ---------------------------------------------------------------- cost history
+
+
+def cost_history(costs) -> bytes:
+    """The LM cost (½ Σ ρ of whitened residuals + priors) at the start and after every accepted step, log y."""
+    c = np.asarray(costs, dtype=np.float64)
+    fig = _figure(6.4, 3.4)
+    ax = fig.subplots()
+    if c.size == 0:
+        _empty(ax, "no cost history")
+        return _png(fig)
+    k = np.arange(c.size)
+    pos = c > 0
+    ax.semilogy(k[pos], c[pos], "o-", ms=4)
+    ax.set_xlabel("accepted LM step (0 = initial)")
+    ax.set_ylabel("cost")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.xaxis.get_major_locator().set_params(integer=True)
+    return _png(fig)

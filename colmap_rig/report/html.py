@@ -1,0 +1,356 @@
+"""report.html: one self-contained page (inline CSS, figures as data: URIs, no scripts, no links)
+summarising an adjustment — counts, σ0, RMSRE, termination, warnings, per-sensor table,
+grouping, averaging, figures. Every text is escaped. Figures as defined in DESIGN.md "Counting".
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+from colmap_rig.report import figures
+from colmap_rig.scene.types import Scene
+
+log = logging.getLogger(__name__)
+
+_LIST_MAX = 20   # names listed in full before "… and N more"
+
+_CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0 auto;max-width:1250px;
+padding:16px 24px;color:#1d1d1f;background:#fff;line-height:1.4}
+h1{font-size:1.6em;margin:.2em 0 .1em}h2{font-size:1.25em;border-bottom:2px solid #d0d4da;padding-bottom:3px;
+margin-top:1.6em}h3{font-size:1.05em;margin:1.2em 0 .3em}
+.sub{color:#555;margin:0 0 1em}
+table{border-collapse:collapse;margin:.4em 0 1em;font-size:.88em}
+th,td{border:1px solid #d0d4da;padding:3px 8px;vertical-align:top}
+th{background:#f1f3f6;text-align:left;font-weight:600}
+td.n{text-align:right;font-family:ui-monospace,Menlo,Consolas,monospace;white-space:nowrap}
+table.kv th{width:17em}td.v{font-family:ui-monospace,Menlo,Consolas,monospace}
+.scroll{overflow-x:auto}table.wide{font-size:.8em}
+.warn{background:#fff4e5;border-left:4px solid #e69500;padding:6px 12px;margin:.6em 0}
+.ok{background:#eaf6ec;border-left:4px solid #2e8b57;padding:6px 12px;margin:.6em 0}
+.warn ul{margin:.2em 0;padding-left:1.2em}
+figure{margin:1em 0 2em}figure img{max-width:100%;height:auto;border:1px solid #e3e6ea}
+figcaption{color:#444;font-size:.9em;max-width:60em}
+.note{color:#555;font-size:.88em}
+"""
+
+
+def _e(x) -> str:
+    return html.escape(str(x), quote=True)
+
+
+def _fmt(x, spec: str = ".4g") -> str:
+    """A number formatted with ``spec``; "–" for None / NaN."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "–"
+    return format(x, spec)
+
+
+def _names(items: list, limit: int = _LIST_MAX) -> str:
+    if not items:
+        return "–"
+    head = ", ".join(str(x) for x in items[:limit])
+    return head + (f" … and {len(items) - limit} more" if len(items) > limit else "")
+
+
+def _table(header: list[str], rows: list[list[tuple[str, bool]]], cls: str = "") -> str:
+    """Rows of (already escaped html, numeric) cells."""
+    head = "".join(f"<th>{_e(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f'<td class="n">{c}</td>' if num else f"<td>{c}</td>" for c, num in r)
+                   + "</tr>" for r in rows)
+    cls_attr = f' class="{cls}"' if cls else ""
+    return f'<div class="scroll"><table{cls_attr}><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table></div>'
+
+
+def _kv(rows: list[tuple[str, str, str | None]]) -> str:
+    """Key/value table: (label, escaped value html, element id or None)."""
+    out = []
+    for label, value, ident in rows:
+        id_attr = f' id="{_e(ident)}"' if ident else ""
+        out.append(f'<tr><th>{_e(label)}</th><td class="v"{id_attr}>{value}</td></tr>')
+    return '<table class="kv"><tbody>' + "".join(out) + "</tbody></table>"
+
+
+def _angle_deg(q_wxyz) -> float:
+    return math.degrees(2.0 * math.acos(min(1.0, abs(float(q_wxyz[0])))))
+
+
+def _vec(v, spec: str = "+.5f") -> str:
+    return " ".join(format(float(x) + 0.0, spec) for x in v)   # + 0.0: no "-0.00000"
+
+
+# ---------------------------------------------------------------- sections
+
+
+def _warnings(report: dict) -> list[str]:
+    out = []
+    t = report["termination"]
+    if not t["converged"]:
+        out.append(f"The solver did not converge ({t['status']}): {t['message']}")
+    bc = report.get("behind_camera", {})
+    if bc.get("initial") or bc.get("final"):
+        out.append(f"Observations with their point behind the camera: {bc.get('initial')} at the start, "
+                   f"{bc.get('final')} at the end.")
+    sol = report["solver"]
+    if sol.get("cheirality_rejections"):
+        out.append(f"{sol['cheirality_rejections']} trial steps were rejected for moving points behind a camera.")
+    if sol.get("rank_deficiency"):
+        out.append(f"The reduced normal system is rank deficient by {sol['rank_deficiency']} at the solution "
+                   f"(datum or weakly determined unknowns).")
+    if report["counts"]["redundancy"] <= 0:
+        out.append(f"Redundancy r = {report['counts']['redundancy']} ≤ 0: σ0 is undefined.")
+    if report.get("sigma0_px") is None:
+        out.append("The a-priori image σ is not uniform: σ0_px is not defined (σ0 is unit weight).")
+    g = report.get("grouping") or {}
+    if g.get("unmatched_images"):
+        out.append(f"{len(g['unmatched_images'])} images matched no sensor/exposure: {_names(g['unmatched_images'])}")
+    if g.get("exposures_missing_sensors"):
+        out.append(f"{len(g['exposures_missing_sensors'])} exposures miss some of their rig's sensors.")
+    a = report.get("averaging") or {}
+    rejected = [(s["name"], len(s.get("exposures_rejected", []))) for s in a.get("sensors", [])
+                if s.get("exposures_rejected")]
+    if rejected:
+        out.append("Averaging rejected exposures: " + ", ".join(f"{n} {k}" for n, k in rejected) + ".")
+    if a.get("frames_unposed"):
+        out.append(f"{len(a['frames_unposed'])} exposures have no pose: {_names(a['frames_unposed'])}")
+    return out
+
+
+def _summary(report: dict) -> str:
+    c = report["counts"]
+    t = report["termination"]
+    sol = report["solver"]
+    rows = [
+        ("mode", _e(report["mode"]), "mode"),
+        ("images · exposures · sensors · points",
+         _e(f"{c['images']} · {c['exposures']} · {c['sensors']} · {c['points']}"), None),
+        ("image points (2-D observations)", _e(c["image_points"]), "image-points"),
+        ("ℓ scalar observations", _e(c["observations"]), "count-l"),
+        ("p unknowns", _e(c["parameters"]), "count-p"),
+        ("d datum defect", _e(c["datum_defect"]), "count-d"),
+        ("r = ℓ − p + d redundancy", _e(c["redundancy"]), "count-r"),
+        ("gauge", _e("; ".join(c["gauge"]) if isinstance(c.get("gauge"), list) else _fmt(c.get("gauge"), "")), None),
+        ("σ0 (unit weight)", _e(_fmt(report["sigma0"], ".4f")), "sigma0"),
+        ("σ0_px = σ0 · image σ [px]", _e(_fmt(report["sigma0_px"], ".4f")), "sigma0-px"),
+        ("a-priori image σ [px]", _e(_fmt(report.get("image_sigma_px"), ".4g")), None),
+        ("σ0 definition", _e(report.get("sigma0_definition", "")), None),
+        ("RMSRE per coordinate [px], initial → final",
+         _e(f"{_fmt(report['initial_rmsre_px'], '.4f')} → {_fmt(report['rmsre_px'], '.4f')}"), "rmsre"),
+        ("iterations", _e(report["iterations"]), "iterations"),
+        ("termination", _e(f"{t['status']}: {t['message']}"), "termination"),
+        ("cost (½Σρ(r²) whitened) initial → final",
+         _e(f"{_fmt(sol['initial_cost'], '.6g')} → {_fmt(sol['final_cost'], '.6g')}"), None),
+        ("linear solver · reduced unknowns · rejected steps",
+         _e(f"{sol['linear_solver']} · {sol['reduced_unknowns']} · {sol['rejected_steps']}"), None),
+        ("loss (scale [px]) · inliers initial → final",
+         _e(f"{sol['loss']} ({_fmt(sol['loss_scale_px'], '.3g')}) · {sol['inliers_initial']} → "
+            f"{sol['inliers_final']} of {c['image_points']}"), None),
+        ("rank deficiency at the solution", _e(_fmt(sol.get("rank_deficiency"), "d")), None),
+    ]
+    for key in ("input", "output"):
+        if key in report:
+            rows.append((key, _e(report[key]), None))
+    return _kv(rows)
+
+
+def _timings(report: dict) -> str:
+    tm = report.get("timing_s") or {}
+    stages = [(k, v) for k, v in tm.items() if not isinstance(v, dict)]
+    solve_stages = tm.get("solve_stages") or {}
+    rows = [[(_e(k), False), (_e(_fmt(v, ".3f")), True)] for k, v in stages]
+    rows += [[(_e(f"solve: {k}"), False), (_e(_fmt(v, ".3f")), True)] for k, v in solve_stages.items()]
+    return _table(["stage", "seconds"], rows) if rows else '<p class="note">no timings</p>'
+
+
+def _sensors(report: dict) -> str:
+    rows = []
+    for s in report["sensors"]:
+        q = s["sensor_from_rig"]["rotation_wxyz"]
+        rows.append([
+            (_e(s["name"]), False), (_e(s["rig_id"]), True), (_e("ref" if s["is_reference"] else ""), False),
+            (_e(s["camera_id"]), True), (_e(_vec(q, "+.7f")), True), (_e(f"{_angle_deg(q):.4f}"), True),
+            (_e(_vec(s["lever_arm"])), True),
+            (_e(s["num_observations"]), True), (_e(_fmt(s["rms_px"], ".4f")), True),
+            (_e(_fmt(s["median_residual_px"], ".4f")), True), (_e(_fmt(s["mad_sigma_px"], ".4f")), True),
+        ])
+    table = _table(["sensor", "rig", "", "camera", "sensor_from_rig q (w x y z)", "angle [°]",
+                    "lever arm −Rᵀt (rig frame)", "obs", "rms [px]", "med ‖v‖ [px]",
+                    "MAD σ [px]"], rows, "wide")
+    return table + ('<p class="note">rms: per coordinate, raw (no observation dropped); median ‖v‖: median '
+                    "2-D residual length; MAD σ: 1.4826 · median absolute deviation of both coordinates pooled. "
+                    "Lengths in model units (rig units when a metric rig config gave the scale); "
+                    "the translation t of sensor_from_rig is in report.json.</p>")
+
+
+def _grouping(report: dict) -> str:
+    g = report.get("grouping")
+    if not g:
+        return '<p class="note">no grouping report</p>'
+    rigs = _table(["rig", "reference sensor", "sensors", "exposures"],
+                  [[(_e(r["rig_id"]), True), (_e(r["ref_sensor"]), False), (_e(", ".join(r["sensors"])), False),
+                    (_e(r["num_exposures"]), True)] for r in g["rigs"]])
+    sensors = _table(["sensor", "rig", "", "camera", "images"],
+                     [[(_e(s["name"]), False), (_e(s["rig_id"]), True), (_e("ref" if s["is_reference"] else ""),
+                                                                          False),
+                       (_e(s["camera_id"]), True), (_e(s["num_images"]), True)] for s in g["sensors"]])
+    missing = [f"{m['frame']} (missing {', '.join(m['missing'])})" for m in g.get("exposures_missing_sensors", [])]
+    splits = [f"camera {k} → {v}" for k, v in (g.get("camera_splits") or {}).items()]
+    kv = _kv([
+        ("source", _e(g["source"]), "grouping-source"),
+        ("rigs · sensors · exposures", _e(f"{len(g['rigs'])} · {len(g['sensors'])} · {g['num_exposures']}"), None),
+        ("unmatched images", _e(f"{len(g.get('unmatched_images', []))}: {_names(g.get('unmatched_images', []))}"),
+         None),
+        ("exposures missing sensors", _e(f"{len(missing)}: {_names(missing)}"), None),
+        ("images joined to a sensor", _e(len(g.get("joined_images", []))), None),
+        ("camera splits", _e(_names(splits)), None),
+        ("camera merges", _e(_names([f"{m['sensor']}: cameras {m['old_camera_ids']} → {m['camera_id']} "
+                                     f"({m['num_images']} images, median intrinsics)"
+                                     for m in g.get("camera_merges", [])])), None),
+        ("replaced intrinsics", _e(_names([f"{m['sensor']}: camera {m['camera_id']} {m['old_model']} → {m['model']}"
+                                           for m in g.get("replaced_intrinsics", [])])), None),
+    ])
+    return kv + rigs + sensors
+
+
+def _averaging(report: dict) -> str:
+    a = report.get("averaging")
+    if not a:
+        return '<p class="note">no averaging report</p>'
+    rows = []
+    for s in a["sensors"]:
+        rot, ctr = s.get("rotation_dispersion_arcsec") or {}, s.get("centre_dispersion") or {}
+        rot_all, ctr_all = s.get("rotation_dispersion_all_arcsec") or {}, s.get("centre_dispersion_all") or {}
+        rows.append([
+            (_e(s["name"]), False), (_e("ref" if s["reference"] else ("given" if s.get("given") else "")), False),
+            (_e(len(s.get("exposures_used", []))), True),
+            (_e(f"{len(s.get('exposures_rejected', []))}: {_names(s.get('exposures_rejected', []), 8)}"
+                if s.get("exposures_rejected") else "0"), False),
+            (_e(_names(s.get("images_rejected", []), 8) if s.get("images_rejected") else "–"), False),
+            (_e(f"{_fmt(rot.get('median'), '.1f')} / {_fmt(rot.get('max'), '.1f')}"), True),
+            (_e(f"{_fmt(rot_all.get('median'), '.1f')} / {_fmt(rot_all.get('max'), '.1f')}"), True),
+            (_e(f"{_fmt(ctr.get('median'), '.3g')} / {_fmt(ctr.get('max'), '.3g')}"), True),
+            (_e(f"{_fmt(ctr_all.get('median'), '.3g')} / {_fmt(ctr_all.get('max'), '.3g')}"), True),
+            (_e(_vec(s["lever_arm"])), True),
+        ])
+    table = _table(["sensor", "", "exposures used", "exposures rejected", "images rejected",
+                    'rot. disp. kept med / max ["]', 'rot. disp. all med / max ["]', "centre disp. kept med / max",
+                    "centre disp. all med / max", "averaged lever arm"], rows, "wide")
+    head = _kv([
+        ("units", _e(a.get("units")), None),
+        ("model → rig scale", _e(_fmt(a.get("scale"), ".6g")), None),
+        ("outlier probability · min exposures for the test",
+         _e(f"{_fmt(a.get('outlier_probability'), 'g')} · {a.get('min_exposures')}"), None),
+        ("exposures posed from other members", _e(_names(a.get("frames_from_other_members", []))), None),
+        ("exposures without pose", _e(_names(a.get("frames_unposed", []))), None),
+    ])
+    return head + table + ('<p class="note">Dispersion: angle (arcsec) and centre distance of each exposure\'s '
+                           "implied relative orientation from the averaged one, over the kept and over all "
+                           "exposures (raw and after the outlier test, with the bounds in report.json).</p>")
+
+
+# ---------------------------------------------------------------- figures
+
+
+def _figure_data(outcome, input_scene: Scene | None) -> list[tuple[str, str, bytes | None, str]]:
+    """(element id, heading, PNG or None, caption) per figure."""
+    rs = outcome.rig_scene
+    lay = rs.layout
+    problem = outcome.problem
+    report = outcome.report
+    names = list(lay.sensor_name)
+    image_r, _ = problem.residuals(outcome.solution.state)
+    v_px = -image_r * problem.obs_sigma_px[:, None]
+    obs_sensor = lay.image_sensor[problem.obs_image]
+    size = np.stack([rs.cameras.width, rs.cameras.height], axis=1)[lay.sensor_camera]
+    units = (report.get("averaging") or {}).get("units", "model")
+    out = [
+        ("fig-residual-histograms", "Residual histograms per sensor",
+         figures.residual_histograms(v_px, obs_sensor, names, report.get("sigma0_px")),
+         "Final residuals v = measured − projected [px], x and y, with the normal density N(0, σ0_px) scaled to "
+         "each sensor's count; values beyond the range are gathered in the end bins."),
+        ("fig-residual-vectors", "Residual vectors over the image plane",
+         figures.residual_vectors(problem.obs_xy, v_px, obs_sensor, names, size),
+         "Final residual vectors at the measured points, exaggerated by the stated factor (image y down); "
+         "large sensors are shown as mean vectors per grid cell."),
+    ]
+    if input_scene is not None:
+        if input_scene.num_images != rs.num_images:
+            raise ValueError(f"input_scene has {input_scene.num_images} images but the outcome {rs.num_images}")
+        sensor, _, rot, ctr = figures.exposure_offsets(input_scene.cam_from_world(), input_scene.image_posed, lay,
+                                                       rs.sensor_from_rig, scale=outcome.grouped.averaging.scale)
+        png = figures.orientation_offsets(sensor, rot, ctr, names, lay.sensor_is_ref, units=units)
+        caption = ("Per exposure, the relative orientation implied by the initial (unconstrained) images, "
+                   "cam_from_world(sensor) ∘ cam_from_world(reference)⁻¹ — what averaging saw — minus the adjusted "
+                   "sensor_from_rig: rotation vector of R_implied·R_adjustedᵀ [arcsec] and projection-centre "
+                   f"(lever arm) difference [{units} units], norm and components (paper 000 Fig. 13).")
+    else:
+        png, caption = None, "Not drawn: the input scene was not passed to the report."
+    out.append(("fig-orientation-offsets", "Per-exposure relative-orientation offsets", png, caption))
+    out.append(("fig-matches-matrix", "Matches distribution",
+                figures.matches_matrix(rs.obs_image, rs.obs_point, lay.image_sensor, lay.image_frame, names,
+                                       len(rs.point_id)),
+                "Cell (i, j): number of points observed in both images i and j (log colour, white = none); "
+                "images sorted by sensor then exposure, sensor boundaries in red (paper 000 Figs. 4 and 11)."))
+    out.append(("fig-cost-history", "Cost per LM iteration",
+                figures.cost_history(outcome.solution.summary.cost_history),
+                "Cost ½Σρ(‖r‖²) + ½‖r_prior‖² of the whitened residuals at the start and after every accepted "
+                "step."))
+    return out
+
+
+def _figures_html(items) -> str:
+    parts = []
+    for ident, heading, png, caption in items:
+        body = (f'<img alt="{_e(heading)}" src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}">'
+                if png is not None else "")
+        parts.append(f'<figure id="{_e(ident)}"><h3>{_e(heading)}</h3>{body}'
+                     f"<figcaption>{_e(caption)}</figcaption></figure>")
+    return "".join(parts)
+
+
+# ---------------------------------------------------------------- page
+
+
+def render_report_html(outcome, *, title: str | None = None, input_scene: Scene | None = None) -> str:
+    """The report page of a ``pipeline.RefineOutcome`` as one self-contained HTML string.
+
+    ``input_scene``: the unconstrained scene given to ``refine_scene`` (same images), for the
+    per-exposure relative-orientation offsets; without it that figure is left out (noted).
+    """
+    report = outcome.report
+    title = title or f"colmap-rig adjustment report ({report['mode']})"
+    warnings = _warnings(report)
+    warn_html = ('<div class="warn" id="warnings"><strong>Warnings</strong><ul>'
+                 + "".join(f"<li>{_e(w)}</li>" for w in warnings) + "</ul></div>") if warnings else \
+        '<div class="ok" id="warnings">No warnings: converged, no point behind a camera.</div>'
+    sub = (f"σ0 {_fmt(report['sigma0'], '.4f')} · RMSRE {_fmt(report['initial_rmsre_px'], '.4f')} → "
+           f"{_fmt(report['rmsre_px'], '.4f')} px · {report['iterations']} iterations · "
+           f"{report['termination']['status']}")
+    figs = _figures_html(_figure_data(outcome, input_scene))
+    log.debug("report page rendered with %d warnings", len(warnings))
+    return "".join([
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">',
+        f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>",
+        f"<h1>{_e(title)}</h1><p class=\"sub\">{_e(sub)}</p>", warn_html,
+        '<h2 id="summary">Summary</h2>', _summary(report),
+        '<p class="note">σ0 = sqrt(vᵀPv / r) is a unit-weight figure; σ0_px = σ0 · image σ; RMSRE = sqrt(vᵀv / '
+        "ℓ_image) per scalar coordinate (paper 000 eq. 19). COLMAP's mean reprojection error (mean 2-D distance) "
+        "is neither.</p>",
+        '<h3 id="timings">Timings</h3>', _timings(report),
+        '<h2 id="sensors">Sensors (adjusted relative orientations)</h2>', _sensors(report),
+        '<h2 id="grouping">Grouping</h2>', _grouping(report),
+        '<h2 id="averaging">Averaging of the initial relative orientations</h2>', _averaging(report),
+        '<h2 id="figures">Figures</h2>', figs,
+        "</body></html>\n",
+    ])
+
+
+def write_report_html(path: Path, outcome, *, title: str | None = None, input_scene: Scene | None = None) -> None:
+    """Write :func:`render_report_html` to ``path`` (UTF-8)."""
+    Path(path).write_text(render_report_html(outcome, title=title, input_scene=input_scene), encoding="utf-8")
