@@ -159,7 +159,7 @@ def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: b
         rig_config.write_rig_config(tmp / "rig_config.json", rs.layout, rs.cameras, rs.sensor_from_rig)
         write_json(tmp / "report.json", outcome.report)
         if html:
-            write_report_html(tmp / "report.html", outcome, input_scene=outcome.input_scene)
+            write_report_html(tmp / "report.html", outcome)
     return outcome
 
 

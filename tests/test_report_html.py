@@ -3,6 +3,8 @@ figure data (relative-orientation offsets, covisibility) against truth and brute
 
 from __future__ import annotations
 
+import dataclasses
+
 import base64
 import re
 import struct
@@ -44,7 +46,7 @@ def outcome(block):
 @pytest.fixture(scope="module")
 def page(outcome, block, tmp_path_factory):
     path = tmp_path_factory.mktemp("report") / "report.html"
-    write_report_html(path, outcome, title="block <A&B>", input_scene=block.observed)
+    write_report_html(path, outcome, title="block <A&B>")
     return path.read_text(encoding="utf-8")
 
 
@@ -106,8 +108,7 @@ def test_text_is_escaped_and_warnings_shown(page, outcome):
                           "converged": False}
     rep["behind_camera"] = {"initial": 3, "final": 1}
     rep["grouping"] = {**rep["grouping"], "unmatched_images": ["odd<1>.jpg"]}
-    bad = type(outcome)(scene=outcome.scene, rig_scene=outcome.rig_scene, grouped=outcome.grouped,
-                        problem=outcome.problem, solution=outcome.solution, report=rep)
+    bad = dataclasses.replace(outcome, report=rep, input_scene=None)
     text = render_report_html(bad)
     warnings = re.search(r'<div class="warn" id="warnings">(.*?)</div>', text, re.S).group(1)
     assert "did not converge" in warnings and "stopped after 4 &lt;iterations&gt;" in warnings

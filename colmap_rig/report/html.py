@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from colmap_rig.report import figures
-from colmap_rig.scene.types import Scene
 
 log = logging.getLogger(__name__)
 
@@ -257,7 +256,7 @@ def _averaging(report: dict) -> str:
 # ---------------------------------------------------------------- figures
 
 
-def _figure_data(outcome, input_scene: Scene | None) -> list[tuple[str, str, bytes | None, str]]:
+def _figure_data(outcome) -> list[tuple[str, str, bytes | None, str]]:
     """(element id, heading, PNG or None, caption) per figure."""
     rs = outcome.rig_scene
     lay = rs.layout
@@ -279,6 +278,7 @@ def _figure_data(outcome, input_scene: Scene | None) -> list[tuple[str, str, byt
          "Final residual vectors at the measured points, exaggerated by the stated factor (image y down); "
          "large sensors are shown as mean vectors per grid cell."),
     ]
+    input_scene = outcome.input_scene
     if input_scene is not None:
         if input_scene.num_images != rs.num_images:
             raise ValueError(f"input_scene has {input_scene.num_images} images but the outcome {rs.num_images}")
@@ -317,11 +317,11 @@ def _figures_html(items) -> str:
 # ---------------------------------------------------------------- page
 
 
-def render_report_html(outcome, *, title: str | None = None, input_scene: Scene | None = None) -> str:
+def render_report_html(outcome, *, title: str | None = None) -> str:
     """The report page of a ``pipeline.RefineOutcome`` as one self-contained HTML string.
 
-    ``input_scene``: the unconstrained scene given to ``refine_scene`` (same images), for the
-    per-exposure relative-orientation offsets; without it that figure is left out (noted).
+    The per-exposure relative-orientation offsets come from ``outcome.input_scene`` (the images'
+    own poses, as the averaging saw them); when it is None that figure is left out (noted).
     """
     report = outcome.report
     title = title or f"colmap-rig adjustment report ({report['mode']})"
@@ -332,7 +332,7 @@ def render_report_html(outcome, *, title: str | None = None, input_scene: Scene 
     sub = (f"σ0 {_fmt(report['sigma0'], '.4f')} · RMSRE {_fmt(report['initial_rmsre_px'], '.4f')} → "
            f"{_fmt(report['rmsre_px'], '.4f')} px · {report['iterations']} iterations · "
            f"{report['termination']['status']}")
-    figs = _figures_html(_figure_data(outcome, input_scene))
+    figs = _figures_html(_figure_data(outcome))
     log.debug("report page rendered with %d warnings", len(warnings))
     return "".join([
         '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">',
@@ -351,6 +351,6 @@ def render_report_html(outcome, *, title: str | None = None, input_scene: Scene 
     ])
 
 
-def write_report_html(path: Path, outcome, *, title: str | None = None, input_scene: Scene | None = None) -> None:
+def write_report_html(path: Path, outcome, *, title: str | None = None) -> None:
     """Write :func:`render_report_html` to ``path`` (UTF-8)."""
-    Path(path).write_text(render_report_html(outcome, title=title, input_scene=input_scene), encoding="utf-8")
+    Path(path).write_text(render_report_html(outcome, title=title), encoding="utf-8")
