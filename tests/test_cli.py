@@ -103,6 +103,7 @@ def test_refine_maltese_end_to_end(maltese_dir, tmp_path, capsys):
     # 0.5 px simulated noise with image_sigma_px 0.5: σ0 ≈ 1, σ0_px ≈ 0.5 (within 5 %)
     assert abs(report["sigma0_px"] - 0.5) < 0.025 and abs(report["sigma0"] - 1.0) < 0.05
     assert report["termination"]["converged"]
+    assert report["datum"]["numerical_rank_deficiency"] == 0 and report["datum"]["consistent"]
     assert report["rmsre_px"] < report["initial_rmsre_px"]
     assert {s["name"] for s in report["sensors"]} == {"nadir/", "forward/", "backward/", "left/", "right/"}
     assert sum(s["is_reference"] for s in report["sensors"]) == 1

@@ -7,6 +7,8 @@ All figures as defined in DESIGN.md "Counting": RMSRE per scalar coordinate (pap
 from __future__ import annotations
 
 
+import logging
+
 import numpy as np
 
 from colmap_rig.config import Loss, RefineOptions
@@ -15,6 +17,8 @@ from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult
 from colmap_rig.solve.loss import RobustLoss
 from colmap_rig.stats.residuals import grouped_rms, grouped_robust, rmsre, sigma0
+
+log = logging.getLogger(__name__)
 
 
 
@@ -63,6 +67,19 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
     } for s in range(lay.num_sensors)]
 
     cheirality = problem.cheirality(solution.state)
+    expected = int(problem.expected_rank_deficiency)
+    numerical = summary.rank_deficiency
+    datum = {
+        "datum_defect": int(counts["datum_defect"]),
+        "gauge": counts.get("gauge"),
+        "expected_rank_deficiency": expected,
+        "numerical_rank_deficiency": numerical,     # None: not checked (sparse path or too large)
+        "consistent": None if numerical is None else bool(numerical == expected),
+    }
+    if numerical is not None and numerical != expected:
+        log.warning("the reduced system has numerical rank deficiency %d but the datum leaves %d: "
+                    "some unknowns are not determined by the observations (see report.json 'datum')",
+                    numerical, expected)
     return {
         "mode": str(options.mode),
         "counts": {
@@ -95,6 +112,7 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
             "loss": str(summary.loss), "loss_scale_px": summary.loss_scale_px,
             "inliers_initial": int(summary.num_inliers_initial), "inliers_final": int(summary.num_inliers_final),
         },
+        "datum": datum,
         "behind_camera": {"initial": int(problem.initial_behind_camera),
                           "final": int(np.count_nonzero(~cheirality))},
         "sensors": sensors,
