@@ -1,0 +1,215 @@
+"""Benchmark: colmap-rig's refinement against COLMAP's rig bundle adjustment on the same inputs.
+
+    python scripts/bench_vs_colmap.py [--problems S,M,L,street,maltese] [--repeats 3] [--seed 0]
+                                      [--json out.json] [--profile L]
+
+Problems (seeded synthetic blocks, every input a rig model: rigs, sensors, frames):
+  S, M, L   generic 5-head rigs from ``pycolmap.synthesize_dataset`` (20/80/300 exposures), pruned
+            tracks, 3-axis perturbations, 0.5 px noise (``colmap_rig.simulate.generic``);
+  street    the forward-moving 6-head street rig; maltese  the 5-head Maltese-cross block. Both are
+            simulated unconstrained and grouped into their rig (``--frame-pattern sensor/frame``)
+            with averaged relative orientations, so that COLMAP gets a rig model too.
+
+Ours: ``colmap_rig.refine(reconstruction)`` with default options (grouping from the model's rigs,
+averaging and adjustment included). COLMAP: ``pycolmap.bundle_adjustment(reconstruction,
+BundleAdjustmentOptions())`` with the intrinsics fixed (all cores, its default tolerances), through
+``colmap_rig.io.colmap_ba.run_colmap_bundle_adjustment(..., defaults=True)``.
+
+Wall time: in this process, ours and COLMAP alternating, ``--repeats`` times each on fresh copies of
+the same input; the median is reported. Ours is timed around ``refine`` (Reconstruction in →
+Reconstruction out, conversions included); COLMAP around ``pycolmap.bundle_adjustment`` only.
+Final cost: Ceres' ½Σ‖r‖² (pixels) of both outputs, evaluated by the same function with COLMAP's own
+camera models (``colmap_ba.colmap_cost``). Relative cost difference = (ours − COLMAP) / COLMAP.
+Peak memory: a fresh child process per method and problem reads the model from disk and runs
+the method once; its peak resident set ``VmHWM`` from /proc/self/status is reported (MiB), which
+sees C++ allocations (tracemalloc does not). The resident set just before the run (imports +
+input) is printed as "base" so that the method's own share is peak − base.
+
+Threads: COLMAP uses all cores (Ceres num_threads −1). Ours runs with its defaults: the solver
+limits BLAS to ``SolverOptions.blas_threads`` (1) itself; the rest of numpy uses its default unless
+OPENBLAS_NUM_THREADS / OMP_NUM_THREADS are set in the environment (inherited by the children; these
+also reach pycolmap's statically linked BLAS/OpenMP). The header line prints what was in effect and
+the load average at the start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import os
+import pstats
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from colmap_rig.config import GroupingOptions, RefineOptions
+from colmap_rig.io.colmap_ba import colmap_cost, run_colmap_bundle_adjustment
+from colmap_rig.io.colmap_model import read_model, write_model
+from colmap_rig.scene.types import Scene
+
+PROBLEMS = ("S", "M", "L", "street", "maltese")
+_PATTERN = r"(?P<sensor>[^/]+)/(?P<frame>[^/]+)"
+
+
+def make_problem(name: str, seed: int) -> Scene:
+    """The rig scene (perturbed initial values, noisy observations) of benchmark problem ``name``."""
+    from colmap_rig.pipeline import group_scene
+    from colmap_rig.simulate.forward_rig import forward_rig_block
+    from colmap_rig.simulate.generic import generic_size
+    from colmap_rig.simulate.maltese import maltese_block
+
+    if name in ("S", "M", "L"):
+        return generic_size(name, seed=seed, with_rigs=True).observed
+    if name == "street":
+        block, ref = forward_rig_block(seed=seed), "front"
+    elif name == "maltese":
+        block, ref = maltese_block(seed=seed), "nadir"
+    else:
+        raise SystemExit(f"unknown problem {name!r} (choose from {', '.join(PROBLEMS)})")
+    options = RefineOptions(grouping=GroupingOptions(frame_pattern=_PATTERN, ref_sensor=ref))
+    return group_scene(block.observed, options).scene
+
+
+def run_ours(rec: pycolmap.Reconstruction) -> tuple[float, Scene]:
+    """Wall time of ``colmap_rig.refine`` on ``rec`` (default options) and the refined scene."""
+    import colmap_rig
+
+    t0 = time.perf_counter()
+    result = colmap_rig.refine(rec)
+    wall = time.perf_counter() - t0
+    return wall, result.outcome.scene
+
+
+def run_colmap(scene: Scene) -> tuple[float, Scene]:
+    """Wall time of ``pycolmap.bundle_adjustment`` (defaults, intrinsics fixed) and its result."""
+    out, summary = run_colmap_bundle_adjustment(scene, defaults=True)
+    return summary.wall_time_s, out
+
+
+def _status_mib(key: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) / 1024.0
+    raise RuntimeError(f"no {key} in /proc/self/status")
+
+
+def child(method: str, model: Path) -> None:
+    """One measurement in a fresh process: read the model, run ``method`` once, print JSON."""
+    if method == "ours":
+        rec = pycolmap.Reconstruction(str(model))
+        base = _status_mib("VmRSS")
+        wall, _ = run_ours(rec)
+    else:
+        scene = read_model(model)
+        base = _status_mib("VmRSS")
+        wall, _ = run_colmap(scene)
+    print(json.dumps({"wall_s": wall, "peak_mib": _status_mib("VmHWM"), "base_mib": base}))
+
+
+def measure_memory(method: str, model: Path) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", method, "--model", str(model)],
+                         check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def bench_problem(name: str, seed: int, repeats: int, workdir: Path) -> dict:
+    scene = make_problem(name, seed)
+    model = workdir / name
+    write_model(scene, model, overwrite=True)
+    scene = read_model(model)                       # both methods start from exactly what is on disk
+    rec0 = pycolmap.Reconstruction(str(model))
+    ours_t, colmap_t = [], []
+    ours_out = colmap_out = None
+    for _ in range(repeats):
+        t, ours_out = run_ours(pycolmap.Reconstruction(rec0))
+        ours_t.append(t)
+        t, colmap_out = run_colmap(scene)
+        colmap_t.append(t)
+    ours_cost, colmap_cost_ = colmap_cost(ours_out), colmap_cost(colmap_out)
+    mem_ours, mem_colmap = measure_memory("ours", model), measure_memory("colmap", model)
+    return {
+        "problem": name, "observations": int(len(scene.obs_image)), "images": int(scene.num_images),
+        "points": int(len(scene.point_id)), "initial_cost": colmap_cost(scene),
+        "ours_s": statistics.median(ours_t), "colmap_s": statistics.median(colmap_t),
+        "ours_times_s": ours_t, "colmap_times_s": colmap_t,
+        "ours_cost": ours_cost, "colmap_cost": colmap_cost_,
+        "rel_cost_diff": (ours_cost - colmap_cost_) / colmap_cost_,
+        "ours_peak_mib": mem_ours["peak_mib"], "colmap_peak_mib": mem_colmap["peak_mib"],
+        "ours_base_mib": mem_ours["base_mib"], "colmap_base_mib": mem_colmap["base_mib"],
+    }
+
+
+def print_table(rows: list[dict]) -> None:
+    head = (f"{'problem':8s} {'#obs':>8s} {'ours s':>8s} {'colmap s':>9s} {'ratio':>6s} {'our cost':>13s} "
+            f"{'colmap cost':>13s} {'rel diff':>10s} {'our MiB':>8s} {'colmap MiB':>10s} {'ratio':>6s} "
+            f"{'base MiB o/c':>13s}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        print(f"{r['problem']:8s} {r['observations']:8d} {r['ours_s']:8.3f} {r['colmap_s']:9.3f} "
+              f"{r['ours_s'] / r['colmap_s']:6.2f} {r['ours_cost']:13.6f} {r['colmap_cost']:13.6f} "
+              f"{r['rel_cost_diff']:10.2e} {r['ours_peak_mib']:8.1f} {r['colmap_peak_mib']:10.1f} "
+              f"{r['ours_peak_mib'] / r['colmap_peak_mib']:6.2f} "
+              f"{r['ours_base_mib']:6.0f}/{r['colmap_base_mib']:<6.0f}")
+
+
+def profile_ours(name: str, seed: int, workdir: Path) -> str:
+    """cProfile of ``colmap_rig.refine`` on problem ``name``: the top 15 by cumulative time."""
+    model = workdir / f"{name}_profile"
+    write_model(make_problem(name, seed), model, overwrite=True)
+    rec = pycolmap.Reconstruction(str(model))
+    profiler = cProfile.Profile()
+    profiler.enable()
+    run_ours(rec)
+    profiler.disable()
+    buf = io.StringIO()
+    pstats.Stats(profiler, stream=buf).sort_stats("cumulative").print_stats(15)
+    return buf.getvalue()
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--problems", default=",".join(PROBLEMS), help="comma-separated: " + ",".join(PROBLEMS))
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per method (median reported)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
+    parser.add_argument("--profile", default=None, help="profile ours on this problem (cProfile, top 15)")
+    parser.add_argument("--child", choices=("ours", "colmap"), help=argparse.SUPPRESS)
+    parser.add_argument("--model", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        child(args.child, args.model)
+        return
+    if args.repeats < 1:
+        parser.error("--repeats must be >= 1")
+    names = [p.strip() for p in args.problems.split(",") if p.strip()]
+    unknown = [p for p in names if p not in PROBLEMS]
+    if unknown:
+        parser.error(f"unknown problem(s) {', '.join(unknown)} (choose from {', '.join(PROBLEMS)})")
+    blas = {k: os.environ[k] for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS") if k in os.environ}
+    print(f"pycolmap {pycolmap.__version__}, numpy {np.__version__}, {os.cpu_count()} cores, BLAS env "
+          f"{blas or 'default'}, "
+          f"load {os.getloadavg()[0]:.1f}, repeats {args.repeats}, seed {args.seed}")
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench_vs_colmap_") as tmp:
+        for name in names:
+            rows.append(bench_problem(name, args.seed, args.repeats, Path(tmp)))
+            print(f"  {name}: done", file=sys.stderr)
+        print_table(rows)
+        if args.json is not None:
+            args.json.write_text(json.dumps(rows, indent=1))
+        if args.profile:
+            print(f"\ncProfile of ours on {args.profile} (top 15 by cumulative time):")
+            print(profile_ours(args.profile, args.seed, Path(tmp)))
+
+
+if __name__ == "__main__":
+    main()
