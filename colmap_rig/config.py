@@ -101,6 +101,7 @@ class SolverOptions:
     dense_max_unknowns: int = 6000        # reduced systems up to this size use dense Cholesky
     rank_check_max_unknowns: int = 2000   # eigenvalue rank check of the reduced system up to this size
     rank_tolerance: float = 1e-10         # eigenvalues below this × the largest (Jacobi-scaled) are deficient
+    blas_threads: int | None = 1          # BLAS threads inside the solver (None: numpy's default)
 
     def __post_init__(self) -> None:
         if self.max_iterations < 0:
@@ -111,6 +112,8 @@ class SolverOptions:
         for name in ("initial_lambda", "max_lambda", "min_diagonal", "loss_scale_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be > 0")
+        if self.blas_threads is not None and self.blas_threads < 1:
+            raise ValueError(f"blas_threads={self.blas_threads} must be >= 1 (or null for numpy's default)")
         if self.dense_max_unknowns < 0 or self.rank_check_max_unknowns < 0:
             raise ValueError("dense_max_unknowns and rank_check_max_unknowns must be >= 0")
 

@@ -35,6 +35,9 @@ solver:                      # Levenberg–Marquardt, points eliminated by the S
   dense_max_unknowns: 6000       # reduced systems up to this size: dense Cholesky; above: sparse
   rank_check_max_unknowns: 2000  # eigenvalue rank check of the reduced system at the solution up to this size
   rank_tolerance: 1.0e-10        # Jacobi-scaled eigenvalues below this × the largest count as deficient
+  blas_threads: 1                # BLAS threads in the solver; null = numpy's default. The dense systems are
+                                 # small: one thread was faster even on an idle 2-core machine, and OpenBLAS
+                                 # threads spin-waiting for busy cores made 5 Cholesky factorisations 8.4 s instead of 0.11 s
 
 sensors: {}                  # per sensor, by name (rig-config prefix / pattern label) or "camera <id>":
 #  forward/:

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from colmap_rig.config import SolverOptions
 from colmap_rig.problem.linearization import Linearization
@@ -127,7 +128,16 @@ def _scaled_step(system: ReducedSystem, step: _Step) -> float:
 
 def solve(problem: Problem, initial_state: Any, options: SolverOptions, *,
           progress: Callable[[IterationRecord], None] | None = None) -> SolveResult:
-    """Minimise ½Σρ(‖r_m‖²) + ½‖r_prior‖² from ``initial_state``; see the module docstring."""
+    """Minimise ½Σρ(‖r_m‖²) + ½‖r_prior‖² from ``initial_state``; see the module docstring.
+
+    BLAS runs with ``options.blas_threads`` threads meanwhile (threadpoolctl).
+    """
+    with threadpool_limits(limits=options.blas_threads, user_api="blas"):
+        return _solve(problem, initial_state, options, progress)
+
+
+def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
+           progress: Callable[[IterationRecord], None] | None) -> SolveResult:
     t_start = time.perf_counter()
     clock = _Clock()
     loss = RobustLoss.from_pixels(options.loss, options.loss_scale_px, problem.obs_sigma_px)
