@@ -25,6 +25,8 @@ def _add_grouping(p: argparse.ArgumentParser) -> None:
     g.add_argument("--ref-sensor", help="reference sensor label for --frame-pattern / --frame-map")
     g.add_argument("--merge-cameras", action="store_true", default=None,
                    help="merge each sensor's per-image cameras into one (median intrinsics)")
+    g.add_argument("--keep-model-scale", action="store_false", dest="estimate_scale", default=None,
+                   help="the model is already metric: do not rescale it to a rig config's lever arms")
     p.add_argument("--config", type=Path, help="sectioned YAML options (configs/default.yaml); flags override it")
 
 
@@ -48,6 +50,7 @@ def _options(args: argparse.Namespace):
         "grouping.frame_map": args.frame_map,
         "grouping.ref_sensor": args.ref_sensor,
         "grouping.merge_cameras": args.merge_cameras,
+        "averaging.estimate_scale": args.estimate_scale,
     }
     for key, attr in (("mode", "mode"), ("image_sigma_px", "image_sigma_px"),
                       ("solver.max_iterations", "max_iterations"), ("solver.loss", "loss"),

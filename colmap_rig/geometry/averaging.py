@@ -343,7 +343,8 @@ def _estimate_scale(given, use: np.ndarray, avg_R: np.ndarray, avg_c: np.ndarray
         names = ", ".join(layout.sensor_name[s] for s in np.flatnonzero(use)) or "none averaged"
         raise InputError(source, f"model-to-rig scale is ill-determined: no given sensor ({names}) has a non-zero "
                                  f"given lever arm and an averaged lever arm ≥ {options.min_lever_arm_snr:g}× its "
-                                 f"standard error; give lever arms or set averaging.estimate_scale false")
+                                 f"standard error; give lever arms, or use --keep-model-scale (averaging.estimate_scale: "
+                                 f"false) if the model is already metric")
     ratio = len_given[ok] / len_avg[ok]
     scale = float(np.median(ratio))
     dispersion = float(_MAD_TO_SIGMA * np.median(np.abs(ratio - scale)) / scale) if ratio.size > 2 \
@@ -351,7 +352,8 @@ def _estimate_scale(given, use: np.ndarray, avg_R: np.ndarray, avg_c: np.ndarray
     if dispersion > options.max_scale_dispersion:
         raise InputError(source, f"model-to-rig scale is ill-determined: the ratios of given to averaged lever arms "
                                  f"({', '.join(f'{x:.4g}' for x in ratio)}) disagree by {dispersion:.1%} "
-                                 f"> {options.max_scale_dispersion:.1%}")
+                                 f"> {options.max_scale_dispersion:.1%}; if the model is already metric, "
+                                 f"use --keep-model-scale (averaging.estimate_scale: false)")
     log.info("model-to-rig scale %.6g from %d sensors (relative dispersion %.2g)", scale, ratio.size, dispersion)
     return scale
 
