@@ -69,4 +69,5 @@ def run_demo(out: Path, *, noise_px: float = 0.5, seed: int = 0) -> str:
     lines += ["", "object space vs truth after a 7-parameter Helmert alignment (RMS of 3-D residuals):"]
     for mode, e in errors.items():
         lines.append(f"  {mode.value:<13} points {e['points_rms']:.4f} m · projection centres {e['centres_rms']:.4f} m")
+    lines.append("reports: " + " · ".join(str(out / mode.value / "report.html") for mode in errors))
     return "\n".join(lines)
