@@ -124,12 +124,29 @@ def cmd_refine(args: argparse.Namespace) -> int:
     bar, update = _progress_bar()
     try:
         outcome = pipeline.refine_model(args.input, args.output, _options(args), overwrite=args.overwrite,
-                                        text=args.text, html=not args.no_html, progress=update)
+                                        text=args.text, html=not args.no_html,
+                                        compare_colmap=args.compare_colmap, progress=update)
     finally:
         bar.close()
     print(summary.refine_summary(outcome.report))
+    if args.compare_colmap:
+        print()
+        print(summary.compare_summary({"model": str(args.input), "mode": outcome.report["mode"],
+                                       "counts": outcome.report["counts"], **outcome.report["compare_colmap"]}))
     print(f"wrote {args.output} (COLMAP model, rig_config.json, report.json"
           f"{'' if args.no_html else ', report.html'})")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from colmap_rig import pipeline
+    from colmap_rig.report import summary
+
+    doc = pipeline.compare_model(args.input, _options(args))
+    if args.json:
+        _print_json(doc)
+    else:
+        print(summary.compare_summary(doc))
     return 0
 
 
@@ -169,7 +186,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--text", action="store_true", help="write the COLMAP text format")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     p.add_argument("--no-html", action="store_true", help="skip report.html and its figures (faster)")
+    p.add_argument("--compare-colmap", action="store_true",
+                   help="also adjust with COLMAP's rig bundle adjustment and report both side by side")
     p.set_defaults(func=cmd_refine)
+
+    p = sub.add_parser("compare", help="colmap-rig and COLMAP's rig bundle adjustment on the same input, side by side")
+    p.add_argument("input", type=Path, help="COLMAP model folder")
+    _add_grouping(p)
+    _add_adjustment(p)
+    p.add_argument("--json", action="store_true", help="print only the JSON document on stdout")
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("demo", help="simulate the Maltese-cross block, refine it and compare with the truth")
     p.add_argument("out", type=Path, nargs="?", default=Path("colmap-rig-demo"),

@@ -147,12 +147,15 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
 
 
 def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: bool = False, text: bool = False,
-                 html: bool = True, progress=None) -> RefineOutcome:
+                 html: bool = True, compare_colmap: bool = False, progress=None) -> RefineOutcome:
     """``colmap-rig refine``: read, refine, write the COLMAP model, ``rig_config.json``, ``report.json``
-    and (``html``) the self-contained ``report.html`` with its figures."""
+    and (``html``) the self-contained ``report.html`` with its figures; ``compare_colmap`` adds the
+    side-by-side comparison with COLMAP's rig bundle adjustment to the report."""
     scene = colmap_model.read_model(model)
     outcome = refine_scene(scene, options, source=model, progress=progress)
     outcome.report.update({"input": str(model), "output": str(out)})
+    if compare_colmap:
+        outcome.report["compare_colmap"] = compare_with_colmap(outcome, options)
     with output_folder(out, overwrite=overwrite, inputs=[model]) as tmp:
         colmap_model.write_model_files(outcome.scene, tmp, text=text)
         rs = outcome.rig_scene
@@ -174,3 +177,76 @@ def _counts(scene: Scene) -> dict:
         "points": int(len(scene.point_id)),
         "image_points": int(len(scene.obs_image)),
     }
+
+
+def compare_with_colmap(outcome: RefineOutcome, options: RefineOptions) -> dict:
+    """The same input adjusted by pycolmap's rig bundle adjustment with matching options (mode, loss,
+    intrinsics fixed, COLMAP's TWO_CAMS_FROM_WORLD gauge, its default tolerances), from the same
+    initial values; both solutions evaluated by our problem so that σ0 and RMSRE are computed the
+    same way; per-sensor relative orientations side by side."""
+    from colmap_rig.geometry import so3
+    from colmap_rig.geometry.similarity import fit_similarity
+    from colmap_rig.io.colmap_ba import run_colmap_bundle_adjustment
+
+    mode = Mode(options.mode)
+    start = outcome.grouped.scene if mode != Mode.UNCONSTRAINED else outcome.problem.to_scene(
+        outcome.problem.initial_state, outcome.grouped.scene)
+    adjusted, colmap = run_colmap_bundle_adjustment(
+        start, refine_sensor_from_rig=mode == Mode.CONSTRAINED, loss=options.solver.loss,
+        loss_scale_px=options.solver.loss_scale_px, tight=False)
+    problem = outcome.problem
+    theirs = problem.state_from_scene(adjusted)
+    ours_fig = _figures_of(problem, outcome.solution.state)
+    theirs_fig = _figures_of(problem, theirs)
+    if mode == Mode.UNCONSTRAINED:
+        implied = average_rig(adjusted.cam_from_world(), adjusted.image_posed, outcome.grouped.scene.layout, None,
+                              options.averaging)
+        theirs_rig = implied.sensor_from_rig
+    else:
+        theirs_rig = adjusted.sensor_from_rig
+    ours_rig = outcome.rig_scene.sensor_from_rig
+    lay = outcome.rig_scene.layout
+    angle = so3.angle_between(ours_rig.rotation, theirs_rig.rotation) * (180.0 / np.pi * 3600.0)
+    # lever arms depend on the free network's scale, which the two gauges hold differently: compare
+    # after the similarity that maps COLMAP's projection centres onto ours
+    posed = outcome.scene.image_posed & adjusted.image_posed
+    scale = fit_similarity(adjusted.cam_from_world().target_origin_in_source()[posed],
+                           outcome.scene.cam_from_world().target_origin_in_source()[posed]).scale
+    lever = np.linalg.norm(ours_rig.target_origin_in_source() - scale * theirs_rig.target_origin_in_source(), axis=1)
+    return {
+        "colmap": {"wall_time_s": colmap.wall_time_s, "iterations": colmap.iterations,
+                   "termination": colmap.termination, "initial_cost": colmap.initial_cost,
+                   "final_cost": colmap.final_cost, "linear_solver": colmap.linear_solver, **theirs_fig},
+        "colmap_rig": {"wall_time_s": outcome.report["timing_s"]["solve"],
+                       "iterations": outcome.report["iterations"],
+                       "termination": outcome.report["termination"]["message"], **ours_fig},
+        "sensors": [{"name": lay.sensor_name[s], "is_reference": bool(lay.sensor_is_ref[s]),
+                     "rotation_difference_arcsec": float(angle[s]), "lever_arm_difference": float(lever[s])}
+                    for s in range(lay.num_sensors)],
+        "similarity_scale": float(scale),
+        "definition": "σ0, σ0_px and RMSRE of both solutions evaluated by colmap-rig's residuals (ℓ, p, d as in "
+                      "counts); cost = ½Σ‖r‖² in pixels (Ceres' definition); lever arms compared after the "
+                      "similarity of COLMAP's projection centres onto ours (the gauges hold the scale "
+                      "differently); wall times of the solvers only",
+    }
+
+
+def _figures_of(problem: Problem, state) -> dict:
+    """σ0 (unit weight, trivial loss), σ0_px where σ is uniform, RMSRE and ½Σ‖v‖² (px²) of a state."""
+    from colmap_rig.stats.residuals import rmsre, sigma0
+
+    image, prior = problem.residuals(state)
+    v_px = image * problem.obs_sigma_px[:, None]
+    s0 = sigma0(float(np.sum(image ** 2) + np.sum(prior ** 2)), int(problem.counts["redundancy"]))
+    uniform = bool(np.all(problem.obs_sigma_px == problem.obs_sigma_px[0]))
+    behind = int(np.count_nonzero(~problem.cheirality(state)))
+    return {"sigma0": s0, "sigma0_px": s0 * float(problem.obs_sigma_px[0]) if uniform else None,
+            "rmsre_px": rmsre(v_px), "cost_px2": 0.5 * float(np.sum(v_px ** 2)), "behind_camera": behind}
+
+
+def compare_model(model: Path, options: RefineOptions) -> dict:
+    """``colmap-rig compare``: colmap-rig and COLMAP's rig bundle adjustment on the same input."""
+    scene = colmap_model.read_model(model)
+    outcome = refine_scene(scene, options, source=model)
+    return {"model": str(model), "mode": str(options.mode), "counts": outcome.report["counts"],
+            **compare_with_colmap(outcome, options)}

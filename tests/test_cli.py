@@ -121,3 +121,22 @@ def test_refine_unconstrained_and_fixed_rig(maltese_dir, tmp_path):
         rec = pycolmap.Reconstruction(out)
         assert rec.num_images() == 400
         assert np.isfinite(report["sigma0"])
+
+
+def test_compare_prints_the_side_by_side_table(maltese_dir, tmp_path, capsys):
+    assert main(["-q", "compare", str(maltese_dir / "model"), "--rig-config", str(maltese_dir / "rig_config.json"),
+                 "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    ours, theirs = doc["colmap_rig"], doc["colmap"]
+    # the same problem solved by both: same σ0 (computed the same way) and relative orientations
+    assert abs(ours["sigma0"] - theirs["sigma0"]) < 1e-6 * ours["sigma0"]
+    assert max(s["rotation_difference_arcsec"] for s in doc["sensors"]) < 0.01
+    assert max(s["lever_arm_difference"] for s in doc["sensors"]) < 1e-5
+    assert main(["-q", "compare", str(maltese_dir / "model"), "--rig-config", str(maltese_dir / "rig_config.json")]) == 0
+    text = capsys.readouterr().out
+    assert "colmap-rig" in text and "COLMAP" in text and "σ0 (unit weight)" in text
+    out = tmp_path / "r"
+    assert main(["-q", "refine", str(maltese_dir / "model"), str(out), "--rig-config",
+                 str(maltese_dir / "rig_config.json"), "--compare-colmap"]) == 0
+    assert "compare_colmap" in json.loads((out / "report.json").read_text())
+    assert 'id="compare"' in (out / "report.html").read_text()

@@ -183,6 +183,17 @@ class Problem:
         """Pose of every scene image (I,) (meaningless where unposed)."""
         return state.sensor_from_rig[self.image_sensor].compose(state.rig_from_world[self.image_frame])
 
+    def state_from_scene(self, scene: Scene) -> State:
+        """The inverse of :meth:`to_scene`: the state of a scene with this problem's images, layout
+        (the grouped one, or in unconstrained mode the trivial one ``to_scene`` writes) and points."""
+        if (scene.num_images, len(scene.point_id)) != (self._scene_shape[0], self.initial_state.points.shape[0]):
+            raise ValueError("scene does not have this problem's images and points")
+        if self.mode == Mode.UNCONSTRAINED:
+            return State(sensor_from_rig=Rigid.identity(len(self.initial_state.sensor_from_rig)),
+                         rig_from_world=scene.cam_from_world(), points=scene.points_in_world.copy())
+        return State(sensor_from_rig=scene.sensor_from_rig, rig_from_world=scene.rig_from_world,
+                     points=scene.points_in_world.copy())
+
     def to_scene(self, state: State, scene: Scene) -> Scene:
         """The refined poses and points written into ``scene`` (the scene the problem was built from).
 

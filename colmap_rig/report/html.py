@@ -167,6 +167,30 @@ def _timings(report: dict) -> str:
     return _table(["stage", "seconds"], rows) if rows else '<p class="note">no timings</p>'
 
 
+def _compare(report: dict) -> str:
+    """The side-by-side section of ``refine --compare-colmap`` (empty without it)."""
+    doc = report.get("compare_colmap")
+    if not doc:
+        return ""
+    ours, theirs = doc["colmap_rig"], doc["colmap"]
+    rows = []
+    for label, key, spec in (("σ0 (unit weight)", "sigma0", ".5f"), ("σ0_px [px]", "sigma0_px", ".5f"),
+                             ("RMSRE [px]", "rmsre_px", ".5f"), ("cost ½Σ‖v‖² [px²]", "cost_px2", ".6f"),
+                             ("observations behind a camera", "behind_camera", "d"),
+                             ("iterations", "iterations", "d"), ("solver wall time [s]", "wall_time_s", ".3f")):
+        a, b = ours.get(key), theirs.get(key)
+        diff = "–" if a is None or b is None else _fmt(a - b, "+.2e")
+        rows.append([(_e(label), False), (_e(_fmt(a, spec)), True), (_e(_fmt(b, spec)), True), (_e(diff), True)])
+    sensors = [[(_e(x["name"]), False), (_e(_fmt(x["rotation_difference_arcsec"], ".4f")), True),
+                (_e(_fmt(x["lever_arm_difference"], ".3e")), True)] for x in doc["sensors"]]
+    return "".join([
+        '<h2 id="compare">colmap-rig and COLMAP side by side</h2>',
+        _table(["", "colmap-rig", "COLMAP", "difference"], rows),
+        f'<p class="note">COLMAP: {_e(theirs["termination"])} ({_e(theirs["linear_solver"])}). '
+        f'{_e(doc["definition"])}</p>',
+        _table(["sensor", 'Δ rotation ["]', "Δ lever arm"], sensors)])
+
+
 def _sensors(report: dict) -> str:
     rows = []
     for s in report["sensors"]:
@@ -346,6 +370,7 @@ def render_report_html(outcome, *, title: str | None = None) -> str:
         '<h2 id="sensors">Sensors (adjusted relative orientations)</h2>', _sensors(report),
         '<h2 id="grouping">Grouping</h2>', _grouping(report),
         '<h2 id="averaging">Averaging of the initial relative orientations</h2>', _averaging(report),
+        _compare(report),
         '<h2 id="figures">Figures</h2>', figs,
         "</body></html>\n",
     ])

@@ -88,3 +88,26 @@ def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
         rows.append(row)
     lines += ["", _table(header, rows)]
     return "\n".join(lines)
+
+
+def compare_summary(doc: dict) -> str:
+    """The side-by-side table of ``colmap-rig compare`` (colmap-rig vs COLMAP's rig bundle adjustment)."""
+    ours, theirs = doc["colmap_rig"], doc["colmap"]
+    c = doc["counts"]
+    rows = []
+    for label, key, spec in (("σ0 (unit weight)", "sigma0", ".5f"), ("σ0_px [px]", "sigma0_px", ".5f"),
+                             ("RMSRE [px]", "rmsre_px", ".5f"), ("cost ½Σ‖v‖² [px²]", "cost_px2", ".6f"),
+                             ("observations behind a camera", "behind_camera", "d"),
+                             ("iterations", "iterations", "d"), ("solver wall time [s]", "wall_time_s", ".3f")):
+        a, b = ours.get(key), theirs.get(key)
+        diff = "-" if a is None or b is None else _fmt(a - b, "+.2e")
+        rows.append([label, _fmt(a, spec), _fmt(b, spec), diff])
+    lines = [f"model {doc['model']} · mode {doc['mode']} · ℓ = {c['observations']}, p = {c['parameters']}, "
+             f"d = {c['datum_defect']}, r = {c['redundancy']}",
+             "", _table(["", "colmap-rig", "COLMAP", "difference"], rows),
+             f"COLMAP: {theirs['termination']} ({theirs['linear_solver']})",
+             "", _table(["sensor", "ref", 'Δ rotation ["]', "Δ lever arm"],
+                        [[s["name"], "*" if s["is_reference"] else "", f"{s['rotation_difference_arcsec']:.4f}",
+                          f"{s['lever_arm_difference']:.3e}"] for s in doc["sensors"]]),
+             "", doc["definition"]]
+    return "\n".join(lines)
