@@ -86,8 +86,9 @@ class Problem:
                  obs_index: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray, obs_xy: np.ndarray,
                  obs_sigma_px: np.ndarray, groups: tuple[_ModelGroup, ...], frame_columns: np.ndarray,
                  sensor_columns: np.ndarray, point_free: np.ndarray, priors: SensorPriors,
-                 counts: dict, expected_rank_deficiency: int):
+                 counts: dict, expected_rank_deficiency: int, column_names: tuple[str, ...]):
         self.mode = mode
+        self.column_names = column_names         # (n,) what each reduced-system column is, for diagnoses
         self._scene_shape = scene_shape          # (images, frames, sensors) of the source scene
         self.initial_state = initial_state
         self.sensor_is_ref = sensor_is_ref
@@ -419,4 +420,23 @@ def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig
         obs_image=obs_image, obs_point=obs_point, obs_xy=np.asarray(scene.obs_xy, dtype=np.float64)[keep],
         obs_sigma_px=obs_sigma, groups=tuple(groups), frame_columns=frame_columns,
         sensor_columns=sensor_columns, point_free=point_free, priors=priors, counts=counts,
-        expected_rank_deficiency=datum_defect - num_gauge)
+        expected_rank_deficiency=datum_defect - num_gauge,
+        column_names=_column_names(frame_columns, sensor_columns, frame_name,
+                                   lay.sensor_name if mode != Mode.UNCONSTRAINED else tuple(
+                                       f"camera {i}" for i in scene.cameras.camera_id),
+                                   "image" if mode == Mode.UNCONSTRAINED else "exposure"))
+
+
+_DOF_NAMES = ("rotation x", "rotation y", "rotation z", "translation x", "translation y", "translation z")
+
+
+def _column_names(frame_columns: np.ndarray, sensor_columns: np.ndarray, frame_name: tuple[str, ...],
+                  sensor_name: tuple[str, ...], frame_kind: str) -> tuple[str, ...]:
+    """(n,) a readable name per reduced-system column, e.g. "rig_from_world of exposure '0042.jpg': rotation x"."""
+    n = int(max(frame_columns.max(initial=-1), sensor_columns.max(initial=-1)) + 1)
+    names = [""] * n
+    for f, j in zip(*np.nonzero(frame_columns >= 0)):
+        names[frame_columns[f, j]] = f"rig_from_world of {frame_kind} {frame_name[f]!r}: {_DOF_NAMES[j]}"
+    for k, j in zip(*np.nonzero(sensor_columns >= 0)):
+        names[sensor_columns[k, j]] = f"sensor_from_rig of sensor {sensor_name[k]!r}: {_DOF_NAMES[j]}"
+    return tuple(names)

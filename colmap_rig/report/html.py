@@ -99,9 +99,12 @@ def _warnings(report: dict) -> list[str]:
     sol = report["solver"]
     if sol.get("cheirality_rejections"):
         out.append(f"{sol['cheirality_rejections']} trial steps were rejected for moving points behind a camera.")
-    if sol.get("rank_deficiency"):
-        out.append(f"The reduced normal system is rank deficient by {sol['rank_deficiency']} at the solution "
-                   f"(datum or weakly determined unknowns).")
+    datum = report.get("datum") or {}
+    if datum.get("consistent") is False:
+        named = "; ".join(", ".join(e["parameters"]) for e in datum.get("null_space", []))
+        out.append(f"The reduced normal system is rank deficient by {datum['numerical_rank_deficiency']} at the "
+                   f"solution where the datum leaves {datum['expected_rank_deficiency']}: not determined by the "
+                   f"observations: {named or 'not named (sparse system)'}.")
     if report["counts"]["redundancy"] <= 0:
         out.append(f"Redundancy r = {report['counts']['redundancy']} ≤ 0: σ0 is undefined.")
     if report.get("sigma0_px") is None:

@@ -16,6 +16,7 @@ from colmap_rig.problem import Problem
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult
 from colmap_rig.solve.loss import RobustLoss
+from colmap_rig.stats.diagnosis import null_space_parameters
 from colmap_rig.stats.residuals import grouped_rms, grouped_robust, rmsre, sigma0
 
 log = logging.getLogger(__name__)
@@ -77,9 +78,13 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
         "consistent": None if numerical is None else bool(numerical == expected),
     }
     if numerical is not None and numerical != expected:
+        matrix = solution.reduced.matrix
+        datum["null_space"] = null_space_parameters(matrix, problem.column_names,
+                                                    rtol=options.solver.rank_tolerance) \
+            if isinstance(matrix, np.ndarray) else []
+        named = "; ".join(", ".join(e["parameters"][:3]) for e in datum["null_space"][:3]) or "not named (sparse)"
         log.warning("the reduced system has numerical rank deficiency %d but the datum leaves %d: "
-                    "some unknowns are not determined by the observations (see report.json 'datum')",
-                    numerical, expected)
+                    "not determined by the observations: %s", numerical, expected, named)
     return {
         "mode": str(options.mode),
         "counts": {
