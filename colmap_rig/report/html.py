@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from colmap_rig.report import figures
+from colmap_rig.report.summary import compare_rows
 
 log = logging.getLogger(__name__)
 
@@ -175,15 +176,8 @@ def _compare(report: dict) -> str:
     doc = report.get("compare_colmap")
     if not doc:
         return ""
-    ours, theirs = doc["colmap_rig"], doc["colmap"]
-    rows = []
-    for label, key, spec in (("σ0 (unit weight)", "sigma0", ".5f"), ("σ0_px [px]", "sigma0_px", ".5f"),
-                             ("RMSRE [px]", "rmsre_px", ".5f"), ("cost ½Σ‖v‖² [px²]", "cost_px2", ".6f"),
-                             ("observations behind a camera", "behind_camera", "d"),
-                             ("iterations", "iterations", "d"), ("solver wall time [s]", "wall_time_s", ".3f")):
-        a, b = ours.get(key), theirs.get(key)
-        diff = "–" if a is None or b is None else _fmt(a - b, "+.2e")
-        rows.append([(_e(label), False), (_e(_fmt(a, spec)), True), (_e(_fmt(b, spec)), True), (_e(diff), True)])
+    theirs = doc["colmap"]
+    rows = [[(_e(label), False)] + [(_e(cell), True) for cell in cells] for label, *cells in compare_rows(doc)]
     sensors = [[(_e(x["name"]), False), (_e(_fmt(x["rotation_difference_arcsec"], ".4f")), True),
                 (_e(_fmt(x["lever_arm_difference"], ".3e")), True)] for x in doc["sensors"]]
     return "".join([

@@ -90,10 +90,9 @@ def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
     return "\n".join(lines)
 
 
-def compare_summary(doc: dict) -> str:
-    """The side-by-side table of ``colmap-rig compare`` (colmap-rig vs COLMAP's rig bundle adjustment)."""
+def compare_rows(doc: dict) -> list[list[str]]:
+    """Rows [figure, colmap-rig, COLMAP, difference] of a compare document, formatted."""
     ours, theirs = doc["colmap_rig"], doc["colmap"]
-    c = doc["counts"]
     rows = []
     for label, key, spec in (("σ0 (unit weight)", "sigma0", ".5f"), ("σ0_px [px]", "sigma0_px", ".5f"),
                              ("RMSRE [px]", "rmsre_px", ".5f"), ("cost ½Σ‖v‖² [px²]", "cost_px2", ".6f"),
@@ -102,6 +101,14 @@ def compare_summary(doc: dict) -> str:
         a, b = ours.get(key), theirs.get(key)
         diff = "-" if a is None or b is None else _fmt(a - b, "+.2e")
         rows.append([label, _fmt(a, spec), _fmt(b, spec), diff])
+    return rows
+
+
+def compare_summary(doc: dict) -> str:
+    """The side-by-side table of ``colmap-rig compare`` (colmap-rig vs COLMAP's rig bundle adjustment)."""
+    theirs = doc["colmap"]
+    c = doc["counts"]
+    rows = compare_rows(doc)
     lines = [f"model {doc['model']} · mode {doc['mode']} · ℓ = {c['observations']}, p = {c['parameters']}, "
              f"d = {c['datum_defect']}, r = {c['redundancy']}",
              "", _table(["", "colmap-rig", "COLMAP", "difference"], rows),
