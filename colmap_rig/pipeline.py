@@ -25,6 +25,7 @@ from colmap_rig.report.refine_report import refine_report
 from colmap_rig.scene.grouping import Grouping, group_images
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult, solve
+from colmap_rig.stats.covariance import covariance_report
 
 log = logging.getLogger(__name__)
 
@@ -142,8 +143,14 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
         "solve_stages": {"linearize": timings.linearize, "schur": timings.schur, "factorize": timings.factorize,
                          "evaluate": timings.evaluate},
     }
-    return RefineOutcome(scene=refined, rig_scene=rig_scene, input_scene=scene, grouped=grouped, problem=problem,
-                         solution=solution, report=report)
+    outcome = RefineOutcome(scene=refined, rig_scene=rig_scene, input_scene=scene, grouped=grouped,
+                            problem=problem, solution=solution, report=report)
+    if Mode(options.mode) != Mode.UNCONSTRAINED:       # cheap: 6 right-hand sides per non-reference sensor
+        report["covariance"] = covariance_report(outcome)
+        for entry, cov in zip(report["sensors"], report["covariance"]["sensors"]):
+            entry["sensor_from_rig_std"] = cov["sensor_from_rig_std"]
+            entry["lever_arm_std"] = cov["lever_arm_std"]
+    return outcome
 
 
 def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: bool = False, text: bool = False,

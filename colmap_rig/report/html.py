@@ -188,6 +188,13 @@ def _compare(report: dict) -> str:
         _table(["sensor", 'Δ rotation ["]', "Δ lever arm"], sensors)])
 
 
+def _std(values, spec: str) -> str:
+    """Three standard deviations, or a dash (reference sensor, unconstrained mode)."""
+    if not values or any(v is None or not math.isfinite(v) for v in values):
+        return "–"
+    return " ".join(format(v, spec) for v in values)
+
+
 def _sensors(report: dict) -> str:
     rows = []
     for s in report["sensors"]:
@@ -196,16 +203,22 @@ def _sensors(report: dict) -> str:
             (_e(s["name"]), False), (_e(s["rig_id"]), True), (_e("ref" if s["is_reference"] else ""), False),
             (_e(s["camera_id"]), True), (_e(_vec(q, "+.7f")), True), (_e(f"{_angle_deg(q):.4f}"), True),
             (_e(_vec(s["lever_arm"])), True),
+            (_e(_std(s.get("sensor_from_rig_std", {}).get("rotation_arcsec"), ".2f")), True),
+            (_e(_std(s.get("lever_arm_std"), ".2e")), True),
             (_e(s["num_observations"]), True), (_e(_fmt(s["rms_px"], ".4f")), True),
             (_e(_fmt(s["median_residual_px"], ".4f")), True), (_e(_fmt(s["mad_sigma_px"], ".4f")), True),
         ])
     table = _table(["sensor", "rig", "", "camera", "sensor_from_rig q (w x y z)", "angle [°]",
-                    "lever arm −Rᵀt (rig frame)", "obs", "rms [px]", "med ‖v‖ [px]",
+                    "lever arm −Rᵀt (rig frame)", 'σ rotation x y z ["]', "σ lever arm x y z",
+                    "obs", "rms [px]", "med ‖v‖ [px]",
                     "MAD σ [px]"], rows, "wide")
     return table + ('<p class="note">rms: per coordinate, raw (no observation dropped); median ‖v‖: median '
                     "2-D residual length; MAD σ: 1.4826 · median absolute deviation of both coordinates pooled. "
                     "Lengths in model units (rig units when a metric rig config gave the scale); "
-                    "the translation t of sensor_from_rig is in report.json.</p>")
+                    "the translation t of sensor_from_rig is in report.json. σ: posterior standard deviations "
+                    "σ0²·(JᵀPJ)⁻¹ of the relative rotation (left perturbation, sensor axes) and of the lever "
+                    "arm; rotations are datum-invariant, lever arms are in the gauge datum of the free "
+                    "network (report.json covariance.datum).</p>")
 
 
 def _grouping(report: dict) -> str:

@@ -15,6 +15,10 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join([line(header), line(["-" * w for w in widths]), *map(line, rows)])
 
 
+def _three(values, spec: str) -> str:
+    return "-" if not values or any(v is None or not math.isfinite(v) for v in values) else " ".join(format(v, spec) for v in values)
+
+
 def _angle_deg(quat_wxyz: list[float]) -> float:
     w = min(1.0, abs(quat_wxyz[0]))
     return math.degrees(2.0 * math.acos(w))
@@ -74,14 +78,17 @@ def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
     bc = report.get("behind_camera", {})
     if bc.get("initial") or bc.get("final"):
         lines.append(f"observations behind their camera: {bc['initial']} at start, {bc['final']} at the end")
-    header = ["sensor", "rig", "ref", "obs", "rms [px]", "angle [deg]", "lever arm (x y z)"]
+    header = ["sensor", "rig", "ref", "obs", "rms [px]", "angle [deg]", "lever arm (x y z)", 'σ rot. x y z ["]',
+              "σ lever arm x y z"]
     if truth_errors is not None:
         header += ['Δrot vs truth ["]', "Δlever arm"]
     rows = []
     for k, s in enumerate(report["sensors"]):
         row = [s["name"], str(s["rig_id"]), "*" if s["is_reference"] else "", str(s["num_observations"]),
                _fmt(s["rms_px"], ".4f"), f"{_angle_deg(s['sensor_from_rig']['rotation_wxyz']):.4f}",
-               " ".join(f"{v:+.4f}" for v in s["lever_arm"])]
+               " ".join(f"{v:+.4f}" for v in s["lever_arm"]),
+               _three(s.get("sensor_from_rig_std", {}).get("rotation_arcsec"), ".2f"),
+               _three(s.get("lever_arm_std"), ".1e")]
         if truth_errors is not None:
             e = truth_errors[k]
             row += [_fmt(e.get("rotation_arcsec"), ".2f"), _fmt(e.get("lever_arm_error"), ".2e")]

@@ -1,0 +1,232 @@
+"""Posterior covariance of the relative orientations (sensor_from_rig) and exposure poses (rig_from_world).
+
+Covariance = σ0² · N⁻¹ (DESIGN.md "Counting"), N = JᵀPJ of the whitened (IRLS-weighted) residuals
+at the solution. The points are eliminated: the reduced camera system S is the Schur complement of
+N over the camera-side columns, so the camera-side block of N⁻¹ is exactly S⁻¹. The blocks asked
+for are solved as S X = E (E: their unit columns) with the factorisation the solver left at the
+solution; N is never formed or inverted. (Points the solver could not eliminate — a singular 3×3
+point block, counted in ``Reduced.num_degenerate_points`` — are then missing from S; a warning says so.)
+
+Basis: the local increments of docs/conventions.md, per pose block ``[δθ (rad, left perturbation,
+axes of the target frame b), δt (model units)]``, order ``rx ry rz tx ty tz``.
+
+Datum. The relative rotations of ``sensor_from_rig`` do not change under a world similarity: they
+are estimable and their covariance is the same in every minimal datum. Their translations scale
+with the world, and the exposure poses move with it: their covariance is the one in the gauge the
+problem actually holds (docs/conventions.md "Datum defect, gauge"): the first exposure's
+``rig_from_world`` held entirely, plus — when nothing else fixes the scale (datum defect 7) — one
+translation component of a second exposure. A minimum-trace (inner-constraint) datum is not
+provided.
+
+Held dofs: a block none of whose dofs is adjusted (reference sensor, sensor or exposure held, the
+gauge's first exposure, unconstrained mode's sensors) is NaN; in a partly adjusted block the rows
+and columns of held dofs are 0 and ``held_dofs`` flags them.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Protocol
+
+import numpy as np
+
+from colmap_rig.config import Mode
+from colmap_rig.geometry import so3
+from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.problem.problem import Problem
+from colmap_rig.scene.types import Scene
+from colmap_rig.solve.lm import SolveResult
+
+logger = logging.getLogger(__name__)
+
+DOF_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz")
+_ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
+
+
+class Adjusted(Protocol):
+    """What the covariance needs of ``colmap_rig.pipeline.RefineOutcome``."""
+
+    problem: Problem
+    solution: SolveResult
+    report: dict           # "sigma0": a-posteriori σ0 (unit weight)
+    rig_scene: Scene
+
+
+def _sigma0(outcome: Adjusted, sigma0: float | None) -> float:
+    s0 = outcome.report.get("sigma0") if sigma0 is None else sigma0
+    return float("nan") if s0 is None else float(s0)
+
+
+def block_covariance(problem: Problem, solution: SolveResult, columns: np.ndarray, sigma0: float) -> np.ndarray:
+    """σ0² · S⁻¹ restricted to pose blocks: ``columns`` (K,6) reduced-system column per dof (−1 held)
+    -> (K,6,6); NaN for blocks without any adjusted dof, 0 rows/columns for held dofs.
+
+    Solves S X = E for the unit columns of the adjusted dofs with ``solution.factorization``; NaN
+    everywhere when S was singular (no factorisation) or σ0 is not finite.
+    """
+    columns = np.asarray(columns, dtype=np.int64)
+    if columns.ndim != 2 or columns.shape[1] != 6:
+        raise ValueError(f"{columns.shape=} but expected (K,6)")
+    out = np.full((len(columns), 6, 6), np.nan)
+    adjusted = np.any(columns >= 0, axis=1)
+    if not adjusted.any():
+        return out
+    if not np.isfinite(sigma0):
+        logger.warning("sigma0 is not finite (redundancy ≤ 0?): covariances are NaN")
+        return out
+    if solution.factorization is None:
+        logger.warning("the reduced system at the solution is singular (gauge freedom?): covariances are NaN")
+        return out
+    if solution.reduced.num_degenerate_points:
+        logger.warning("%d points were not eliminated (singular point block): S⁻¹ misses their coupling",
+                       solution.reduced.num_degenerate_points)
+    n = problem.num_columns
+    cols = columns[adjusted]                                    # (K', 6)
+    wanted = np.unique(cols[cols >= 0])
+    position = np.full(n, -1, dtype=np.int64)
+    position[wanted] = np.arange(wanted.size)
+    unit = np.zeros((n, wanted.size))
+    unit[wanted, np.arange(wanted.size)] = 1.0
+    X = np.asarray(solution.factorization.solve(unit))          # (n, k): columns of S⁻¹
+    rows, cols_ = cols[:, :, None], cols[:, None, :]
+    valid = (rows >= 0) & (cols_ >= 0)
+    values = X[np.maximum(rows, 0), position[np.maximum(cols_, 0)]]
+    blocks = np.where(valid, values, 0.0)
+    out[adjusted] = sigma0 ** 2 * 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
+    return out
+
+
+def held_dofs(outcome: Adjusted) -> np.ndarray:
+    """(S,6) bool: dofs of each sensor's sensor_from_rig not adjusted (S sensors of ``rig_scene``)."""
+    S = outcome.rig_scene.layout.num_sensors
+    if Mode(outcome.problem.mode) == Mode.UNCONSTRAINED:
+        return np.ones((S, 6), dtype=bool)
+    return outcome.problem.sensor_columns < 0
+
+
+def sensor_from_rig_covariance(outcome: Adjusted, *, sigma0: float | None = None) -> np.ndarray:
+    """Covariance (S,6,6) of every sensor's sensor_from_rig increment [δθ (rad, sensor axes), δt].
+
+    Scaled by the report's a-posteriori σ0² (``sigma0`` overrides it; 1.0 gives the a-priori
+    covariance). NaN for reference and held sensors and in unconstrained mode (no relative
+    orientations are adjusted there); rows/columns of held dofs 0 (see :func:`held_dofs`).
+    """
+    S = outcome.rig_scene.layout.num_sensors
+    if Mode(outcome.problem.mode) == Mode.UNCONSTRAINED:
+        return np.full((S, 6, 6), np.nan)
+    return block_covariance(outcome.problem, outcome.solution, outcome.problem.sensor_columns,
+                            _sigma0(outcome, sigma0))
+
+
+def rig_from_world_covariance(outcome: Adjusted, frames, *, sigma0: float | None = None) -> np.ndarray:
+    """Covariance (len(frames),6,6) of exposure poses rig_from_world [δθ (rad, rig axes), δt].
+
+    ``frames``: indices of the problem's frames (in unconstrained mode one frame per image). In the
+    gauge datum actually held (module docstring): the first exposure is NaN (held), the second
+    exposure's held translation component has 0 rows/columns.
+    """
+    frames = np.atleast_1d(np.asarray(frames, dtype=np.int64))
+    F = outcome.problem.frame_columns.shape[0]
+    if frames.ndim != 1 or (frames.size and (frames.min() < 0 or frames.max() >= F)):
+        raise ValueError(f"{frames.shape=} but expected (K,) frame indices in [0, {F})")
+    return block_covariance(outcome.problem, outcome.solution, outcome.problem.frame_columns[frames],
+                            _sigma0(outcome, sigma0))
+
+
+def rotation_std_arcsec(covariance: np.ndarray) -> np.ndarray:
+    """Standard deviations of δθ in arcseconds (K,3) from pose covariances (K,6,6)."""
+    diag = np.diagonal(_check_blocks(covariance), axis1=1, axis2=2)
+    return np.sqrt(diag[:, :3]) * _ARCSEC_PER_RAD
+
+
+def translation_std(covariance: np.ndarray) -> np.ndarray:
+    """Standard deviations of δt in model units (K,3) from pose covariances (K,6,6)."""
+    diag = np.diagonal(_check_blocks(covariance), axis1=1, axis2=2)
+    return np.sqrt(diag[:, 3:])
+
+
+def lever_arm_jacobian(sensor_from_rig: Rigid) -> np.ndarray:
+    """∂c/∂[δθ, δt] (S,3,6) of the lever arm c = −Rᵀt (sensor centre in the rig frame).
+
+    Left perturbation R ← Exp(δθ)R, t ← t + δt: c(δ) = −Rᵀ Exp(δθ)ᵀ (t + δt)
+    ≈ −Rᵀ(I − [δθ]×)(t + δt) = c + Rᵀ(δθ × t) − Rᵀδt, and δθ × t = −[t]× δθ, so
+    ∂c/∂δθ = −Rᵀ[t]×, ∂c/∂δt = −Rᵀ.
+    """
+    Rt = np.swapaxes(sensor_from_rig.rotation, 1, 2)
+    return np.concatenate([-Rt @ so3.hat(sensor_from_rig.translation), -Rt], axis=2)
+
+
+def lever_arm_covariance(sensor_from_rig: Rigid, covariance: np.ndarray) -> np.ndarray:
+    """Covariance (S,3,3) of the lever arms −Rᵀt from the sensor_from_rig covariances (S,6,6)."""
+    covariance = _check_blocks(covariance)
+    if len(covariance) != len(sensor_from_rig):
+        raise ValueError(f"{covariance.shape=} but expected ({len(sensor_from_rig)},6,6)")
+    J = lever_arm_jacobian(sensor_from_rig)
+    return J @ covariance @ np.swapaxes(J, 1, 2)
+
+
+def lever_arm_std(sensor_from_rig: Rigid, covariance: np.ndarray) -> np.ndarray:
+    """Standard deviations (S,3) of the lever arms' rig-frame coordinates."""
+    return np.sqrt(np.diagonal(lever_arm_covariance(sensor_from_rig, covariance), axis1=1, axis2=2))
+
+
+def correlation(covariance: np.ndarray) -> np.ndarray:
+    """Correlation matrices (K,6,6) of covariances (K,6,6); NaN in rows/columns of zero variance."""
+    covariance = _check_blocks(covariance)
+    std = np.sqrt(np.diagonal(covariance, axis1=1, axis2=2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = np.where(std > 0, 1.0 / std, np.nan)
+    return covariance * inv[:, :, None] * inv[:, None, :]
+
+
+def covariance_report(outcome: Adjusted, *, correlation_threshold: float = 0.95) -> dict:
+    """Per-sensor precision of sensor_from_rig and the lever arms for report.json.
+
+    ``sensors``: one entry per sensor (``rig_scene`` order) with ``sensor_from_rig_std``
+    (``rotation_arcsec`` [3] about the sensor axes, ``translation`` [3] model units),
+    ``lever_arm_std`` [3] (rig axes), the 6×6 ``correlation`` (order ``dofs``), ``held_dofs`` and
+    ``high_correlations``: pairs with |ρ| > ``correlation_threshold``. NaN (null in JSON) where not
+    adjusted; ``correlation`` None for a sensor without adjusted dofs.
+    """
+    cov = sensor_from_rig_covariance(outcome)
+    held = held_dofs(outcome)
+    sfr = outcome.rig_scene.sensor_from_rig
+    rot, tr, lever = rotation_std_arcsec(cov), translation_std(cov), lever_arm_std(sfr, cov)
+    rho = correlation(cov)
+    upper_i, upper_j = np.triu_indices(6, k=1)
+    lay = outcome.rig_scene.layout
+    sensors = []
+    for s in range(lay.num_sensors):    # a loop over sensors (a handful), not observations
+        r = rho[s, upper_i, upper_j]
+        high = np.flatnonzero(np.abs(np.nan_to_num(r)) > correlation_threshold)
+        sensors.append({
+            "name": lay.sensor_name[s],
+            "is_reference": bool(lay.sensor_is_ref[s]),
+            "held_dofs": [DOF_NAMES[k] for k in np.flatnonzero(held[s])],
+            "sensor_from_rig_std": {"rotation_arcsec": rot[s].tolist(), "translation": tr[s].tolist()},
+            "lever_arm_std": lever[s].tolist(),
+            "correlation": rho[s].tolist() if not held[s].all() else None,
+            "high_correlations": [{"dofs": [DOF_NAMES[upper_i[k]], DOF_NAMES[upper_j[k]]], "rho": float(r[k])}
+                                  for k in high],
+        })
+    flagged = sum(len(e["high_correlations"]) for e in sensors)
+    if flagged:
+        logger.info("%d sensor_from_rig dof pairs correlated beyond |rho| > %g", flagged, correlation_threshold)
+    return {
+        "definition": "sigma0^2 * S^-1 (S: reduced camera system at the solution = camera block of (J^T P J)^-1); "
+                      "increments [rx ry rz] rad about the sensor axes (left perturbation), [tx ty tz] model units; "
+                      "lever arm = -R^T t in the rig frame",
+        "datum": "rotations: datum-invariant; translations and lever arms: in the gauge held by the problem ("
+                 + ("; ".join(outcome.problem.counts.get("gauge") or []) or "none") + ")",
+        "sigma0": _sigma0(outcome, None),
+        "dofs": list(DOF_NAMES),
+        "correlation_threshold": correlation_threshold,
+        "sensors": sensors,
+    }
+
+
+def _check_blocks(covariance: np.ndarray) -> np.ndarray:
+    covariance = np.asarray(covariance, dtype=np.float64)
+    if covariance.ndim != 3 or covariance.shape[1:] != (6, 6):
+        raise ValueError(f"{covariance.shape=} but expected (K,6,6)")
+    return covariance
