@@ -107,6 +107,9 @@ def test_refine_maltese_end_to_end(maltese_dir, tmp_path, capsys):
     assert report["rmsre_px"] < report["initial_rmsre_px"]
     assert {s["name"] for s in report["sensors"]} == {"nadir/", "forward/", "backward/", "left/", "right/"}
     assert sum(s["is_reference"] for s in report["sensors"]) == 1
+    assert len(report["images"]) == 400 and len(report["exposures"]) == 80 and len(report["rigs"]) == 1
+    assert sum(e["num_observations"] for e in report["exposures"]) == c["image_points"]
+    assert abs(report["rigs"][0]["rms_px"] - report["rmsre_px"]) < 1e-12
     pycolmap.read_rig_config(out / "rig_config.json")
     assert _tree_hash(maltese_dir) == before
 

@@ -67,6 +67,21 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
         "mad_sigma_px": _finite(mad_sigma[s]),
     } for s in range(lay.num_sensors)]
 
+    obs_frame = lay.image_frame[problem.obs_image]
+
+    def table(group: np.ndarray, count: int, names, extra) -> list[dict]:
+        n, r = grouped_rms(v_px, group, count)
+        med, mad = grouped_robust(v_px, group, count)
+        return [{"name": names[g], **extra(g), "num_observations": int(n[g]), "rms_px": _finite(r[g]),
+                 "median_residual_px": _finite(med[g]), "mad_sigma_px": _finite(mad[g])} for g in range(count)]
+
+    images = table(problem.obs_image, rig_scene.num_images, rig_scene.image_name,
+                   lambda i: {"sensor": lay.sensor_name[lay.image_sensor[i]],
+                              "exposure": lay.frame_name[lay.image_frame[i]]})
+    exposures = table(obs_frame, lay.num_frames, lay.frame_name,
+                      lambda f: {"rig_id": int(lay.rig_id[lay.frame_rig[f]])})
+    rigs = table(lay.frame_rig[obs_frame], len(lay.rig_id), [f"rig {r}" for r in lay.rig_id],
+                 lambda r: {"rig_id": int(lay.rig_id[r])})
     cheirality = problem.cheirality(solution.state)
     expected = int(problem.expected_rank_deficiency)
     numerical = summary.rank_deficiency
@@ -121,6 +136,9 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
         "behind_camera": {"initial": int(problem.initial_behind_camera),
                           "final": int(np.count_nonzero(~cheirality))},
         "sensors": sensors,
+        "rigs": rigs,
+        "exposures": exposures,
+        "images": images,
     }
 
 
