@@ -26,6 +26,7 @@ from colmap_rig.scene.grouping import Grouping, group_images
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult, solve
 from colmap_rig.stats.covariance import covariance_report
+from colmap_rig.stats.network import network_report
 
 log = logging.getLogger(__name__)
 
@@ -136,6 +137,11 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
         rig_scene = refined
     report = refine_report(rig_scene, problem, solution, options, initial_image_residual=initial_image)
     report.update({k: v for k, v in grouped.report.items() if k != "timing_s"})
+    cams = refined.cameras
+    report["network"] = network_report(
+        refined.points_in_world, refined.cam_from_world(), problem.obs_image, problem.obs_point, problem.obs_xy,
+        rig_scene.layout.image_sensor, rig_scene.layout.sensor_name, cams.width[refined.image_camera],
+        cams.height[refined.image_camera])
     t4 = time.perf_counter()
     timings = solution.summary.timings
     report["timing_s"] = {

@@ -110,6 +110,10 @@ def test_refine_maltese_end_to_end(maltese_dir, tmp_path, capsys):
     assert len(report["images"]) == 400 and len(report["exposures"]) == 80 and len(report["rigs"]) == 1
     assert sum(e["num_observations"] for e in report["exposures"]) == c["image_points"]
     assert abs(report["rigs"][0]["rms_px"] - report["rmsre_px"]) < 1e-12
+    net = report["network"]
+    assert sum(int(k) * n for k, n in net["rays_per_point"]["histogram"].items()) == c["image_points"]
+    assert sum(net["intersection_angle_deg"]["counts"]) == c["points"]
+    assert all(0 < s["coverage_mean"] <= 1 for s in net["coverage"]["sensors"])
     pycolmap.read_rig_config(out / "rig_config.json")
     assert _tree_hash(maltese_dir) == before
 

@@ -22,6 +22,7 @@ from colmap_rig.simulate.maltese import maltese_block
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 FIGURE_IDS = ("fig-residual-histograms", "fig-residual-vectors", "fig-orientation-offsets", "fig-matches-matrix",
+              "fig-network",
               "fig-cost-history")
 
 

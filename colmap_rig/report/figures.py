@@ -315,3 +315,42 @@ def cost_history(costs) -> bytes:
     ax.grid(True, which="both", alpha=0.3)
     ax.xaxis.get_major_locator().set_params(integer=True)
     return _png(fig)
+
+
+def network_geometry(network: dict) -> bytes:
+    """Three panels from report.json's ``network``: rays per point, largest intersection angle per
+    point, and the image coverage per sensor (mean and minimum)."""
+    fig = _figure(11.0, 3.4)
+    ax_rays, ax_angle, ax_cover = fig.subplots(1, 3)
+    hist = network.get("rays_per_point", {}).get("histogram", {})
+    if hist:
+        k = np.array([int(x) for x in hist])
+        n = np.array(list(hist.values()))
+        ax_rays.bar(k, n, width=0.8)
+        ax_rays.set_xlabel("rays per point")
+        ax_rays.set_ylabel("points")
+    else:
+        _empty(ax_rays, "no points")
+    angle = network.get("intersection_angle_deg", {})
+    counts, edges = angle.get("counts", []), angle.get("bin_edges", [])
+    if counts and sum(counts):
+        labels = [f"{edges[i]:g}–{edges[i + 1]:g}" for i in range(len(counts))]
+        ax_angle.bar(np.arange(len(counts)), counts, width=0.8)
+        ax_angle.set_xticks(np.arange(len(counts)), labels, rotation=45, ha="right", fontsize=7)
+        ax_angle.set_xlabel("largest intersection angle [°]")
+        ax_angle.set_ylabel("points")
+    else:
+        _empty(ax_angle, "no point with two rays")
+    sensors = network.get("coverage", {}).get("sensors", [])
+    sensors = [s for s in sensors if s.get("coverage_mean") is not None]
+    if sensors:
+        x = np.arange(len(sensors))
+        ax_cover.bar(x - 0.2, [s["coverage_mean"] for s in sensors], width=0.4, label="mean")
+        ax_cover.bar(x + 0.2, [s["coverage_min"] for s in sensors], width=0.4, label="minimum")
+        ax_cover.set_xticks(x, [s["sensor"] for s in sensors], rotation=45, ha="right", fontsize=7)
+        ax_cover.set_ylim(0, 1)
+        ax_cover.set_ylabel("image coverage (8 × 8 grid)")
+        ax_cover.legend(fontsize=7)
+    else:
+        _empty(ax_cover, "no images")
+    return _png(fig)

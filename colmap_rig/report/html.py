@@ -331,6 +331,11 @@ def _figure_data(outcome) -> list[tuple[str, str, bytes | None, str]]:
                                        len(rs.point_id)),
                 "Cell (i, j): number of points observed in both images i and j (log colour, white = none); "
                 "images sorted by sensor then exposure, sensor boundaries in red (paper 000 Figs. 4 and 11)."))
+    out.append(("fig-network", "Network geometry",
+                figures.network_geometry(report.get("network") or {}),
+                "Rays per point; the largest angle between two rays of each point (weak intersections below "
+                "a few degrees are poorly determined in depth); the fraction of an 8 × 8 grid over each image "
+                "that holds an observation, mean and minimum per sensor."))
     out.append(("fig-cost-history", "Cost per LM iteration",
                 figures.cost_history(outcome.solution.summary.cost_history),
                 "Cost ½Σρ(‖r‖²) + ½‖r_prior‖² of the whitened residuals at the start and after every accepted "
