@@ -238,6 +238,24 @@ def single_rig_layout(sensor_name: tuple[str, ...], frame_name: tuple[str, ...],
         image_sensor=np.asarray(image_sensor, dtype=np.int64), image_frame=np.asarray(image_frame, dtype=np.int64))
 
 
+def full_rig_exposures(heads: tuple[str, ...], num_frames: int) -> tuple[RigLayout, tuple[str, ...]]:
+    """Every head in every exposure: the layout (sensor ``head/``, frame ``0001.jpg`` …, images
+    exposure-major) and the image names ``head/0001.jpg``."""
+    n_s = len(heads)
+    image_frame = np.repeat(np.arange(num_frames), n_s)
+    image_sensor = np.tile(np.arange(n_s), num_frames)
+    frame_name = tuple(f"{f + 1:04d}.jpg" for f in range(num_frames))
+    image_name = tuple(f"{heads[s]}/{frame_name[f]}" for f, s in zip(image_frame, image_sensor))
+    return single_rig_layout(tuple(f"{h}/" for h in heads), frame_name, image_sensor, image_frame), image_name
+
+
+def pinhole_cameras(n: int, focal_px: float, width: int, height: int) -> CameraTable:
+    """n identical PINHOLE cameras (ids 1..n), principal point at the image centre."""
+    params = np.array([focal_px, focal_px, width / 2, height / 2])
+    return CameraTable(camera_id=np.arange(1, n + 1), model=("PINHOLE",) * n, width=np.full(n, width),
+                       height=np.full(n, height), params=(params,) * n)
+
+
 def unconstrained_layout(cameras: CameraTable, image_camera: np.ndarray, image_name: tuple[str, ...]) -> RigLayout:
     """One trivial rig per camera (its only sensor), one frame per image (as a model without rigs)."""
     n_c, n_i = len(cameras), len(image_camera)

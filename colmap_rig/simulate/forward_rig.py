@@ -18,8 +18,8 @@ import numpy as np
 from colmap_rig.geometry.se3 import Rigid
 from colmap_rig.scene.types import CameraTable
 from colmap_rig.simulate.block import (Perturbation, SimulatedBlock, Visibility, assemble_block,
-                                       random_rotations, sensor_from_rig_from_lever_arms,
-                                       single_rig_layout, write_block)
+                                       full_rig_exposures, pinhole_cameras, random_rotations,
+                                       sensor_from_rig_from_lever_arms, write_block)
 
 # name, yaw (deg, left of forward), pitch up (deg), lever arm in the vehicle frame (m)
 HEADS = (
@@ -110,17 +110,12 @@ def forward_rig_block(*, noise_px: float = 0.5, seed: int = 0, shared_camera: bo
     world_from_vehicle = Rigid(world_from_vehicle_R, np.column_stack([x, y, z]))
     rig_from_world = Rigid.concatenate([rig_from_vehicle] * num_exposures).compose(world_from_vehicle.inverse())
 
-    n_f, n_s = num_exposures, len(names)
-    image_frame = np.repeat(np.arange(n_f), n_s)
-    image_sensor = np.tile(np.arange(n_s), n_f)
-    frame_name = tuple(f"{f + 1:04d}.jpg" for f in range(n_f))
-    image_name = tuple(f"{names[s]}/{frame_name[f]}" for f, s in zip(image_frame, image_sensor))
-    layout = single_rig_layout(tuple(f"{s}/" for s in names), frame_name, image_sensor, image_frame)
-    params = np.array([focal_px, focal_px, width / 2, height / 2])
+    n_s = len(names)
+    layout, image_name = full_rig_exposures(tuple(names), num_exposures)
+    image_sensor = layout.image_sensor
 
     def table(n: int) -> CameraTable:
-        return CameraTable(camera_id=np.arange(1, n + 1), model=("PINHOLE",) * n,
-                           width=np.full(n, width), height=np.full(n, height), params=(params,) * n)
+        return pinhole_cameras(n, focal_px, width, height)
 
     length = x[-1] - x[0]
     n_facade = int(12 * points_per_image * (length + 2 * max_range_m) / max_range_m)

@@ -20,8 +20,8 @@ import numpy as np
 from colmap_rig.geometry.se3 import Rigid
 from colmap_rig.scene.types import CameraTable
 from colmap_rig.simulate.block import (Perturbation, SimulatedBlock, Visibility, assemble_block,
-                                       random_rotations, rotation_about_axes,
-                                       sensor_from_rig_from_lever_arms, single_rig_layout, write_block)
+                                       full_rig_exposures, pinhole_cameras, random_rotations, rotation_about_axes,
+                                       sensor_from_rig_from_lever_arms, write_block)
 
 SENSORS = ("nadir", "forward", "backward", "left", "right")
 WIDTH, HEIGHT = 10328, 7760
@@ -88,17 +88,12 @@ def maltese_block(*, noise_px: float = 0.5, seed: int = 0, shared_camera: bool =
     rig_from_world = Rigid(R, -np.einsum("nij,nj->ni", R, centres))
     sensor_from_rig = maltese_rig(tilt_deg, offset_m)
 
-    n_f, n_s = len(strip), len(SENSORS)
-    image_frame = np.repeat(np.arange(n_f), n_s)
-    image_sensor = np.tile(np.arange(n_s), n_f)
-    frame_name = tuple(f"{f + 1:04d}.jpg" for f in range(n_f))
-    image_name = tuple(f"{SENSORS[s]}/{frame_name[f]}" for f, s in zip(image_frame, image_sensor))
-    layout = single_rig_layout(tuple(f"{s}/" for s in SENSORS), frame_name, image_sensor, image_frame)
-    params = np.array([FOCAL_PX, FOCAL_PX, WIDTH / 2, HEIGHT / 2])
+    n_s = len(SENSORS)
+    layout, image_name = full_rig_exposures(tuple(SENSORS), len(strip))
+    image_sensor = layout.image_sensor
 
     def table(n: int) -> CameraTable:
-        return CameraTable(camera_id=np.arange(1, n + 1), model=("PINHOLE",) * n,
-                           width=np.full(n, WIDTH), height=np.full(n, HEIGHT), params=(params,) * n)
+        return pinhole_cameras(n, FOCAL_PX, WIDTH, HEIGHT)
 
     # candidate tie points over the union of all footprints (obliques reach ≈ H·tan(52°) out)
     reach = flying_height * np.tan(np.deg2rad(tilt_deg) + np.arctan(0.5 * WIDTH / FOCAL_PX)) + 100.0
