@@ -37,3 +37,14 @@ def test_an_image_left_with_two_points_is_named():
     # the rig-constrained block stays determined: the exposure's other images carry it
     outcome = refine_scene(scene, RefineOptions(mode=Mode.CONSTRAINED, grouping=PATTERN))
     assert outcome.report["datum"]["consistent"] is True
+
+
+def test_a_spread_null_vector_lists_its_largest_components():
+    rng = np.random.default_rng(1)
+    direction = 1.0 + 0.1 * rng.normal(size=40)                      # every share ≈ 1/40
+    basis = np.linalg.qr(np.column_stack([direction, rng.normal(size=(40, 39))]))[0][:, 1:]
+    S = basis @ np.diag(rng.uniform(1, 2, 39)) @ basis.T               # null vector = direction, spread over 40
+    entries = null_space_parameters(S, tuple(f"u{i}" for i in range(40)))
+    assert len(entries) == 1 and len(entries[0]["parameters"]) == 5
+    assert entries[0]["parameters"][0] == f"u{int(np.argmax(np.abs(direction)))}"
+    assert "spread over" in entries[0]["reason"]

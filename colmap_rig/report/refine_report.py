@@ -97,7 +97,8 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
         datum["null_space"] = null_space_parameters(matrix, problem.column_names,
                                                     rtol=options.solver.rank_tolerance) \
             if isinstance(matrix, np.ndarray) else []
-        named = "; ".join(", ".join(e["parameters"][:3]) for e in datum["null_space"][:3]) or "not named (sparse)"
+        named = "; ".join(", ".join(e["parameters"][:3]) for e in datum["null_space"][:3]) \
+            if isinstance(matrix, np.ndarray) else "not named (sparse reduced system)"
         log.warning("the reduced system has numerical rank deficiency %d but the datum leaves %d: "
                     "not determined by the observations: %s", numerical, expected, named)
     return {

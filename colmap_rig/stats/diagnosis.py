@@ -40,6 +40,11 @@ def null_space_parameters(S: np.ndarray, column_names: tuple[str, ...], *, rtol:
             continue
         order = np.argsort(v)[::-1]
         chosen = [column_names[i] for i in order if v[i] >= share * v.sum()]
-        out.append({"relative_eigenvalue": float(eig[k] / top), "parameters": chosen,
-                    "reason": "these move together without changing any residual"})
+        reason = "these move together without changing any residual"
+        if not chosen:                      # a mode spread over many unknowns, e.g. the block's scale
+            spread = int(np.count_nonzero(v >= 0.01 * v.max()))
+            chosen = [column_names[i] for i in order[:5]]
+            reason = (f"a motion spread over {spread} unknowns (e.g. the block's scale or a bending) leaves the "
+                      f"residuals unchanged; its largest components are listed")
+        out.append({"relative_eigenvalue": float(eig[k] / top), "parameters": chosen, "reason": reason})
     return out[:max_vectors]
