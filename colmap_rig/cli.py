@@ -39,6 +39,8 @@ def _add_adjustment(p: argparse.ArgumentParser) -> None:
     g.add_argument("--loss", type=Loss, choices=list(Loss), help="robust loss (default trivial)")
     g.add_argument("--loss-scale", type=float, help="robust loss scale in pixels (default 1)")
     g.add_argument("--max-iterations", type=int, help="Levenberg–Marquardt iterations at most (default 100)")
+    g.add_argument("--reject-outliers", type=float, metavar="K",
+                   help="remove image points whose χ²₂ test statistic exceeds K and re-adjust")
 
 
 def _options(args: argparse.Namespace):
@@ -54,7 +56,8 @@ def _options(args: argparse.Namespace):
     }
     for key, attr in (("mode", "mode"), ("image_sigma_px", "image_sigma_px"),
                       ("solver.max_iterations", "max_iterations"), ("solver.loss", "loss"),
-                      ("solver.loss_scale_px", "loss_scale")):
+                      ("solver.loss_scale_px", "loss_scale"), ("statistics.reject_outliers", "reject_outliers"),
+                      ("statistics.outlier_tests", "outlier_tests")):
         if hasattr(args, attr):
             overrides[key] = getattr(args, attr)
     if args.config is not None:
@@ -186,6 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--text", action="store_true", help="write the COLMAP text format")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     p.add_argument("--no-html", action="store_true", help="skip report.html and its figures (faster)")
+    p.add_argument("--no-outlier-tests", action="store_false", dest="outlier_tests", default=True,
+                   help="skip the redundancy numbers and outlier tests per image point (faster)")
     p.add_argument("--compare-colmap", action="store_true",
                    help="also adjust with COLMAP's rig bundle adjustment and report both side by side")
     p.set_defaults(func=cmd_refine)

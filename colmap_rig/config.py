@@ -119,6 +119,24 @@ class SolverOptions:
 
 
 @dataclass(frozen=True, kw_only=True)
+class StatisticsOptions:
+    """Opt-in statistics (stats/): per-observation redundancy numbers, outlier tests and rejection."""
+
+    outlier_tests: bool = False           # exact redundancy numbers and a χ²₂ test per image point
+    alpha: float = 0.001                  # significance of the test per image point
+    reject_outliers: float | None = None  # remove image points whose statistic exceeds this, re-adjust
+    max_rejection_rounds: int = 5
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"alpha={self.alpha} must be in (0, 1)")
+        if self.reject_outliers is not None and not self.reject_outliers > 0:
+            raise ValueError(f"reject_outliers={self.reject_outliers} must be > 0")
+        if self.max_rejection_rounds < 1:
+            raise ValueError(f"max_rejection_rounds={self.max_rejection_rounds} must be >= 1")
+
+
+@dataclass(frozen=True, kw_only=True)
 class RefineOptions:
     """Everything ``colmap_rig.refine`` and ``colmap-rig refine`` take."""
 
@@ -128,6 +146,7 @@ class RefineOptions:
     grouping: GroupingOptions = field(default_factory=GroupingOptions)
     averaging: AveragingOptions = field(default_factory=AveragingOptions)
     solver: SolverOptions = field(default_factory=SolverOptions)
+    statistics: StatisticsOptions = field(default_factory=StatisticsOptions)
     sensors: dict[str, SensorOptions] = field(default_factory=dict)
 
 

@@ -27,6 +27,7 @@ from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult, solve
 from colmap_rig.stats.covariance import covariance_report
 from colmap_rig.stats.network import network_report
+from colmap_rig.stats.outliers import outlier_report, outlier_table, point_tests, rejected_observations
 
 log = logging.getLogger(__name__)
 
@@ -116,7 +117,36 @@ class RefineOutcome:
 
 def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = None,
                  parsed_rig_config: list | None = None, progress=None) -> RefineOutcome:
-    """group → average → build → solve → figures."""
+    """group → average → build → solve → figures; with ``statistics.reject_outliers`` K, image points
+    whose test statistic exceeds K are removed and the block re-adjusted (at most
+    ``max_rejection_rounds`` times); ``statistics.outlier_tests`` adds the tests to the report."""
+    stats = options.statistics
+    removed: list[dict] = []
+    for round_ in range(stats.max_rejection_rounds + 1):
+        outcome = _adjust(scene, options, source=source, parsed_rig_config=parsed_rig_config, progress=progress)
+        if stats.reject_outliers is None or round_ == stats.max_rejection_rounds:
+            break
+        tests = point_tests(outcome, alpha=stats.alpha)
+        rows = rejected_observations(outcome, tests, stats.reject_outliers)
+        if rows.size == 0:
+            break
+        chosen = set(rows.tolist())
+        removed += [{"round": round_ + 1, **row} for row in outlier_table(outcome, tests, stats.reject_outliers)
+                    if int(outcome.problem.obs_index[row["observation"]]) in chosen]
+        keep = np.setdiff1d(np.arange(len(scene.obs_image)), rows)
+        log.info("round %d: removing %d image points with a test statistic above %g", round_ + 1, rows.size,
+                 stats.reject_outliers)
+        scene = scene.with_changes(obs_image=scene.obs_image[keep], obs_point=scene.obs_point[keep],
+                                   obs_keypoint=scene.obs_keypoint[keep], obs_xy=scene.obs_xy[keep])
+    if stats.outlier_tests or stats.reject_outliers is not None:
+        outcome.report["outliers"] = outlier_report(outcome, alpha=stats.alpha, threshold=stats.reject_outliers)
+        outcome.report["outliers"]["removed"] = removed
+    return outcome
+
+
+def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed_rig_config: list | None,
+            progress) -> RefineOutcome:
+    """One adjustment of ``scene`` with its report (no outlier rejection)."""
     t0 = time.perf_counter()
     grouped = group_scene(scene, options, source=source, parsed_rig_config=parsed_rig_config)
     t1 = time.perf_counter()

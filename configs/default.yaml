@@ -39,6 +39,12 @@ solver:                      # Levenberg–Marquardt, points eliminated by the S
                                  # small: one thread was faster even on an idle 2-core machine, and OpenBLAS
                                  # threads spin-waiting for busy cores made 5 Cholesky factorisations 8.4 s instead of 0.11 s
 
+statistics:                  # opt-in in the Python API; `colmap-rig refine` turns outlier_tests on
+  outlier_tests: false       # exact redundancy numbers and a χ²₂ test per image point (report.json outliers)
+  alpha: 0.001               # significance of that test
+  reject_outliers: null      # remove image points whose statistic exceeds this and re-adjust (CLI --reject-outliers K)
+  max_rejection_rounds: 5
+
 sensors: {}                  # per sensor, by name (rig-config prefix / pattern label) or "camera <id>":
 #  forward/:
 #    refine: rotation                       # both | rotation | translation | none

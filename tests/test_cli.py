@@ -147,3 +147,29 @@ def test_compare_prints_the_side_by_side_table(maltese_dir, tmp_path, capsys):
                  str(maltese_dir / "rig_config.json"), "--compare-colmap"]) == 0
     assert "compare_colmap" in json.loads((out / "report.json").read_text())
     assert 'id="compare"' in (out / "report.html").read_text()
+
+
+def test_reject_outliers_removes_injected_blunders_only(maltese_dir, tmp_path, capsys):
+    from colmap_rig.io.colmap_model import read_model, write_model
+
+    scene = read_model(maltese_dir / "model")
+    rng = np.random.default_rng(5)
+    bad = rng.choice(len(scene.obs_xy), 10, replace=False)
+    xy = scene.obs_xy.copy()
+    xy[bad] += rng.choice([-1.0, 1.0], (10, 2)) * 15.0                 # 15 px blunders in both coordinates
+    keypoints = [k.copy() for k in scene.keypoints]
+    for m in bad:
+        keypoints[scene.obs_image[m]][scene.obs_keypoint[m]] = xy[m]
+    write_model(scene.with_changes(obs_xy=xy, keypoints=tuple(keypoints)), tmp_path / "bad")
+    injected = {(scene.image_name[scene.obs_image[m]], int(scene.point_id[scene.obs_point[m]])) for m in bad}
+
+    out = tmp_path / "r"
+    assert main(["-q", "refine", str(tmp_path / "bad"), str(out), "--rig-config", str(maltese_dir / "rig_config.json"),
+                 "--reject-outliers", "30", "--no-html"]) == 0
+    assert "removed in" in capsys.readouterr().out
+    report = json.loads((out / "report.json").read_text())
+    removed = {(r["image_name"], r["point_id"]) for r in report["outliers"]["removed"]}
+    assert removed <= injected and len(removed) >= 6                  # blunders on two-ray points are untestable
+    assert report["outliers"]["num_flagged"] == 0
+    rs = report["outliers"]["redundancy_sum"]
+    assert abs(rs["total"] - rs["counted"]) < 1e-6 * rs["counted"]

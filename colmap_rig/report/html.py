@@ -171,6 +171,34 @@ def _timings(report: dict) -> str:
     return _table(["stage", "seconds"], rows) if rows else '<p class="note">no timings</p>'
 
 
+def _outliers(report: dict) -> str:
+    """The outlier-test section (empty when the tests were not run)."""
+    out = report.get("outliers")
+    if not out:
+        return ""
+    summary = _kv([
+        ("test", _e(out["definition"]), None),
+        ("α · threshold", _e(f"{out['alpha']:g} · {out['threshold']:.4g}"), None),
+        ("testable · flagged (σ0 · a priori)", _e(f"{out['num_testable']} of {out['num_observations']} · "
+                                                 f"{out['num_flagged']} · {out['num_flagged_apriori']}"), None),
+        ("Σ redundancy numbers · counted r", _e(f"{out['redundancy_sum']['total']:.2f} · "
+                                               f"{out['redundancy_sum']['counted']}"), None),
+        ("removed (re-adjusted)", _e(len(out.get("removed", []))), None)])
+
+    def rows(items):
+        return [[(_e(r.get("round", "")), True), (_e(r["image_name"]), False), (_e(r["point_id"]), True),
+                 (_e(_vec(r["residual_px"], "+.3f")), True), (_e(_fmt(r["statistic"], ".4g")), True),
+                 (_e(_fmt(r["p_value"], ".2e")), True), (_e(_vec(r["redundancy_numbers"], ".3f")), True)]
+                for r in items]
+    header = ["round", "image", "point", "residual [px]", "statistic", "p-value", "redundancy numbers"]
+    parts = ['<h2 id="outliers">Outlier tests</h2>', summary]
+    if out.get("removed"):
+        parts += ["<h3>Removed</h3>", _table(header, rows(out["removed"][:200]))]
+    parts += ["<h3>Largest statistics above the threshold (after the adjustment)</h3>",
+              _table(header, rows(out["rows"])) if out["rows"] else '<p class="note">none</p>']
+    return "".join(parts)
+
+
 def _compare(report: dict) -> str:
     """The side-by-side section of ``refine --compare-colmap`` (empty without it)."""
     doc = report.get("compare_colmap")
@@ -385,6 +413,7 @@ def render_report_html(outcome, *, title: str | None = None) -> str:
         '<h2 id="sensors">Sensors (adjusted relative orientations)</h2>', _sensors(report),
         '<h2 id="grouping">Grouping</h2>', _grouping(report),
         '<h2 id="averaging">Averaging of the initial relative orientations</h2>', _averaging(report),
+        _outliers(report),
         _compare(report),
         '<h2 id="figures">Figures</h2>', figs,
         "</body></html>\n",

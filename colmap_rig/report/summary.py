@@ -78,6 +78,12 @@ def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
     bc = report.get("behind_camera", {})
     if bc.get("initial") or bc.get("final"):
         lines.append(f"observations behind their camera: {bc['initial']} at start, {bc['final']} at the end")
+    out = report.get("outliers")
+    if out:
+        lines.append(f"outlier test per image point (χ²₂, α = {out['alpha']:g}, threshold {out['threshold']:.3g}): "
+                     f"{out['num_flagged']} of {out['num_testable']} testable flagged"
+                     + (f"; {len(out['removed'])} removed in {max(r['round'] for r in out['removed'])} rounds"
+                        if out.get("removed") else ""))
     header = ["sensor", "rig", "ref", "obs", "rms [px]", "angle [deg]", "lever arm (x y z)", 'σ rot. x y z ["]',
               "σ lever arm x y z"]
     if truth_errors is not None:
