@@ -153,6 +153,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from colmap_rig import pipeline
+
+    pipeline.regenerate_report(args.output_dir, args.out, overwrite=args.overwrite)
+    print(f"wrote {args.out} (report.json, report.html)")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from colmap_rig import demo
 
@@ -201,6 +209,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_adjustment(p)
     p.add_argument("--json", action="store_true", help="print only the JSON document on stdout")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("report", help="draw report.html again from what refine saved (no adjustment)")
+    p.add_argument("output_dir", type=Path, help="a colmap-rig refine output folder")
+    p.add_argument("--out", type=Path, required=True, help="new folder for report.json and report.html")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("demo", help="simulate the Maltese-cross block, refine it and compare with the truth")
     p.add_argument("out", type=Path, nargs="?", default=Path("colmap-rig-demo"),

@@ -20,6 +20,8 @@ from colmap_rig.io.grouping_sources import read_grouping_sources
 from colmap_rig.io.output import output_folder
 from colmap_rig.problem import Problem, build_problem
 from colmap_rig.jsonio import write_json
+from colmap_rig.errors import InputError
+from colmap_rig.report.figure_data import figure_data, load_figure_data, save_figure_data
 from colmap_rig.report.html import write_report_html
 from colmap_rig.report.refine_report import refine_report
 from colmap_rig.scene.grouping import Grouping, group_images
@@ -204,9 +206,34 @@ def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: b
         rs = outcome.rig_scene
         rig_config.write_rig_config(tmp / "rig_config.json", rs.layout, rs.cameras, rs.sensor_from_rig)
         write_json(tmp / "report.json", outcome.report)
+        data = figure_data(outcome)
+        save_figure_data(tmp / REPORT_DATA, data)
         if html:
-            write_report_html(tmp / "report.html", outcome)
+            write_report_html(tmp / "report.html", outcome.report, data)
     return outcome
+
+
+REPORT_DATA = "report_data.npz"   # the arrays report.html is drawn from, beside report.json
+
+
+def regenerate_report(output: Path, out: Path, *, overwrite: bool = False) -> dict:
+    """``colmap-rig report``: draw report.html again into a new folder from what ``refine`` saved in
+    ``output`` (report.json and report_data.npz), without adjusting anything."""
+    import json
+
+    source = Path(output) / "report.json"
+    try:
+        report = json.loads(source.read_text())
+    except OSError as exc:
+        raise InputError(source, f"cannot read: {exc.strerror} (is {output} a colmap-rig refine output?)") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(source, f"not JSON: {exc.msg} at line {exc.lineno}") from None
+    data = load_figure_data(Path(output) / REPORT_DATA)
+    with output_folder(out, overwrite=overwrite, inputs=[Path(output)]) as tmp:
+        write_json(tmp / "report.json", report)
+        save_figure_data(tmp / REPORT_DATA, data)
+        write_report_html(tmp / "report.html", report, data)
+    return report
 
 
 def _counts(scene: Scene) -> dict:

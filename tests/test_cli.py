@@ -173,3 +173,18 @@ def test_reject_outliers_removes_injected_blunders_only(maltese_dir, tmp_path, c
     assert report["outliers"]["num_flagged"] == 0
     rs = report["outliers"]["redundancy_sum"]
     assert abs(rs["total"] - rs["counted"]) < 1e-6 * rs["counted"]
+
+
+def test_report_is_drawn_again_from_the_saved_state(maltese_dir, tmp_path, capsys):
+    out, again = tmp_path / "r", tmp_path / "again"
+    assert main(["-q", "refine", str(maltese_dir / "model"), str(out), "--rig-config",
+                 str(maltese_dir / "rig_config.json"), "--no-outlier-tests"]) == 0
+    assert main(["-q", "report", str(out), "--out", str(again)]) == 0
+    assert json.loads((again / "report.json").read_text()) == json.loads((out / "report.json").read_text())
+    first, second = (out / "report.html").read_text(), (again / "report.html").read_text()
+    assert second.count("<img") == first.count("<img") == 6
+    assert first.split('<h2 id="figures">')[0] == second.split('<h2 id="figures">')[0]   # same tables
+    capsys.readouterr()
+    assert main(["-q", "report", str(maltese_dir / "model"), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "report.json" in err[0]

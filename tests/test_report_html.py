@@ -17,6 +17,7 @@ import pytest
 from colmap_rig.config import GroupingOptions, RefineOptions
 from colmap_rig.pipeline import refine_scene
 from colmap_rig.report import figures
+from colmap_rig.report.figure_data import figure_data
 from colmap_rig.report.html import render_report_html, write_report_html
 from colmap_rig.simulate.maltese import maltese_block
 
@@ -47,7 +48,7 @@ def outcome(block):
 @pytest.fixture(scope="module")
 def page(outcome, block, tmp_path_factory):
     path = tmp_path_factory.mktemp("report") / "report.html"
-    write_report_html(path, outcome, title="block <A&B>")
+    write_report_html(path, outcome.report, figure_data(outcome), title="block <A&B>")
     return path.read_text(encoding="utf-8")
 
 
@@ -109,8 +110,7 @@ def test_text_is_escaped_and_warnings_shown(page, outcome):
                           "converged": False}
     rep["behind_camera"] = {"initial": 3, "final": 1}
     rep["grouping"] = {**rep["grouping"], "unmatched_images": ["odd<1>.jpg"]}
-    bad = dataclasses.replace(outcome, report=rep, input_scene=None)
-    text = render_report_html(bad)
+    text = render_report_html(rep, figure_data(dataclasses.replace(outcome, input_scene=None)))
     warnings = re.search(r'<div class="warn" id="warnings">(.*?)</div>', text, re.S).group(1)
     assert "did not converge" in warnings and "stopped after 4 &lt;iterations&gt;" in warnings
     assert "3 at the start" in warnings and "1 at the end" in warnings

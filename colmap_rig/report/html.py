@@ -11,9 +11,8 @@ import logging
 import math
 from pathlib import Path
 
-import numpy as np
-
 from colmap_rig.report import figures
+from colmap_rig.report.figure_data import FigureData
 from colmap_rig.report.summary import compare_rows
 
 log = logging.getLogger(__name__)
@@ -318,35 +317,23 @@ def _averaging(report: dict) -> str:
 # ---------------------------------------------------------------- figures
 
 
-def _figure_data(outcome) -> list[tuple[str, str, bytes | None, str]]:
+def _figure_data(report: dict, data: FigureData) -> list[tuple[str, str, bytes | None, str]]:
     """(element id, heading, PNG or None, caption) per figure."""
-    rs = outcome.rig_scene
-    lay = rs.layout
-    problem = outcome.problem
-    report = outcome.report
-    names = list(lay.sensor_name)
-    image_r, _ = problem.residuals(outcome.solution.state)
-    v_px = -image_r * problem.obs_sigma_px[:, None]
-    obs_sensor = lay.image_sensor[problem.obs_image]
-    size = np.stack([rs.cameras.width, rs.cameras.height], axis=1)[lay.sensor_camera]
+    names = list(data.sensor_name)
     units = (report.get("averaging") or {}).get("units", "model")
     out = [
         ("fig-residual-histograms", "Residual histograms per sensor",
-         figures.residual_histograms(v_px, obs_sensor, names, report.get("sigma0_px")),
+         figures.residual_histograms(data.v_px, data.obs_sensor, names, report.get("sigma0_px")),
          "Final residuals v = measured − projected [px], x and y, with the normal density N(0, σ0_px) scaled to "
          "each sensor's count; values beyond the range are gathered in the end bins."),
         ("fig-residual-vectors", "Residual vectors over the image plane",
-         figures.residual_vectors(problem.obs_xy, v_px, obs_sensor, names, size),
+         figures.residual_vectors(data.obs_xy, data.v_px, data.obs_sensor, names, data.sensor_size),
          "Final residual vectors at the measured points, exaggerated by the stated factor (image y down); "
          "large sensors are shown as mean vectors per grid cell."),
     ]
-    input_scene = outcome.input_scene
-    if input_scene is not None:
-        if input_scene.num_images != rs.num_images:
-            raise ValueError(f"input_scene has {input_scene.num_images} images but the outcome {rs.num_images}")
-        sensor, _, rot, ctr = figures.exposure_offsets(input_scene.cam_from_world(), input_scene.image_posed, lay,
-                                                       rs.sensor_from_rig, scale=outcome.grouped.averaging.scale)
-        png = figures.orientation_offsets(sensor, rot, ctr, names, lay.sensor_is_ref, units=units)
+    if data.has_offsets:
+        png = figures.orientation_offsets(data.offset_sensor, data.offset_rotation_arcsec, data.offset_centre,
+                                          names, data.sensor_is_ref, units=units)
         caption = ("Per exposure, the relative orientation implied by the initial (unconstrained) images, "
                    "cam_from_world(sensor) ∘ cam_from_world(reference)⁻¹ — what averaging saw — minus the adjusted "
                    "sensor_from_rig: rotation vector of R_implied·R_adjustedᵀ [arcsec] and projection-centre "
@@ -355,8 +342,8 @@ def _figure_data(outcome) -> list[tuple[str, str, bytes | None, str]]:
         png, caption = None, "Not drawn: the input scene was not passed to the report."
     out.append(("fig-orientation-offsets", "Per-exposure relative-orientation offsets", png, caption))
     out.append(("fig-matches-matrix", "Matches distribution",
-                figures.matches_matrix(rs.obs_image, rs.obs_point, lay.image_sensor, lay.image_frame, names,
-                                       len(rs.point_id)),
+                figures.matches_matrix(data.scene_obs_image, data.scene_obs_point, data.image_sensor,
+                                       data.image_frame, names, data.num_points),
                 "Cell (i, j): number of points observed in both images i and j (log colour, white = none); "
                 "images sorted by sensor then exposure, sensor boundaries in red (paper 000 Figs. 4 and 11)."))
     out.append(("fig-network", "Network geometry",
@@ -365,7 +352,7 @@ def _figure_data(outcome) -> list[tuple[str, str, bytes | None, str]]:
                 "a few degrees are poorly determined in depth); the fraction of an 8 × 8 grid over each image "
                 "that holds an observation, mean and minimum per sensor."))
     out.append(("fig-cost-history", "Cost per LM iteration",
-                figures.cost_history(outcome.solution.summary.cost_history),
+                figures.cost_history(data.cost_history),
                 "Cost ½Σρ(‖r‖²) + ½‖r_prior‖² of the whitened residuals at the start and after every accepted "
                 "step."))
     return out
@@ -384,13 +371,10 @@ def _figures_html(items) -> str:
 # ---------------------------------------------------------------- page
 
 
-def render_report_html(outcome, *, title: str | None = None) -> str:
-    """The report page of a ``pipeline.RefineOutcome`` as one self-contained HTML string.
-
-    The per-exposure relative-orientation offsets come from ``outcome.input_scene`` (the images'
-    own poses, as the averaging saw them); when it is None that figure is left out (noted).
-    """
-    report = outcome.report
+def render_report_html(report: dict, data: FigureData, *, title: str | None = None) -> str:
+    """The report page of an adjustment as one self-contained HTML string, from its report dict and
+    the arrays its figures are drawn from (``figure_data.figure_data(outcome)`` or a saved
+    report_data.npz)."""
     title = title or f"colmap-rig adjustment report ({report['mode']})"
     warnings = _warnings(report)
     warn_html = ('<div class="warn" id="warnings"><strong>Warnings</strong><ul>'
@@ -399,7 +383,7 @@ def render_report_html(outcome, *, title: str | None = None) -> str:
     sub = (f"σ0 {_fmt(report['sigma0'], '.4f')} · RMSRE {_fmt(report['initial_rmsre_px'], '.4f')} → "
            f"{_fmt(report['rmsre_px'], '.4f')} px · {report['iterations']} iterations · "
            f"{report['termination']['status']}")
-    figs = _figures_html(_figure_data(outcome))
+    figs = _figures_html(_figure_data(report, data))
     log.debug("report page rendered with %d warnings", len(warnings))
     return "".join([
         '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">',
@@ -420,6 +404,6 @@ def render_report_html(outcome, *, title: str | None = None) -> str:
     ])
 
 
-def write_report_html(path: Path, outcome, *, title: str | None = None) -> None:
+def write_report_html(path: Path, report: dict, data: FigureData, *, title: str | None = None) -> None:
     """Write :func:`render_report_html` to ``path`` (UTF-8)."""
-    Path(path).write_text(render_report_html(outcome, title=title), encoding="utf-8")
+    Path(path).write_text(render_report_html(report, data, title=title), encoding="utf-8")
