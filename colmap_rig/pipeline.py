@@ -14,13 +14,13 @@ from pathlib import Path
 import numpy as np
 
 from colmap_rig.config import Mode, RefineOptions
+from colmap_rig.errors import InputError
 from colmap_rig.geometry.averaging import AveragingResult, average_rig
 from colmap_rig.io import colmap_model, rig_config
 from colmap_rig.io.grouping_sources import read_grouping_sources
 from colmap_rig.io.output import output_folder
-from colmap_rig.problem import Problem, build_problem
 from colmap_rig.jsonio import write_json
-from colmap_rig.errors import InputError
+from colmap_rig.problem import Problem, build_problem
 from colmap_rig.report.figure_data import figure_data, load_figure_data, save_figure_data
 from colmap_rig.report.html import write_report_html
 from colmap_rig.report.refine_report import refine_report
