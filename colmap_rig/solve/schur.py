@@ -157,6 +157,13 @@ class _BlockType:
     stack_columns: np.ndarray  # (K,) columns of the instances with free dofs, K = k·#free (dense types)
     stack_index: np.ndarray   # (E, k) flat index into a (Pe, K) stack of each entry's rows (dense types)
 
+    @property
+    def free_dofs(self) -> tuple[np.ndarray, np.ndarray]:
+        """(F,) indices of the free dofs among the B·k rows of this type, and (F,) their columns in S."""
+        flat = self.columns.ravel()
+        free = np.flatnonzero(flat >= 0)
+        return free, flat[free]
+
 
 @dataclass(frozen=True)
 class _UTerm:
@@ -390,7 +397,10 @@ class ReducedSystem:
                     blocks = (self.W[b2] @ YT[b1].reshape(3 * Pe, -1)).T
                 else:
                     R = self.W[b1] @ YT[b2]
-                    yield st.bsr_placement(b1, b2, R), R.data
+                    if b1 == b2:            # a symmetric block of S: placed by the caller (see reduce)
+                        yield None, (b1, R)
+                    else:
+                        yield st.bsr_placement(b1, b2, R), R.data
                     continue
                 yield st.pair_placements[(b1, b2)], blocks
 
@@ -412,6 +422,9 @@ class ReducedSystem:
         if sparse:
             rows, cols, vals = [st.u_rows, np.arange(n)], [st.u_cols, np.arange(n)], [self.U_vals, lam * self.D_columns]
             for placement, blocks in self._pair_terms(v_inv):
+                if placement is None:
+                    b, R = blocks
+                    placement, blocks = st.bsr_placement(b, b, R), R.data
                 rows.append(placement.rows)
                 cols.append(placement.cols)
                 vals.append(-np.ravel(blocks)[placement.sel])
@@ -425,6 +438,15 @@ class ReducedSystem:
             S_flat = S.reshape(-1)
             S_flat[st.u_pos] = self.U_vals
             for placement, blocks in self._pair_terms(v_inv):
+                if placement is None:      # W_b V⁻¹ W_bᵀ of one block type, densified: no index arrays
+                    b, R = blocks
+                    free, target = st.types[b].free_dofs
+                    term = R.toarray()[np.ix_(free, free)]
+                    if target.size and np.array_equal(target, np.arange(target[0], target[0] + target.size)):
+                        S[target[0]:target[0] + target.size, target[0]:target[0] + target.size] -= term
+                    else:
+                        S[np.ix_(target, target)] -= term
+                    continue
                 S_flat[placement.rows * n + placement.cols] -= np.ravel(blocks)[placement.sel]
             S_flat[:: n + 1] += lam * self.D_columns
             if self.prior_columns.size:
