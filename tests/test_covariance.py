@@ -227,3 +227,34 @@ def test_monte_carlo_errors_match_the_covariance(script, block):
     unscaled = result["sensor_cov"][:, s] / result["sigma0"][:, None, None] ** 2
     ratio, _ = script.pooled_ratio(result["sensor_error"][:, s, :3], unscaled[:, :3, :3])
     assert 0.15 < ratio < 0.4
+
+
+def test_inner_constraint_centres_do_not_depend_on_the_gauge():
+    from colmap_rig.config import Gauge, GroupingOptions
+    from colmap_rig.geometry.similarity import fit_similarity
+    from colmap_rig.pipeline import refine_scene
+    from colmap_rig.simulate.maltese import maltese_block
+    from colmap_rig.stats.covariance import exposure_centres_inner_constraint, lever_arm_jacobian, joint_covariance
+
+    grouping = GroupingOptions(frame_pattern=r"(?P<sensor>[a-z]+/)(?P<frame>.*)", ref_sensor="nadir/")
+    block = maltese_block(noise_px=0.5, seed=2, num_strips=2, exposures_per_strip=5)
+    traces, centres, gauge_traces = {}, {}, {}
+    for gauge in (Gauge.FARTHEST, Gauge.COLMAP):
+        outcome = refine_scene(block.observed, RefineOptions(grouping=grouping, gauge=gauge))
+        frames, cov = exposure_centres_inner_constraint(outcome)
+        assert cov.shape == (len(frames), 3, 3) and len(frames) == 10
+        pose = outcome.solution.state.rig_from_world[frames]
+        centres[gauge] = pose.target_origin_in_source()
+        traces[gauge] = np.trace(cov, axis1=1, axis2=2).sum()
+        # the gauge datum's own centre covariance has a larger trace (the minimum-trace property)
+        K = len(frames)
+        joint = joint_covariance(outcome.problem, outcome.solution, outcome.problem.frame_columns[frames],
+                                 outcome.report["sigma0"]).reshape(K, 6, K, 6)
+        J = lever_arm_jacobian(pose)
+        gauge_traces[gauge] = np.einsum("iab,ibic,iac->", J, joint, J)
+        assert traces[gauge] < gauge_traces[gauge]
+    # the two gauges hold different exposures: their gauge-datum covariances differ, the inner-constraint
+    # ones agree once the free network's scale between the two solutions is accounted for
+    scale = fit_similarity(centres[Gauge.COLMAP], centres[Gauge.FARTHEST]).scale
+    assert abs(traces[Gauge.FARTHEST] / (scale ** 2 * traces[Gauge.COLMAP]) - 1) < 1e-6
+    assert abs(gauge_traces[Gauge.FARTHEST] / (scale ** 2 * gauge_traces[Gauge.COLMAP]) - 1) > 1e-3

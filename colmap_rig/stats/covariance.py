@@ -96,6 +96,61 @@ def block_covariance(problem: Problem, solution: SolveResult, columns: np.ndarra
     return out
 
 
+def joint_covariance(problem: Problem, solution: SolveResult, columns: np.ndarray, sigma0: float) -> np.ndarray:
+    """σ0² · S⁻¹ over *all* the dofs of ``columns`` (K,6) jointly -> (6K, 6K), cross terms included;
+    0 rows/columns for held dofs, NaN when S was singular or σ0 is not finite."""
+    columns = np.asarray(columns, dtype=np.int64)
+    if columns.ndim != 2 or columns.shape[1] != 6:
+        raise ValueError(f"{columns.shape=} but expected (K,6)")
+    flat = columns.ravel()
+    out = np.zeros((flat.size, flat.size))
+    if solution.factorization is None or not np.isfinite(sigma0):
+        return np.full_like(out, np.nan)
+    free = np.flatnonzero(flat >= 0)
+    unit = np.zeros((problem.num_columns, free.size))
+    unit[flat[free], np.arange(free.size)] = 1.0
+    X = np.asarray(solution.factorization.solve(unit))[flat[free]]          # (F, F) of S⁻¹
+    out[np.ix_(free, free)] = sigma0 ** 2 * 0.5 * (X + X.T)
+    return out
+
+
+MAX_INNER_CONSTRAINT_EXPOSURES = 600   # the joint (6K)² covariance: 600 exposures ≈ 100 MB
+
+
+def exposure_centres_inner_constraint(outcome: Adjusted, *, sigma0: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Covariance of the projection centres of the observed exposures in the inner-constraint
+    (minimum-trace) datum of the free network: (frames (K,), covariance (K, 3, 3)).
+
+    The gauge-datum covariance of the centres c = −Rᵀt (σ0²·S⁻¹ propagated, cross terms included) is
+    S-transformed, Σ_ic = P Σ Pᵀ with P = I − G (GᵀG)⁻¹ Gᵀ, G (3K × d) the datum's null space acting on
+    the centres: translation [I], rotation [−[c]×] and, when the scale is free (d = 7), scale [c].
+    Unlike the gauge datum it does not depend on which exposure the gauge held. Problem frames are
+    exposures (images in unconstrained mode); a block whose datum control or priors define (d = 0)
+    has no null space and returns the gauge-datum covariance.
+    """
+    problem, solution = outcome.problem, outcome.solution
+    s0 = _sigma0(outcome, sigma0)
+    frames = np.unique(problem.obs_frame)
+    pose = solution.state.rig_from_world[frames]
+    K = len(frames)
+    cov = joint_covariance(problem, solution, problem.frame_columns[frames], s0).reshape(K, 6, K, 6)
+    J = lever_arm_jacobian(pose)                                          # (K, 3, 6): ∂c/∂[δθ, δt], c = −Rᵀt
+    sigma_c = np.einsum("iab,ibjc,jdc->iajd", J, cov, J, optimize=True).reshape(3 * K, 3 * K)
+    for_rows = np.arange(K)
+    d = int(problem.counts["datum_defect"])
+    if d > 0:
+        c = pose.target_origin_in_source()
+        c = c - c.mean(axis=0)                                     # better conditioned; same column space
+        G = [np.tile(np.eye(3), (K, 1)), -so3.hat(c).reshape(3 * K, 3)]
+        if d >= 7:
+            G.append(c.reshape(3 * K, 1))
+        G = np.hstack(G)
+        Pm = np.eye(3 * K) - G @ np.linalg.solve(G.T @ G, G.T)
+        sigma_c = Pm @ sigma_c @ Pm.T
+    blocks = sigma_c.reshape(K, 3, K, 3)[for_rows, :, for_rows, :]
+    return frames, 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
+
+
 def held_dofs(outcome: Adjusted) -> np.ndarray:
     """(S,6) bool: dofs of each sensor's sensor_from_rig not adjusted (S sensors of ``rig_scene``)."""
     S = outcome.rig_scene.layout.num_sensors
@@ -209,6 +264,16 @@ def covariance_report(outcome: Adjusted, *, correlation_threshold: float = 0.95)
             "high_correlations": [{"dofs": [DOF_NAMES[upper_i[k]], DOF_NAMES[upper_j[k]]], "rho": float(r[k])}
                                   for k in high],
         })
+    if len(np.unique(outcome.problem.obs_frame)) <= MAX_INNER_CONSTRAINT_EXPOSURES:
+        frames, centre_cov = exposure_centres_inner_constraint(outcome)
+        names = outcome.rig_scene.layout.frame_name if Mode(outcome.problem.mode) != Mode.UNCONSTRAINED \
+            else outcome.rig_scene.image_name
+        std = np.sqrt(np.maximum(np.einsum("kii->ki", centre_cov), 0.0))
+        exposures = {"datum": "inner constraint (minimum trace) over the projection centres of these exposures",
+                     "centre_std": [{"name": names[f], "std": std[k].tolist()} for k, f in enumerate(frames)]}
+    else:
+        exposures = {"datum": None, "centre_std": [],
+                     "note": f"more than {MAX_INNER_CONSTRAINT_EXPOSURES} exposures: not computed"}
     flagged = sum(len(e["high_correlations"]) for e in sensors)
     if flagged:
         logger.info("%d sensor_from_rig dof pairs correlated beyond |rho| > %g", flagged, correlation_threshold)
@@ -222,6 +287,7 @@ def covariance_report(outcome: Adjusted, *, correlation_threshold: float = 0.95)
         "dofs": list(DOF_NAMES),
         "correlation_threshold": correlation_threshold,
         "sensors": sensors,
+        "exposures": exposures,
     }
 
 
