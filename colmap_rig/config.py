@@ -1,7 +1,8 @@
 """Options of every stage as frozen kw_only dataclasses, and strict YAML loading.
 
 One sectioned YAML schema (``configs/default.yaml`` documents it): ``grouping``, ``averaging``,
-``solver``, ``sensors``. Unknown and duplicate keys are errors naming the key and the file;
+``solver``, ``statistics``, ``sensors``, ``cameras`` (self-calibration), and the control and
+navigation files (``control_points``, ``check_points``, ``marks``, ``exposure_priors``). Unknown and duplicate keys are errors naming the key and the file;
 relative paths are relative to the YAML file.
 """
 
@@ -85,6 +86,69 @@ class SensorOptions:
     prior_translation_sigma: tuple[float, float, float] | None = None    # model units
 
 
+class CameraModelKind(enum.StrEnum):
+    """How a camera is modelled in the adjustment (docs/camera_models.md)."""
+
+    COLMAP = "colmap"                    # the COLMAP model of the camera in the input model
+    PHOTOGRAMMETRIC = "photogrammetric"  # Brown correction of the measurement (DBAT backward formulation)
+    COMPUTER_VISION = "computer_vision"  # Brown distortion of the ideal projection (forward formulation)
+
+
+class Affinity(enum.StrEnum):
+    NONE = "none"
+    BEFORE_DISTORTION = "before_distortion"   # DBAT model 3
+    AFTER_DISTORTION = "after_distortion"     # DBAT model 4
+
+
+@dataclass(frozen=True, kw_only=True)
+class ImageVariantOptions:
+    """Image-variant intrinsics: the block value plus one delta per group with a zero-mean prior."""
+
+    params: tuple[str, ...]                  # refine groups that vary (e.g. focal, principal_point)
+    groups: str = "image"                    # "image" (one group per image) or a regex whose named group
+                                             # `group` (or whole match) on the image name labels the group
+    group_file: Path | None = None           # CSV image_name,group (instead of `groups`)
+    prior_sigma: dict[str, float] = field(default_factory=dict)   # σ of the deltas, by group with unit
+
+    def __post_init__(self) -> None:
+        if not self.params:
+            raise ValueError("image_variant.params is empty")
+        if self.group_file is not None and self.groups != "image":
+            raise ValueError("give image_variant.groups or image_variant.group_file, not both")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CameraOptions:
+    """Self-calibration of one camera (by COLMAP camera id) or of ``all``."""
+
+    camera_id: int | str                     # a COLMAP camera id, or "all"
+    model: CameraModelKind = CameraModelKind.COLMAP
+    pixel_size_mm: float | None = None       # or sensor_size_mm: [w, h] (pixel size = w / image width)
+    sensor_size_mm: tuple[float, float] | None = None
+    radial: int = 3                          # K terms (photogrammetric / computer_vision)
+    tangential: int = 2                      # 0 or 2 (P1, P2)
+    affinity: Affinity = Affinity.NONE
+    values: dict[str, float] = field(default_factory=dict)    # starting values, e.g. {focal_mm: 7.5}
+    priors: dict[str, tuple[float, float]] = field(default_factory=dict)  # value and σ, e.g. {focal_mm: [7.457, 0.002]}
+    refine: tuple[str, ...] = ()             # free parameter groups (focal, principal_point, radial, ...)
+    image_variant: ImageVariantOptions | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.camera_id, str) and self.camera_id != "all":
+            raise ValueError(f"camera_id {self.camera_id!r} must be a camera id or 'all'")
+        if self.pixel_size_mm is not None and self.sensor_size_mm is not None:
+            raise ValueError("give pixel_size_mm or sensor_size_mm, not both")
+        if self.model != CameraModelKind.COLMAP and self.pixel_size_mm is None and self.sensor_size_mm is None:
+            raise ValueError(f"model {self.model}: pixel_size_mm or sensor_size_mm is required")
+        if not 0 <= self.radial <= 3:
+            raise ValueError(f"radial={self.radial} must be 0..3")
+        if self.tangential not in (0, 2):
+            raise ValueError(f"tangential={self.tangential} must be 0 or 2")
+        for name, (_, sigma) in self.priors.items():
+            if not sigma > 0:
+                raise ValueError(f"priors.{name}: σ={sigma} must be > 0")
+
+
 @dataclass(frozen=True, kw_only=True)
 class SolverOptions:
     """Levenberg–Marquardt with Schur complement (solve/lm.py)."""
@@ -148,6 +212,22 @@ class RefineOptions:
     solver: SolverOptions = field(default_factory=SolverOptions)
     statistics: StatisticsOptions = field(default_factory=StatisticsOptions)
     sensors: dict[str, SensorOptions] = field(default_factory=dict)
+    cameras: tuple[CameraOptions, ...] = ()
+    control_points: Path | None = None     # CSV point3D_id|name,x,y,z,sx,sy,sz (σ 0 fixed, empty: axis free)
+    check_points: Path | None = None       # same format, reported after the adjustment, not used in it
+    marks: Path | None = None              # CSV image_name,point_name,u,v[,sigma_px] of named points
+    exposure_priors: Path | None = None    # CSV image_name,x,y,z,sx,sy,sz (GNSS antenna positions)
+    database: Path | None = None           # COLMAP database whose pose priors are exposure priors
+    antenna_lever_arm: tuple[float, float, float] = (0.0, 0.0, 0.0)   # antenna in the rig frame, control units
+
+    def __post_init__(self) -> None:
+        if self.exposure_priors is not None and self.database is not None:
+            raise ValueError("give exposure_priors or database, not both")
+        ids = [c.camera_id for c in self.cameras]
+        if "all" in ids and len(ids) > 1:
+            raise ValueError("cameras: 'all' must be the only entry")
+        if len(set(ids)) != len(ids):
+            raise ValueError("cameras: a camera_id appears twice")
 
 
 # ---------------------------------------------------------------- strict YAML loading
@@ -187,14 +267,21 @@ def _convert(value, hint, where: str, path: Path, base: Path):
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        (inner,) = [a for a in args if a is not type(None)]
-        return _convert(value, inner, where, path, base)
+        inner = [a for a in args if a is not type(None)]
+        for candidate in inner[:-1]:       # e.g. int | str: the first type the value is
+            if isinstance(value, candidate) and not isinstance(value, bool):
+                return value
+        return _convert(value, inner[-1], where, path, base)
     if dataclasses.is_dataclass(hint):
         return _build(hint, value, where, path, base)
     if origin is dict:
         if not isinstance(value, dict):
             raise InputError(path, f"{where} must be a mapping")
         return {str(k): _convert(v, args[1], f"{where}.{k}", path, base) for k, v in value.items()}
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        if not isinstance(value, (list, tuple)):
+            raise InputError(path, f"{where} must be a list")
+        return tuple(_convert(v, args[0], f"{where}[{i}]", path, base) for i, v in enumerate(value))
     if origin is tuple:
         if not isinstance(value, (list, tuple)) or len(value) != len(args):
             raise InputError(path, f"{where} must be a list of {len(args)} values")

@@ -51,3 +51,23 @@ sensors: {}                  # per sensor, by name (rig-config prefix / pattern 
 #    image_sigma_px: 0.7                    # overrides the global σ for this sensor
 #    prior_rotation_sigma_deg: [0.01, 0.01, 0.01]   # soft rig constraint about the initial value
 #    prior_translation_sigma: [0.005, 0.005, 0.005] # model units
+
+cameras: []                  # self-calibration, one entry per COLMAP camera id (or one entry `camera_id: all`):
+#  - camera_id: 1
+#    model: photogrammetric       # colmap (the model in the file) | photogrammetric (DBAT backward) | computer_vision
+#    pixel_size_mm: 0.0031911     # or sensor_size_mm: [w, h]; required unless model: colmap
+#    radial: 3                    # number of K terms (0..3)
+#    tangential: 2                # P1, P2 (0 or 2)
+#    affinity: before_distortion  # none | before_distortion (DBAT model 3) | after_distortion (model 4)
+#    values: {focal_mm: 7.5}      # starting values (a calibration certificate); the rest from the COLMAP camera
+#    priors: {focal_mm: [7.457, 0.002]}   # value and σ; intrinsics priors count as observations
+#    refine: [focal, principal_point, radial, tangential, b1]   # COLMAP models: also any parameter name (k1, ...)
+#    image_variant: {params: [focal, principal_point], groups: image, prior_sigma: {focal_mm: 0.01, principal_point_mm: 0.01}}
+#                                 # groups: image | a regex on image names (named group `group`); or group_file: CSV image_name,group
+
+control_points: null         # CSV: point3D_id or name, x,y,z,sx,sy,sz — σ 0 fixed, σ > 0 weighted, empty = axis free
+check_points: null           # same format: not used in the adjustment, reported after it
+marks: null                  # CSV image_name,point_name,u,v[,sigma_px]: image measurements of named points
+exposure_priors: null        # CSV image_name,x,y,z,sx,sy,sz: GNSS antenna positions per image / exposure
+database: null               # COLMAP database: its pose priors as exposure priors (instead of exposure_priors)
+antenna_lever_arm: [0.0, 0.0, 0.0]   # GNSS antenna in the rig frame, control units

@@ -85,7 +85,7 @@ def dense_jacobian(lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarr
         p = pcol[lin.obs_point[m]]
         if p >= 0:
             J[2 * m:2 * m + 2, n + 3 * p:n + 3 * p + 3] = lin.point_jacobian[m]
-    J[2 * M:, :n] = lin.prior_jacobian
+    J[2 * M:, :n] = lin.prior_jacobian.toarray()
     r = np.concatenate([lin.residual.ravel(), lin.prior_residual])
     return J, r, free
 

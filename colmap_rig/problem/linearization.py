@@ -7,9 +7,10 @@ minimises ½‖r‖² (with IRLS weights for a robust loss) and never sees the p
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -29,7 +30,9 @@ class CameraBlock:
 class Linearization:
     """All residuals and Jacobians at the current state.
 
-    M image observations of P points; Q prior rows (priors touch camera-side unknowns only);
+    M image observations of P points; Q prior rows on camera-side unknowns; K control-point rows
+    on points (3 whitened components each, ∂r/∂X = diag(point_prior_inv_sigma)); point axes held at
+    their control value (σ = 0) are not unknowns: their point-Jacobian columns are zero.
     ``num_columns`` unknowns in the reduced (camera-side) system.
     """
 
@@ -39,8 +42,12 @@ class Linearization:
     point_free: np.ndarray                # (P,) bool, False for points held constant
     camera_blocks: tuple[CameraBlock, ...]
     prior_residual: np.ndarray            # (Q,) whitened prior residuals
-    prior_jacobian: np.ndarray            # (Q, num_columns) dense ∂r_prior/∂x
+    prior_jacobian: sp.csr_matrix         # (Q, num_columns) sparse ∂r_prior/∂x
     num_columns: int
+    point_prior_point: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))   # (K,)
+    point_prior_residual: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))     # (K,3) whitened
+    point_prior_inv_sigma: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))    # (K,3)
+    point_axis_held: np.ndarray | None = None   # (P,3) bool, None: no held axis
 
     def __post_init__(self) -> None:
         M = self.residual.shape[0]
@@ -51,5 +58,15 @@ class Linearization:
         for block in self.camera_blocks:
             if block.jacobian.shape[:2] != (M, 2) or block.obs_block.shape != (M,):
                 raise ValueError(f"camera block {block.name}: {block.jacobian.shape=} but expected ({M},2,k)")
+        if not sp.issparse(self.prior_jacobian):
+            object.__setattr__(self, "prior_jacobian", sp.csr_matrix(np.asarray(self.prior_jacobian, dtype=np.float64)))
         if self.prior_jacobian.shape != (self.prior_residual.shape[0], self.num_columns):
             raise ValueError(f"{self.prior_jacobian.shape=} but expected (Q,{self.num_columns})")
+        K = self.point_prior_point.shape[0]
+        if self.point_prior_residual.shape != (K, 3) or self.point_prior_inv_sigma.shape != (K, 3):
+            raise ValueError("point prior arrays must be (K,), (K,3), (K,3)")
+
+    @property
+    def all_prior_residual(self) -> np.ndarray:
+        """Every whitened prior row: camera-side (Q,) then control-point (3K,)."""
+        return np.concatenate([self.prior_residual, self.point_prior_residual.ravel()])

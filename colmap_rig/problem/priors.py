@@ -1,4 +1,6 @@
-"""Soft rig constraint: whitened prior rows on sensor_from_rig (rotation and translation parts).
+"""Prior rows: the soft rig constraint on sensor_from_rig, GNSS exposure positions, control points.
+
+Soft rig constraint — whitened prior rows on sensor_from_rig (rotation and translation parts).
 
 Rotation rows: r = Log(R_s · R_priorᵀ) / σ_rad (3,), components about the sensor's axes (the left
 error, consistent with the left perturbation); ∂r/∂δθ_s = diag(1/σ) · J_l⁻¹(r·σ).
@@ -10,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
@@ -68,3 +71,76 @@ class SensorPriors:
             rows = 3 * A + 3 * np.arange(B)[:, None] + np.arange(3)[None, :]         # (B,3)
             J[rows, sensor_columns[self.trans_sensor, 3:]] = self.trans_inv_sigma
         return J
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExposurePriors:
+    """GNSS antenna positions, N rows on frames: r = (R_fᵀ(a − t_f) − value) / σ (3 per row).
+
+    a (N,3) is the antenna in the frame's rig coordinates (in unconstrained mode, where a frame is an
+    image, the antenna in that camera's frame); with the left perturbation of rig_from_world
+    ∂C/∂δθ = R_fᵀ [a − t_f]×, ∂C/∂δt = −R_fᵀ. Axes without an observation have inv_sigma 0 (their rows
+    are kept, all zero, so that the row layout is fixed; they are not counted in ℓ).
+    """
+
+    frame: np.ndarray        # (N,) int64 frame index
+    antenna: np.ndarray      # (N,3)
+    value: np.ndarray        # (N,3) local coordinates of the control frame
+    inv_sigma: np.ndarray    # (N,3) 1/σ, 0 where the axis is not observed
+
+    @property
+    def num_rows(self) -> int:
+        return 3 * len(self.frame)
+
+    @property
+    def num_observations(self) -> int:
+        return int(np.count_nonzero(self.inv_sigma))
+
+    def antenna_in_world(self, rig_from_world: Rigid) -> np.ndarray:
+        """(N,3) the antenna positions at the current poses."""
+        pose = rig_from_world[self.frame]
+        return np.einsum("nji,nj->ni", pose.rotation, self.antenna - pose.translation)
+
+    def residual(self, rig_from_world: Rigid) -> np.ndarray:
+        return ((self.antenna_in_world(rig_from_world) - self.value) * self.inv_sigma).ravel()
+
+    def jacobian(self, rig_from_world: Rigid, frame_columns: np.ndarray, num_columns: int) -> sp.csr_matrix:
+        """Sparse (3N, num_columns) ∂r/∂x over the frames' free columns."""
+        N = len(self.frame)
+        pose = rig_from_world[self.frame]
+        Rt = np.swapaxes(pose.rotation, 1, 2)
+        blocks = np.empty((N, 3, 6))
+        blocks[:, :, :3] = Rt @ so3.hat(self.antenna - pose.translation)
+        blocks[:, :, 3:] = -Rt
+        blocks *= self.inv_sigma[:, :, None]
+        cols = np.broadcast_to(frame_columns[self.frame][:, None, :], (N, 3, 6))
+        rows = np.broadcast_to(3 * np.arange(N)[:, None, None] + np.arange(3)[None, :, None], (N, 3, 6))
+        keep = (cols >= 0) & (blocks != 0)
+        return sp.csr_matrix((blocks[keep], (rows[keep], cols[keep])), shape=(3 * N, num_columns))
+
+
+@dataclass(frozen=True, kw_only=True)
+class PointPriors:
+    """Control points: weighted coordinates r = (X − value)·(1/σ) per axis and held (σ = 0) axes.
+
+    Weighted rows are (K,3) with inv_sigma 0 on free or held axes (not counted in ℓ); ``held`` (P,3)
+    marks the axes held at their control value (not unknowns).
+    """
+
+    point: np.ndarray        # (K,) int64 point index
+    value: np.ndarray        # (K,3) local coordinates
+    inv_sigma: np.ndarray    # (K,3)
+    held: np.ndarray         # (P,3) bool
+
+    @staticmethod
+    def none(num_points: int) -> "PointPriors":
+        return PointPriors(point=np.zeros(0, np.int64), value=np.zeros((0, 3)), inv_sigma=np.zeros((0, 3)),
+                           held=np.zeros((num_points, 3), dtype=bool))
+
+    @property
+    def num_observations(self) -> int:
+        return int(np.count_nonzero(self.inv_sigma))
+
+    def residual(self, points: np.ndarray) -> np.ndarray:
+        """(K,3) whitened."""
+        return (points[self.point] - self.value) * self.inv_sigma

@@ -9,17 +9,20 @@ perturbation, gauge, datum defect — are in docs/conventions.md.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from colmap_rig.config import Gauge, Mode, Refine, RefineOptions, SensorOptions
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.se3 import Rigid
+import scipy.sparse as sp
+
 from colmap_rig.problem.chain import compose_with_jacobians, points_in_cam
+from colmap_rig.problem.intrinsics import Intrinsics, build_intrinsics, write_back_cameras
 from colmap_rig.problem.linearization import CameraBlock, Linearization
-from colmap_rig.problem.priors import SensorPriors
-from colmap_rig.problem.projection import project
+from colmap_rig.problem.priors import ExposurePriors, PointPriors, SensorPriors
+from colmap_rig.problem.projection import project_fused
 from colmap_rig.problem.state import State, gather_increments, perturb_rigid
 from colmap_rig.scene.types import RigLayout, Scene
 
@@ -38,13 +41,25 @@ _REFINE_MASK = {
 }
 
 
-@dataclass(frozen=True)
-class _ModelGroup:
-    """Observations of one camera model: obs (n,) int64 rows, params (n,P)."""
+@dataclass(frozen=True, kw_only=True)
+class PointControl:
+    """Control points for build_problem: point index (K,), value (K,3) in the scene's local
+    coordinates, sigma (K,3): 0 held, > 0 weighted, NaN free."""
 
-    model: str
-    obs: np.ndarray
-    params: np.ndarray
+    point: np.ndarray
+    value: np.ndarray
+    sigma: np.ndarray
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExposureControl:
+    """GNSS antenna positions for build_problem: scene image (N,), value (N,3) local, sigma (N,3)
+    (> 0, NaN where not observed), antenna (3,) in the rig frame."""
+
+    image: np.ndarray
+    value: np.ndarray
+    sigma: np.ndarray
+    antenna: np.ndarray
 
 
 def resolve_sensor_options(scene: Scene, options: RefineOptions) -> list[SensorOptions]:
@@ -84,8 +99,9 @@ class Problem:
     def __init__(self, *, mode: Mode, scene_shape: tuple[int, int, int], initial_state: State,
                  sensor_is_ref: np.ndarray, image_sensor: np.ndarray, image_frame: np.ndarray,
                  obs_index: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray, obs_xy: np.ndarray,
-                 obs_sigma_px: np.ndarray, groups: tuple[_ModelGroup, ...], frame_columns: np.ndarray,
+                 obs_sigma_px: np.ndarray, intrinsics: Intrinsics, frame_columns: np.ndarray,
                  sensor_columns: np.ndarray, point_free: np.ndarray, priors: SensorPriors,
+                 exposure_priors: ExposurePriors | None, point_priors: PointPriors,
                  counts: dict, expected_rank_deficiency: int, column_names: tuple[str, ...]):
         self.mode = mode
         self.column_names = column_names         # (n,) what each reduced-system column is, for diagnoses
@@ -102,12 +118,16 @@ class Problem:
         self.obs_xy = obs_xy
         self.obs_sigma_px = obs_sigma_px
         self._inv_sigma = 1.0 / obs_sigma_px
-        self._groups = groups
+        self.intrinsics = intrinsics
         self.frame_columns = frame_columns
         self.sensor_columns = sensor_columns
-        self.num_columns = int(max(frame_columns.max(initial=-1), sensor_columns.max(initial=-1)) + 1)
+        self.num_columns = len(column_names)
         self.point_free = point_free
         self.priors = priors
+        self.exposure_priors = exposure_priors
+        self.point_priors = point_priors
+        held = point_priors.held
+        self._point_axis_held = held if held.any() else None
         self.counts = counts
         self.expected_rank_deficiency = expected_rank_deficiency
         sensor_has_free = np.any(sensor_columns >= 0, axis=1)
@@ -123,43 +143,104 @@ class Problem:
         """M image observations in the problem."""
         return len(self.obs_index)
 
-    def _project(self, p_cam: np.ndarray, jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        """Whitened residuals (M,2) and whitened ∂r/∂p_cam (M,2,3) (None without jacobian)."""
+    def _complete(self, state: State) -> State:
+        """``state`` with the initial intrinsics where it carries none (a State built by pose only)."""
+        if len(state.intrinsics) == len(self.intrinsics.groups):
+            return state
+        return replace(state, intrinsics=self.initial_state.intrinsics,
+                       intrinsics_delta=self.initial_state.intrinsics_delta)
+
+    def _project(self, p_cam: np.ndarray, state: State, jacobian: bool
+                 ) -> tuple[np.ndarray, np.ndarray | None, list[np.ndarray | None]]:
+        """Whitened residuals (M,2), whitened ∂r/∂p_cam (M,2,3) (None without jacobian) and per
+        intrinsics group the whitened ∂r/∂params (M_g,2,P) of its observations (None when held)."""
         M = len(p_cam)
         res = np.empty((M, 2))
         J = np.empty((M, 2, 3)) if jacobian else None
-        for g in self._groups:
-            uv, Jg = project(g.model, p_cam[g.obs], g.params, jacobian)
-            res[g.obs] = uv
+        J_params: list[np.ndarray | None] = []
+        for g, group in enumerate(self.intrinsics.groups):
+            params = state.intrinsics[g][group.obs_camera]
+            if group.delta_columns.size:
+                has = group.obs_delta >= 0
+                params = params.copy()
+                params[has] += state.intrinsics_delta[g][group.obs_delta[has]]
+            observed = self.obs_xy[group.obs]
+            if group.fused:
+                uv, Jg = project_fused(group.calibration.name, p_cam[group.obs], params, jacobian)
+                res[group.obs] = uv - observed
+                Jp = None
+            else:
+                r, Jg, Jp = group.calibration.residual(p_cam[group.obs], observed, params)
+                res[group.obs] = r
+                Jp = Jp * self._inv_sigma[group.obs, None, None] if (jacobian and group.adjusted) else None
             if jacobian:
-                J[g.obs] = Jg
-        res = (res - self.obs_xy) * self._inv_sigma[:, None]
+                J[group.obs] = Jg
+            J_params.append(Jp)
+        res *= self._inv_sigma[:, None]
         if jacobian:
             J *= self._inv_sigma[:, None, None]
-        return res, J
+        return res, J, J_params
+
+    def _prior_residual(self, state: State) -> np.ndarray:
+        """Whitened camera-side prior rows (Q,): rig, intrinsics, exposure positions."""
+        parts = [self.priors.residual(state.sensor_from_rig),
+                 self.intrinsics.priors.residual(state.intrinsics, state.intrinsics_delta)]
+        if self.exposure_priors is not None:
+            parts.append(self.exposure_priors.residual(state.rig_from_world))
+        return np.concatenate(parts)
+
+    def _prior_jacobian(self, state: State) -> sp.csr_matrix:
+        n = self.num_columns
+        ip = self.intrinsics.priors
+        parts = [sp.csr_matrix(self.priors.jacobian(state.sensor_from_rig, self.sensor_columns, n)),
+                 sp.csr_matrix((ip.inv_sigma, (np.arange(ip.num_rows), ip.column)), shape=(ip.num_rows, n))]
+        if self.exposure_priors is not None:
+            parts.append(self.exposure_priors.jacobian(state.rig_from_world, self.frame_columns, n))
+        return sp.vstack(parts, format="csr")
 
     def residuals(self, state: State) -> tuple[np.ndarray, np.ndarray]:
-        """Whitened image residuals (M,2) and whitened prior residuals (Q,); no Jacobians."""
+        """Whitened image residuals (M,2) and every whitened prior row (Q + 3K,); no Jacobians."""
+        state = self._complete(state)
         p_cam = points_in_cam(state, self.obs_sensor, self.obs_frame, self.obs_point)
-        res, _ = self._project(p_cam, jacobian=False)
-        return res, self.priors.residual(state.sensor_from_rig)
+        res, _, _ = self._project(p_cam, state, jacobian=False)
+        return res, np.concatenate([self._prior_residual(state),
+                                    self.point_priors.residual(state.points).ravel()])
 
     def linearize(self, state: State) -> Linearization:
         """Residuals and Jacobians (of the local increments) at ``state``."""
+        state = self._complete(state)
         p_cam, d_frame, d_sensor, d_point = compose_with_jacobians(
             state, self.obs_sensor, self.obs_frame, self.obs_point)
-        res, J_cam = self._project(p_cam, jacobian=True)
+        res, J_cam, J_params = self._project(p_cam, state, jacobian=True)
+        M = len(p_cam)
         blocks = [CameraBlock(name="rig_from_world", obs_block=self.obs_frame,
                               jacobian=J_cam @ d_frame, column=self.frame_columns)]
         if self._with_sensor_block:
             blocks.append(CameraBlock(name="sensor_from_rig", obs_block=self._obs_sensor_block,
                                       jacobian=J_cam @ d_sensor, column=self.sensor_columns))
+        for g, (group, Jp) in enumerate(zip(self.intrinsics.groups, J_params)):
+            if Jp is None:
+                continue
+            jac = np.zeros((M, 2, Jp.shape[2]))
+            jac[group.obs] = Jp
+            for name, rows, columns in ((f"intrinsics {g}", group.obs_camera, group.columns),
+                                        (f"intrinsics deltas {g}", group.obs_delta, group.delta_columns)):
+                if not np.any(columns >= 0):
+                    continue
+                obs_block = np.full(M, -1, dtype=np.int64)
+                obs_block[group.obs] = rows
+                blocks.append(CameraBlock(name=name, obs_block=obs_block, jacobian=jac, column=columns))
+        point_jacobian = J_cam @ d_point
+        if self._point_axis_held is not None:
+            point_jacobian *= ~self._point_axis_held[self.obs_point][:, None, :]
+        pp = self.point_priors
         return Linearization(
-            residual=res, obs_point=self.obs_point, point_jacobian=J_cam @ d_point,
+            residual=res, obs_point=self.obs_point, point_jacobian=point_jacobian,
             point_free=self.point_free, camera_blocks=tuple(blocks),
-            prior_residual=self.priors.residual(state.sensor_from_rig),
-            prior_jacobian=self.priors.jacobian(state.sensor_from_rig, self.sensor_columns, self.num_columns),
-            num_columns=self.num_columns)
+            prior_residual=self._prior_residual(state), prior_jacobian=self._prior_jacobian(state),
+            num_columns=self.num_columns, point_prior_point=pp.point,
+            point_prior_residual=pp.residual(state.points), point_prior_inv_sigma=pp.inv_sigma,
+            point_axis_held=self._point_axis_held)
 
     def retract(self, state: State, delta_columns: np.ndarray, delta_points: np.ndarray) -> State:
         """Apply a step: delta_columns (n,) over the reduced columns, delta_points (P,3) (held points ignored)."""
@@ -169,12 +250,21 @@ class Problem:
             raise ValueError(f"{delta_columns.shape=} but expected ({self.num_columns},)")
         if delta_points.shape != state.points.shape:
             raise ValueError(f"{delta_points.shape=} but expected {state.points.shape}")
+        state = self._complete(state)
+        point_step = np.where(self.point_free[:, None], delta_points, 0.0)
+        if self._point_axis_held is not None:
+            point_step = np.where(self._point_axis_held, 0.0, point_step)
+        groups = self.intrinsics.groups
         return State(
             sensor_from_rig=perturb_rigid(state.sensor_from_rig,
                                           gather_increments(self.sensor_columns, delta_columns)),
             rig_from_world=perturb_rigid(state.rig_from_world,
                                          gather_increments(self.frame_columns, delta_columns)),
-            points=state.points + np.where(self.point_free[:, None], delta_points, 0.0))
+            points=state.points + point_step,
+            intrinsics=tuple(v + gather_increments(g.columns, delta_columns)
+                             for v, g in zip(state.intrinsics, groups)),
+            intrinsics_delta=tuple(d + gather_increments(g.delta_columns, delta_columns)
+                                   for d, g in zip(state.intrinsics_delta, groups)))
 
     def cheirality(self, state: State) -> np.ndarray:
         """(M,) bool: the observation's point is in front of its camera (z_cam > 0)."""
@@ -189,17 +279,21 @@ class Problem:
         (the grouped one, or in unconstrained mode the trivial one ``to_scene`` writes) and points."""
         if (scene.num_images, len(scene.point_id)) != (self._scene_shape[0], self.initial_state.points.shape[0]):
             raise ValueError("scene does not have this problem's images and points")
+        held = dict(intrinsics=self.initial_state.intrinsics, intrinsics_delta=self.initial_state.intrinsics_delta)
         if self.mode == Mode.UNCONSTRAINED:
             return State(sensor_from_rig=Rigid.identity(len(self.initial_state.sensor_from_rig)),
-                         rig_from_world=scene.cam_from_world(), points=scene.points_in_world.copy())
+                         rig_from_world=scene.cam_from_world(), points=scene.points_in_world.copy(), **held)
         return State(sensor_from_rig=scene.sensor_from_rig, rig_from_world=scene.rig_from_world,
-                     points=scene.points_in_world.copy())
+                     points=scene.points_in_world.copy(), **held)
 
     def to_scene(self, state: State, scene: Scene) -> Scene:
-        """The refined poses and points written into ``scene`` (the scene the problem was built from).
+        """The refined poses, points and intrinsics written into ``scene`` (the scene the problem was
+        built from); photogrammetric cameras as their closest COLMAP model (``write_back_cameras``).
 
         Unconstrained mode returns trivial rigs: one rig per camera, one frame per image.
         """
+        if self.intrinsics.adjusted or self.intrinsics.converted:
+            scene = scene.with_changes(cameras=write_back_cameras(self.intrinsics, state, scene.cameras)[0])
         lay = scene.layout
         if (scene.num_images, lay.num_frames, lay.num_sensors) != self._scene_shape:
             raise ValueError(f"scene has (images, frames, sensors) = "
@@ -221,19 +315,74 @@ class Problem:
                                   points_in_world=state.points)
 
 
-def _select_observations(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of the observation arrays kept (posed image, point seen in ≥ 2 posed images) and point_free (P,)."""
+def _select_observations(scene: Scene, controlled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of the observation arrays kept (posed image; point seen in ≥ 2 posed images, or in one
+    when all its coordinates are controlled: ``controlled (P,)``) and point_free (P,)."""
     P = len(scene.point_id)
     posed = np.flatnonzero(scene.image_posed[scene.obs_image])
     pairs = np.unique(scene.obs_point[posed] * scene.num_images + scene.obs_image[posed])
     views = np.bincount(pairs // scene.num_images, minlength=P)
-    point_free = views >= 2
+    point_free = (views >= 2) | (controlled & (views >= 1))
     keep = posed[point_free[scene.obs_point[posed]]]
     dropped = len(posed) - len(keep)
     if dropped:
         logger.info("%d observations of %d points seen in fewer than 2 posed images left out",
                     dropped, int(np.count_nonzero((views > 0) & ~point_free)))
     return keep, point_free
+
+
+def _point_priors(control: PointControl | None, points: np.ndarray) -> PointPriors:
+    """Control rows on points (P,3): σ > 0 weighted, σ = 0 held (at the control value), NaN free."""
+    P = len(points)
+    if control is None or len(control.point) == 0:
+        return PointPriors.none(P)
+    sigma = np.asarray(control.sigma, dtype=np.float64)
+    held = np.zeros((P, 3), dtype=bool)
+    held[control.point] = sigma == 0
+    weighted = sigma > 0
+    inv = np.where(weighted, 1.0 / np.where(weighted, sigma, 1.0), 0.0)
+    return PointPriors(point=np.asarray(control.point, dtype=np.int64), value=np.asarray(control.value, dtype=np.float64),
+                       inv_sigma=inv, held=held)
+
+
+def _exposure_priors(exposure: ExposureControl | None, scene: Scene, mode: Mode, image_frame: np.ndarray,
+                     frame_free: np.ndarray) -> ExposurePriors | None:
+    """GNSS rows per free frame; rows of one exposure (images of a rig) are averaged."""
+    if exposure is None or len(exposure.image) == 0:
+        return None
+    image = np.asarray(exposure.image, dtype=np.int64)
+    antenna = np.broadcast_to(np.asarray(exposure.antenna, dtype=np.float64), (len(image), 3))
+    if mode == Mode.UNCONSTRAINED:           # a frame is an image: the antenna in that camera's frame
+        antenna = scene.sensor_from_rig[scene.layout.image_sensor[image]].apply(antenna)
+    frame = image_frame[image]
+    use = frame_free[frame]
+    if not use.all():
+        logger.info("%d exposure priors on unposed or unobserved exposures ignored", int(np.count_nonzero(~use)))
+    frame, antenna = frame[use], antenna[use]
+    value, sigma = np.asarray(exposure.value, dtype=np.float64)[use], np.asarray(exposure.sigma, dtype=np.float64)[use]
+    frames, inverse, count = np.unique(frame, return_inverse=True, return_counts=True)
+    if np.any(count > 1):
+        logger.info("%d exposures have several position priors (one per image): averaged", int(np.sum(count > 1)))
+    def mean(a):
+        out = np.zeros((len(frames), a.shape[1]))
+        np.add.at(out, inverse, np.nan_to_num(a))
+        return out / count[:, None]
+    observed = np.zeros((len(frames), 3), dtype=bool)
+    np.logical_or.at(observed, inverse, np.isfinite(sigma) & (sigma > 0))
+    sig = mean(np.where(np.isfinite(sigma), sigma, 0.0))
+    return ExposurePriors(frame=frames, antenna=mean(antenna), value=mean(value),
+                          inv_sigma=np.where(observed, 1.0 / np.where(observed, sig, 1.0), 0.0))
+
+
+def _control_defines_datum(positions: np.ndarray, has_xy: np.ndarray, has_z: np.ndarray) -> tuple[bool, str]:
+    """Whether controlled positions (n,3) define the datum: ≥ 2 planimetric and ≥ 3 height positions,
+    not all on one line. Returns (ok, what is there)."""
+    n_xy, n_z = int(np.count_nonzero(has_xy)), int(np.count_nonzero(has_z))
+    used = positions[has_xy | has_z]
+    spread = np.linalg.svd(used - used.mean(axis=0), compute_uv=False) if len(used) >= 2 else np.zeros(3)
+    non_collinear = len(spread) >= 2 and spread[1] > 1e-6 * max(spread[0], np.finfo(float).tiny)
+    ok = n_xy >= 2 and n_z >= 3 and non_collinear
+    return ok, f"{n_xy} planimetric and {n_z} height positions{'' if non_collinear else ', collinear'}"
 
 
 def _choose_gauge(image_order: np.ndarray, image_sensor: np.ndarray, image_frame: np.ndarray,
@@ -303,11 +452,15 @@ def _sensor_priors(sensor_name: tuple[str, ...], sensor_options: list[SensorOpti
 
 
 def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig: Rigid | None = None,
-                  fix_gauge: bool = True) -> Problem:
-    """The adjustment problem of ``scene`` in ``options.mode``.
+                  fix_gauge: bool = True, control: PointControl | None = None,
+                  exposure: ExposureControl | None = None) -> Problem:
+    """The adjustment problem of ``scene`` in ``options.mode``, self-calibrating per ``options.cameras``.
 
     given_sensor_from_rig (S,): value of the sensor_from_rig priors (default: the scene's).
     fix_gauge=False holds no gauge dofs (the system then has rank deficiency ``counts['datum_defect']``).
+    control, exposure: control points and GNSS exposure positions in the scene's local coordinates;
+    when they define the datum (≥ 2 planimetric and 3 height positions, not collinear) d = 0 and no
+    gauge is held.
     """
     lay = scene.layout
     mode = Mode(options.mode)
@@ -340,7 +493,15 @@ def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig
                       points=scene.points_in_world.copy())
     S, F = len(state.sensor_from_rig), len(state.rig_from_world)
 
-    keep, point_free = _select_observations(scene)
+    point_priors = _point_priors(control, state.points)
+    controlled = np.zeros(len(state.points), dtype=bool)
+    if len(point_priors.point):
+        given = (point_priors.inv_sigma > 0) | point_priors.held[point_priors.point]
+        controlled[point_priors.point[given.all(axis=1)]] = True
+        held = point_priors.held[point_priors.point]
+        state.points[point_priors.point] = np.where(held, point_priors.value, state.points[point_priors.point])
+    keep, point_free = _select_observations(scene, controlled)
+    point_free &= ~point_priors.held.all(axis=1)
     if keep.size == 0:
         raise InputError(None, "no observations of points seen in at least 2 posed images: nothing to adjust")
     obs_image = scene.obs_image[keep].astype(np.int64)
@@ -370,10 +531,25 @@ def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig
     prior_lever = np.linalg.norm(priors.trans_value, axis=1) > tol
     scale_fixed = bool(np.any(held_lever) or np.any(prior_lever))
     datum_defect = 6 if scale_fixed else 7
+    exposure_priors = _exposure_priors(exposure, scene, mode, image_frame, frame_free)
+    if len(point_priors.point) or exposure_priors is not None:
+        observed = np.isin(point_priors.point, obs_point)
+        positions = [point_priors.value[observed]]
+        axes = [((point_priors.inv_sigma > 0) | point_priors.held[point_priors.point])[observed]]
+        if exposure_priors is not None:
+            positions.append(exposure_priors.value)
+            axes.append(exposure_priors.inv_sigma > 0)
+        positions, axes = np.concatenate(positions), np.concatenate(axes)
+        ok, what = _control_defines_datum(positions, axes[:, :2].all(axis=1), axes[:, 2])
+        if not ok:
+            raise InputError(None, f"control points and exposure priors give {what}: the datum needs at least "
+                                   f"2 planimetric and 3 height positions, not all on one line (observed "
+                                   f"control points and posed exposures count)")
+        datum_defect = 0
 
     # -- gauge (COLMAP's TWO_CAMS_FROM_WORLD, minimal)
     gauge: list[str] = []
-    if fix_gauge:
+    if fix_gauge and datum_defect:
         const_sensor = sensor_is_ref | ~sensor_mask.any(axis=1)
         frame1, frame2, axis = _choose_gauge(np.argsort(scene.image_id, kind="stable"), image_sensor,
                                              image_frame, const_sensor, frame_free, image_used,
@@ -386,7 +562,7 @@ def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig
             gauge.append(f"rig_from_world of frame {frame_name[frame2]!r}: translation {'xyz'[axis]}")
         if datum_defect == 7 and frame2 < 0:
             logger.warning("no second frame with a baseline for the gauge: the scale is left free")
-    num_gauge = 6 * (len(gauge) > 0) + (len(gauge) > 1)
+    num_gauge = 6 * (len(gauge) > 0) + (len(gauge) > 1) if datum_defect else 0
 
     # -- columns: frames (frame-major, 6 each), then sensors
     n_frame = int(frame_mask.sum())
@@ -395,36 +571,39 @@ def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig
     sensor_columns = np.full((S, 6), -1, dtype=np.int64)
     sensor_columns[sensor_mask] = n_frame + np.arange(int(sensor_mask.sum()))
 
-    # -- observation tables per camera model
-    obs_camera = scene.image_camera[obs_image]
-    groups = []
-    for model in sorted(set(scene.cameras.model[c] for c in np.unique(obs_camera))):
-        cams = [c for c in range(len(scene.cameras)) if scene.cameras.model[c] == model]
-        table = np.stack([scene.cameras.params[c] for c in cams])
-        row_of_camera = np.full(len(scene.cameras), -1)
-        row_of_camera[cams] = np.arange(len(cams))
-        rows = np.flatnonzero(row_of_camera[obs_camera] >= 0)
-        groups.append(_ModelGroup(model=model, obs=rows, params=table[row_of_camera[obs_camera[rows]]]))
+    # -- intrinsics: calibration groups and their free parameters, after the sensors' columns
+    n_pose = n_frame + int(sensor_mask.sum())
+    intrinsics = build_intrinsics(scene, options.cameras, obs_image, n_pose)
     obs_sigma = sigma_scene_sensor[lay.image_sensor[obs_image]]
+    state = State(sensor_from_rig=state.sensor_from_rig, rig_from_world=state.rig_from_world, points=state.points,
+                  intrinsics=intrinsics.values, intrinsics_delta=intrinsics.deltas)
 
-    M, Q = len(keep), priors.num_rows
-    num_params = int(frame_free.sum()) * 6 + int(sensor_mask.sum()) + 3 * int(point_free.sum())
-    counts = dict(observations=2 * M + Q, parameters=num_params, datum_defect=datum_defect,
-                  redundancy=2 * M + Q - num_params + datum_defect, gauge=gauge)
+    M = len(keep)
+    Q = priors.num_rows + intrinsics.priors.num_rows
+    num_prior_obs = Q + (exposure_priors.num_observations if exposure_priors is not None else 0) \
+        + point_priors.num_observations
+    num_params = int(frame_free.sum()) * 6 + int(sensor_mask.sum()) + intrinsics.num_columns \
+        + 3 * int(point_free.sum()) - int(np.count_nonzero(point_priors.held[point_free]))
+    counts = dict(observations=2 * M + num_prior_obs, parameters=num_params, datum_defect=datum_defect,
+                  redundancy=2 * M + num_prior_obs - num_params + datum_defect, gauge=gauge,
+                  image_observations=2 * M, prior_observations=num_prior_obs,
+                  intrinsics_parameters=intrinsics.num_columns)
     logger.info("problem (%s): %d observations, %d image points, %d prior rows, %d unknowns, datum defect %d, "
-                "redundancy %d; gauge: %s", mode, counts["observations"], M, Q, num_params, datum_defect,
+                "redundancy %d; gauge: %s", mode, counts["observations"], M, num_prior_obs, num_params, datum_defect,
                 counts["redundancy"], "; ".join(gauge) or "none")
     return Problem(
         mode=mode, scene_shape=(scene.num_images, lay.num_frames, S_scene), initial_state=state,
         sensor_is_ref=sensor_is_ref, image_sensor=image_sensor, image_frame=image_frame, obs_index=keep,
         obs_image=obs_image, obs_point=obs_point, obs_xy=np.asarray(scene.obs_xy, dtype=np.float64)[keep],
-        obs_sigma_px=obs_sigma, groups=tuple(groups), frame_columns=frame_columns,
-        sensor_columns=sensor_columns, point_free=point_free, priors=priors, counts=counts,
+        obs_sigma_px=obs_sigma, intrinsics=intrinsics, frame_columns=frame_columns,
+        sensor_columns=sensor_columns, point_free=point_free, priors=priors, exposure_priors=exposure_priors,
+        point_priors=point_priors, counts=counts,
         expected_rank_deficiency=datum_defect - num_gauge,
         column_names=_column_names(frame_columns, sensor_columns, frame_name,
                                    lay.sensor_name if mode != Mode.UNCONSTRAINED else tuple(
                                        f"camera {i}" for i in scene.cameras.camera_id),
-                                   "image" if mode == Mode.UNCONSTRAINED else "exposure"))
+                                   "image" if mode == Mode.UNCONSTRAINED else "exposure")
+        + intrinsics.column_names)
 
 
 _DOF_NAMES = ("rotation x", "rotation y", "rotation z", "translation x", "translation y", "translation z")

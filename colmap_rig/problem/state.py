@@ -1,12 +1,13 @@
 """The adjusted quantities, and the local increments (left perturbation) that move them.
 
 Increment of a pose block ``b_from_a`` (6,) = [δθ (3), δt (3)]:
-``R ← Exp(δθ)·R``, ``t ← t + δt`` (docs/conventions.md). Points: ``X ← X + δX``.
+``R ← Exp(δθ)·R``, ``t ← t + δt`` (docs/conventions.md). Points: ``X ← X + δX``; intrinsics and
+their deltas: additive, in the parameters' own units.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -16,11 +17,14 @@ from colmap_rig.geometry.se3 import Rigid
 
 @dataclass(frozen=True)
 class State:
-    """sensor_from_rig (S,), rig_from_world (F,), points (P,3) in the problem's own indexing."""
+    """sensor_from_rig (S,), rig_from_world (F,), points (P,3) in the problem's own indexing;
+    intrinsics per calibration group (C_g, P_g) and their image-variant deltas (G_g, P_g)."""
 
     sensor_from_rig: Rigid
     rig_from_world: Rigid
     points: np.ndarray
+    intrinsics: tuple[np.ndarray, ...] = field(default=())
+    intrinsics_delta: tuple[np.ndarray, ...] = field(default=())
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points, dtype=np.float64)

@@ -151,7 +151,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
     if lin.residual.shape[0] != loss.scale.shape[0]:
         raise ValueError(f"{problem.obs_sigma_px.shape=} but the linearization has {lin.residual.shape[0]} observations")
     structure = clock("schur", SchurStructure, lin)
-    cost, weights = cost_of(lin.residual, lin.prior_residual)
+    cost, weights = cost_of(lin.residual, lin.all_prior_residual)
     system = clock("schur", ReducedSystem, structure, lin, weights, options.min_diagonal)
     front = clock("evaluate", problem.cheirality, state)
     kind = choose_solver(lin.num_columns, options.dense_max_unknowns)
@@ -237,7 +237,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
             gauss_newton_rejected = False
             history.append(cost)
             lin = clock("linearize", problem.linearize, state)
-            _, weights = cost_of(lin.residual, lin.prior_residual)
+            _, weights = cost_of(lin.residual, lin.all_prior_residual)
             system = clock("schur", ReducedSystem, structure, lin, weights, options.min_diagonal)
             record(True, change, step_norm, note + f"rho {rho:.3f}")
         else:

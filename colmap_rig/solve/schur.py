@@ -342,21 +342,42 @@ class ReducedSystem:
             JTr = np.matmul(JT, np.take(wr, t.obs, axis=0)[:, :, None])[:, :, 0]
             g_pad[t.columns_pad] += _segment_sum(t.inst_sum, JTr).ravel()
 
-        self.prior_jacobian = np.asarray(lin.prior_jacobian, dtype=np.float64)
+        self.prior_jacobian = sp.csr_matrix(lin.prior_jacobian, dtype=np.float64)
         self.prior_residual = np.asarray(lin.prior_residual, dtype=np.float64)
-        self.prior_columns = np.flatnonzero(np.any(self.prior_jacobian != 0, axis=0))
-        Jq = self.prior_jacobian[:, self.prior_columns]
+        self.prior_columns = np.unique(self.prior_jacobian.indices)
+        self._prior_block = self.prior_jacobian[:, self.prior_columns]                        # (Q, |prior cols|)
         self.g_columns = g_pad[:n].copy()
-        self.g_columns[self.prior_columns] += Jq.T @ self.prior_residual
+        self.g_columns[self.prior_columns] += self._prior_block.T @ self.prior_residual
         on_diag = st.u_rows == st.u_cols
         jtj_diag = np.bincount(st.u_rows[on_diag], weights=self.U_vals[on_diag], minlength=n).astype(np.float64)
-        jtj_diag[self.prior_columns] += np.einsum("qj,qj->j", Jq, Jq)
+        jtj_diag[self.prior_columns] += np.asarray(self._prior_block.multiply(self._prior_block).sum(axis=0)).ravel()
+        point_prior_norm = self._add_point_priors(lin)
         v_diag = np.einsum("paa->pa", self.V)
         self.column_norm = np.sqrt(jtj_diag)                           # (n,) ‖J_j‖ (weighted)
         self.point_norm = np.sqrt(v_diag)                              # (Pe,3)
         self.D_columns = np.clip(jtj_diag, min_diagonal, max_diagonal)
         self.D_points = np.clip(v_diag, min_diagonal, max_diagonal)
-        self.residual_norm = float(np.sqrt(np.einsum("mi,mi->", wr, r) + self.prior_residual @ self.prior_residual))
+        self.residual_norm = float(np.sqrt(np.einsum("mi,mi->", wr, r) + self.prior_residual @ self.prior_residual
+                                           + point_prior_norm))
+
+    def _add_point_priors(self, lin: Linearization) -> float:
+        """Control-point rows and held point axes into V and g_points; returns their Σr²."""
+        st = self.structure
+        index = np.full(st.num_points, -1, dtype=np.int64)
+        index[st.eliminated] = np.arange(st.num_eliminated)
+        if lin.point_axis_held is not None:
+            held = np.asarray(lin.point_axis_held, dtype=bool)[st.eliminated]               # (Pe,3)
+            idx = np.arange(3)
+            self.V[:, idx, idx] += held            # a unit pivot: zero gradient and coupling, so δ = 0
+        pe = index[lin.point_prior_point]
+        use = pe >= 0
+        if not use.any():
+            return float(np.sum(lin.point_prior_residual ** 2))
+        w = lin.point_prior_inv_sigma[use]
+        for axis in range(3):                      # a loop over the 3 axes, not over points
+            np.add.at(self.V[:, axis, axis], pe[use], w[:, axis] ** 2)
+            np.add.at(self.g_points[:, axis], pe[use], w[:, axis] * lin.point_prior_residual[use, axis])
+        return float(np.sum(lin.point_prior_residual ** 2))
 
     def gradient_cosine(self) -> float:
         """MINPACK's scaled gradient: max over unknowns j of |J_jᵀ r| / (‖J_j‖ ‖r‖) (0 when r = 0)."""
@@ -418,7 +439,6 @@ class ReducedSystem:
             rhs_pad[t.columns_pad] += W @ z
         rhs = rhs_pad[:n] - self.g_columns
 
-        Jq = self.prior_jacobian[:, self.prior_columns]
         if sparse:
             rows, cols, vals = [st.u_rows, np.arange(n)], [st.u_cols, np.arange(n)], [self.U_vals, lam * self.D_columns]
             for placement, blocks in self._pair_terms(v_inv):
@@ -430,8 +450,7 @@ class ReducedSystem:
                 vals.append(-np.ravel(blocks)[placement.sel])
             S = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
             if self.prior_columns.size:
-                Jsp = sp.csr_matrix(self.prior_jacobian)
-                S = (S + (Jsp.T @ Jsp)).tocsr()
+                S = (S + (self.prior_jacobian.T @ self.prior_jacobian)).tocsr()
         else:
             # positions are unique within U and within each W V⁻¹ Wᵀ term, not across them
             S = np.zeros((n, n))
@@ -450,7 +469,7 @@ class ReducedSystem:
                 S_flat[placement.rows * n + placement.cols] -= np.ravel(blocks)[placement.sel]
             S_flat[:: n + 1] += lam * self.D_columns
             if self.prior_columns.size:
-                S[np.ix_(self.prior_columns, self.prior_columns)] += Jq.T @ Jq
+                S[np.ix_(self.prior_columns, self.prior_columns)] += (self._prior_block.T @ self._prior_block).toarray()
         return Reduced(matrix=S, rhs=rhs, lam=lam, v_inverse=v_inv, num_degenerate_points=int(np.count_nonzero(~ok)))
 
     def back_substitute(self, delta_columns: np.ndarray, reduced: Reduced) -> np.ndarray:

@@ -249,12 +249,12 @@ def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
 
 def _prior_share(lin, inverse: _InverseEntries) -> float:
     """Redundancy share of the prior rows: Q − tr(S⁻¹ J_qᵀ J_q) (priors touch camera columns only)."""
-    Jq = np.asarray(lin.prior_jacobian, dtype=np.float64)
+    Jq = lin.prior_jacobian
     if Jq.shape[0] == 0:
         return 0.0
-    JtJ = Jq.T @ Jq
-    i, j = np.nonzero(JtJ)                            # within S's pattern (S holds J_qᵀJ_q)
-    return float(Jq.shape[0] - np.sum(inverse.gather(i, j) * JtJ[i, j]))
+    JtJ = (Jq.T @ Jq).tocoo()                         # within S's pattern (S holds J_qᵀJ_q)
+    rows_used = np.count_nonzero(np.diff(Jq.tocsr().indptr))
+    return float(rows_used - np.sum(inverse.gather(JtJ.row, JtJ.col) * JtJ.data))
 
 
 def redundancy_numbers(outcome: Adjusted, *, blocks: np.ndarray | None = None) -> np.ndarray:

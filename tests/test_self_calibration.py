@@ -1,0 +1,121 @@
+"""Self-calibration, control points and exposure priors in the engine: Jacobians, counts, datum."""
+
+import numpy as np
+import pytest
+
+from colmap_rig.config import CameraOptions, ImageVariantOptions, Mode, RefineOptions
+from colmap_rig.errors import InputError
+from colmap_rig.problem import build_problem, dense_system
+from colmap_rig.problem.problem import ExposureControl, PointControl
+from colmap_rig.solve.lm import solve
+from colmap_rig.config import SolverOptions
+from tests.test_problem import all_residuals, make_scene
+
+
+def _cameras(photogrammetric: bool):
+    if photogrammetric:
+        first = CameraOptions(camera_id=11, model="photogrammetric", pixel_size_mm=0.005, radial=2, tangential=2,
+                              affinity="before_distortion", refine=("focal", "principal_point", "K1", "P1", "b1"),
+                              priors={"focal_mm": (2.0, 0.01)})
+    else:
+        first = CameraOptions(camera_id=11, refine=("focal", "principal_point"), priors={"fx": (400.0, 2.0)})
+    second = CameraOptions(camera_id=12, refine=("radial",), image_variant=ImageVariantOptions(
+        params=("focal",), groups=r"img(?P<group>\d)", prior_sigma={"focal_px": 0.5}))
+    return (first, second)
+
+
+def _control(scene):
+    pts = scene.points_in_world
+    sigma = np.array([[0.01, 0.01, 0.02], [0.0, 0.0, 0.0], [np.nan, np.nan, 0.03], [0.02, 0.02, np.nan],
+                      [0.0, 0.0, np.nan]])
+    idx = np.array([0, 1, 2, 3, 4])
+    return PointControl(point=idx, value=pts[idx] + 0.01, sigma=sigma)
+
+
+def _exposure(scene):
+    images = np.arange(0, scene.num_images, 2)
+    centres = scene.cam_from_world()[images].target_origin_in_source()
+    sigma = np.tile([0.05, 0.05, 0.1], (len(images), 1))
+    sigma[0, 2] = np.nan
+    return ExposureControl(image=images, value=centres + 0.02, sigma=sigma, antenna=np.array([0.1, -0.2, 0.3]))
+
+
+@pytest.mark.parametrize("mode", [Mode.CONSTRAINED, Mode.UNCONSTRAINED])
+@pytest.mark.parametrize("photogrammetric", [False, True])
+def test_jacobians_of_intrinsics_deltas_priors_control_and_gnss(mode, photogrammetric):
+    scene = make_scene(1, n_frames=4, n_points=30)
+    opts = RefineOptions(mode=mode, cameras=_cameras(photogrammetric))
+    problem = build_problem(scene, opts, control=_control(scene), exposure=_exposure(scene))
+    assert problem.counts["datum_defect"] == 0 and problem.counts["gauge"] == []
+    names = problem.column_names
+    assert any("delta" in n for n in names) and any("intrinsics of camera 11" in n for n in names)
+    rng = np.random.default_rng(2)
+    state = problem.retract(problem.initial_state, rng.normal(0, 1e-3, problem.num_columns),
+                            rng.normal(0, 0.01, problem.initial_state.points.shape))
+    lin = problem.linearize(state)
+    r, J = dense_system(lin)
+    np.testing.assert_allclose(r, all_residuals(problem, state))
+    n, h = problem.num_columns, 1e-6
+    zero = np.zeros_like(state.points)
+    for c in range(n):
+        e = np.zeros(n)
+        e[c] = h
+        num = (all_residuals(problem, problem.retract(state, e, zero))
+               - all_residuals(problem, problem.retract(state, -e, zero))) / (2 * h)
+        np.testing.assert_allclose(J[:, c], num, rtol=1e-5, atol=1e-6 * max(1.0, np.abs(num).max()),
+                                   err_msg=names[c])
+    free = np.flatnonzero(lin.point_free)
+    for k in range(3):           # every point's coordinate k at once: the point columns are disjoint
+        d = np.zeros_like(state.points)
+        d[:, k] = h
+        num = (all_residuals(problem, problem.retract(state, np.zeros(n), d))
+               - all_residuals(problem, problem.retract(state, np.zeros(n), -d))) / (2 * h)
+        analytic = J[:, n + 3 * np.arange(free.size) + k].sum(axis=1)
+        np.testing.assert_allclose(analytic, num, rtol=1e-5, atol=1e-6 * max(1.0, np.abs(num).max()))
+
+
+def test_counts_with_control_and_held_axes():
+    scene = make_scene(1, n_frames=4, n_points=30)
+    control = _control(scene)
+    problem = build_problem(scene, RefineOptions(), control=control)
+    held = problem.point_priors.held
+    assert held[1].all() and not problem.point_free[1]          # fully fixed: not an unknown
+    assert held[4, :2].all() and not held[4, 2] and problem.point_free[4]
+    weighted = int(np.count_nonzero(control.sigma > 0))
+    M = problem.num_observations
+    p = 6 * len(problem.initial_state.rig_from_world) + int((problem.sensor_columns >= 0).sum()) \
+        + 3 * int(problem.point_free.sum()) - 2
+    assert problem.counts["observations"] == 2 * M + weighted
+    assert problem.counts["parameters"] == p
+    assert problem.counts["redundancy"] == 2 * M + weighted - p
+    np.testing.assert_allclose(problem.initial_state.points[1], control.value[1])
+
+
+def test_partial_control_is_an_error_naming_what_is_missing():
+    scene = make_scene(1, n_frames=4, n_points=30)
+    control = PointControl(point=np.array([0, 1]), value=scene.points_in_world[:2], sigma=np.full((2, 3), 0.01))
+    with pytest.raises(InputError, match="2 planimetric and 2 height"):
+        build_problem(scene, RefineOptions(), control=control)
+
+
+def test_control_defines_the_datum_whatever_the_start():
+    """With control, the solution does not depend on a similarity applied to the start."""
+    scene = make_scene(4, n_frames=5, n_points=60, noise_px=0.3)
+    pts = scene.points_in_world
+    idx = np.arange(8)
+    control = PointControl(point=idx, value=pts[idx], sigma=np.full((8, 3), 0.01))
+    solver = SolverOptions(max_iterations=50)
+    pa = build_problem(scene, RefineOptions(), control=control)
+    a = solve(pa, pa.initial_state, solver)
+    from colmap_rig.geometry import so3
+    from colmap_rig.geometry.se3 import Rigid
+    R, s, t = so3.exp(np.array([[0.02, -0.01, 0.03]]))[0], 1.01, np.array([0.1, -0.2, 0.05])
+    moved = scene.with_changes(points_in_world=s * pts @ R.T + t,
+                               rig_from_world=Rigid(scene.rig_from_world.rotation @ R.T,
+                                                    s * scene.rig_from_world.translation
+                                                    - scene.rig_from_world.rotation @ R.T @ t),
+                               sensor_from_rig=Rigid(scene.sensor_from_rig.rotation, s * scene.sensor_from_rig.translation))
+    pb = build_problem(moved, RefineOptions(), control=control)
+    b = solve(pb, pb.initial_state, solver)
+    np.testing.assert_allclose(a.state.points, b.state.points, atol=1e-7)
+    np.testing.assert_allclose(a.summary.final_cost, b.summary.final_cost, rtol=1e-8)
