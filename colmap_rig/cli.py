@@ -41,6 +41,14 @@ def _add_adjustment(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-iterations", type=int, help="Levenberg–Marquardt iterations at most (default 100)")
     g.add_argument("--reject-outliers", type=float, metavar="K",
                    help="remove image points whose χ²₂ test statistic exceeds K and re-adjust")
+    c = p.add_argument_group("control and navigation (define the datum; the output is in the control frame)")
+    c.add_argument("--control-points", type=Path, help="CSV point3D_id|name,x,y,z,sx,sy,sz (σ 0 fixed, empty free)")
+    c.add_argument("--check-points", type=Path, help="CSV as --control-points, reported, not used")
+    c.add_argument("--marks", type=Path, help="CSV image_name,point_name,u,v[,sigma_px] of named points")
+    c.add_argument("--exposure-priors", type=Path, help="CSV image_name,x,y,z,sx,sy,sz of GNSS antenna positions")
+    c.add_argument("--database", type=Path, help="COLMAP database whose pose priors are exposure priors")
+    c.add_argument("--antenna-lever-arm", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="GNSS antenna in the rig frame, control units")
 
 
 def _options(args: argparse.Namespace):
@@ -57,9 +65,13 @@ def _options(args: argparse.Namespace):
     for key, attr in (("mode", "mode"), ("image_sigma_px", "image_sigma_px"),
                       ("solver.max_iterations", "max_iterations"), ("solver.loss", "loss"),
                       ("solver.loss_scale_px", "loss_scale"), ("statistics.reject_outliers", "reject_outliers"),
-                      ("statistics.outlier_tests", "outlier_tests")):
+                      ("statistics.outlier_tests", "outlier_tests"), ("control_points", "control_points"),
+                      ("check_points", "check_points"), ("marks", "marks"), ("exposure_priors", "exposure_priors"),
+                      ("database", "database")):
         if hasattr(args, attr):
             overrides[key] = getattr(args, attr)
+    if getattr(args, "antenna_lever_arm", None) is not None:
+        overrides["antenna_lever_arm"] = tuple(args.antenna_lever_arm)
     if args.config is not None:
         return load_options(args.config, overrides)
     return apply_overrides(RefineOptions(), overrides)
@@ -136,8 +148,13 @@ def cmd_refine(args: argparse.Namespace) -> int:
         print()
         print(summary.compare_summary({"model": str(args.input), "mode": outcome.report["mode"],
                                        "counts": outcome.report["counts"], **outcome.report["compare_colmap"]}))
-    print(f"wrote {args.output} (COLMAP model, rig_config.json, report.json"
+    extra = ", cameras.yaml" if "cameras" in outcome.report else ""
+    print(f"wrote {args.output} (COLMAP model, rig_config.json, report.json{extra}"
           f"{'' if args.no_html else ', report.html'})")
+    if outcome.solution.summary.status == "failure":
+        log.error("the adjustment failed (%s): %s holds the best state found", outcome.solution.summary.message,
+                  args.output)
+        return 3
     return 0
 
 

@@ -132,6 +132,8 @@ class CameraOptions:
     priors: dict[str, tuple[float, float]] = field(default_factory=dict)  # value and σ, e.g. {focal_mm: [7.457, 0.002]}
     refine: tuple[str, ...] = ()             # free parameter groups (focal, principal_point, radial, ...)
     image_variant: ImageVariantOptions | None = None
+    image_values: dict[str, dict[str, float]] = field(default_factory=dict)  # per image group, starting values
+                                             # of the image-variant parameters (cameras.yaml writes them)
 
     def __post_init__(self) -> None:
         if isinstance(self.camera_id, str) and self.camera_id != "all":

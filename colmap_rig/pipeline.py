@@ -6,6 +6,7 @@ Every CLI subcommand is one function here; the Python API (``colmap_rig.refine``
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -16,8 +17,10 @@ import numpy as np
 from colmap_rig.config import Mode, RefineOptions
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.averaging import AveragingResult, average_rig
+from colmap_rig.georeference import control_report, georeference
 from colmap_rig.io import colmap_model, rig_config
 from colmap_rig.io.grouping_sources import read_grouping_sources
+from colmap_rig.io.cameras_yaml import write_cameras_yaml
 from colmap_rig.io.output import output_folder
 from colmap_rig.jsonio import write_json
 from colmap_rig.problem import Problem, build_problem
@@ -27,7 +30,9 @@ from colmap_rig.report.refine_report import refine_report
 from colmap_rig.scene.grouping import Grouping, group_images
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult, solve
+from colmap_rig.problem.intrinsics import calibration_entries, write_back_cameras
 from colmap_rig.stats.covariance import covariance_report
+from colmap_rig.stats.intrinsics import intrinsics_report
 from colmap_rig.stats.network import network_report
 from colmap_rig.stats.outliers import outlier_report, outlier_table, point_tests, rejected_observations
 
@@ -151,13 +156,22 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
     """One adjustment of ``scene`` with its report (no outlier rejection)."""
     t0 = time.perf_counter()
     grouped = group_scene(scene, options, source=source, parsed_rig_config=parsed_rig_config)
+    geo = georeference(grouped.scene, options)
+    grouped = dataclasses.replace(grouped, scene=geo.scene)
     t1 = time.perf_counter()
-    problem = build_problem(grouped.scene, options)
-    initial_image, _ = problem.residuals(problem.initial_state)
+    problem = build_problem(grouped.scene, options, control=geo.control, exposure=geo.exposure,
+                            observation_sigma_px=geo.marks_sigma_px)
+    initial_image, initial_prior = problem.residuals(problem.initial_state)
+    bad = ~np.isfinite(initial_image).all(axis=1)
+    if bad.any() or not np.isfinite(initial_prior).all():
+        raise InputError(source, f"{int(bad.sum())} image residuals and {int((~np.isfinite(initial_prior)).sum())} "
+                                 f"prior rows are not finite at the start (NaN or infinite coordinates, points at "
+                                 f"infinity?): nothing adjusted")
     t2 = time.perf_counter()
     solution = solve(problem, problem.initial_state, options.solver, progress=progress)
     t3 = time.perf_counter()
-    refined = problem.to_scene(solution.state, grouped.scene)
+    cameras, camera_fits = write_back_cameras(problem.intrinsics, solution.state, grouped.scene.cameras)
+    refined = problem.to_scene(solution.state, grouped.scene, cameras=cameras)
     if Mode(options.mode) == Mode.UNCONSTRAINED:
         implied = average_rig(refined.cam_from_world(), refined.image_posed, grouped.scene.layout, None,
                               options.averaging, image_name=refined.image_name, source=source)
@@ -169,6 +183,8 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
         rig_scene = refined
     report = refine_report(rig_scene, problem, solution, options, initial_image_residual=initial_image)
     report.update({k: v for k, v in grouped.report.items() if k != "timing_s"})
+    if geo.report:
+        report["control"] = control_report(geo, refined, solution.state, problem)
     cams = refined.cameras
     report["network"] = network_report(
         refined.points_in_world, refined.cam_from_world(), problem.obs_image, problem.obs_point, problem.obs_xy,
@@ -188,6 +204,13 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
         for entry, cov in zip(report["sensors"], report["covariance"]["sensors"]):
             entry["sensor_from_rig_std"] = cov["sensor_from_rig_std"]
             entry["lever_arm_std"] = cov["lever_arm_std"]
+    if problem.intrinsics.adjusted or problem.intrinsics.converted:
+        report["cameras"] = intrinsics_report(outcome)
+        report["camera_write_back"] = camera_fits
+        if any("image_variant" in c for c in report["cameras"]):
+            report.setdefault("warnings", []).append(
+                "image-variant intrinsics: cameras.bin holds the block values (all images of a COLMAP camera "
+                "share one); the per-group values are in cameras.yaml and report.json")
     return outcome
 
 
@@ -206,6 +229,9 @@ def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: b
         rs = outcome.rig_scene
         rig_config.write_rig_config(tmp / "rig_config.json", rs.layout, rs.cameras, rs.sensor_from_rig)
         write_json(tmp / "report.json", outcome.report)
+        if "cameras" in outcome.report:
+            write_cameras_yaml(tmp / "cameras.yaml", calibration_entries(
+                outcome.problem.intrinsics, outcome.solution.state, outcome.grouped.scene.cameras))
         data = figure_data(outcome)
         save_figure_data(tmp / REPORT_DATA, data)
         if html:
@@ -258,6 +284,9 @@ def compare_with_colmap(outcome: RefineOutcome, options: RefineOptions) -> dict:
     from colmap_rig.geometry.similarity import fit_similarity
     from colmap_rig.io.colmap_ba import run_colmap_bundle_adjustment
 
+    if outcome.problem.counts["datum_defect"] == 0 or outcome.problem.intrinsics.adjusted:
+        raise InputError(None, "compare: COLMAP's rig bundle adjustment is compared on the free network with "
+                               "fixed intrinsics; run it without control, exposure priors and cameras")
     mode = Mode(options.mode)
     start = outcome.grouped.scene if mode != Mode.UNCONSTRAINED else outcome.problem.to_scene(
         outcome.problem.initial_state, outcome.grouped.scene)

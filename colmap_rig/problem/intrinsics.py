@@ -327,7 +327,7 @@ def build_intrinsics(scene: Scene, cameras: tuple[CameraOptions, ...], obs_image
         in_group = np.flatnonzero(camera_group[obs_camera] == g)
         obs_row = camera_row[obs_camera[in_group]]
         obs_delta = np.full(in_group.size, -1, dtype=np.int64)
-        d_cam, d_label, d_cols = [], [], []
+        d_cam, d_label, d_cols, d_start = [], [], [], []
         for r in np.flatnonzero(variant.any(axis=1)):
             c = cams[r]
             entry = entries[c]
@@ -349,6 +349,13 @@ def build_intrinsics(scene: Scene, cameras: tuple[CameraOptions, ...], obs_image
                 missing = [cal.param_names[j] for j, ok in zip(np.flatnonzero(variant[r]), s_ok) if not ok]
                 raise InputError(None, f"{where}: no σ > 0 for the image-variant {', '.join(missing)}")
             for label in map(str, uniq):
+                start_delta = np.zeros(P)
+                for key, val in entry.image_values.get(label, {}).items():
+                    at = f"cameras (camera {scene.cameras.camera_id[c]}).image_values.{label}"
+                    idx, unit = resolve_key(cal, key, at)
+                    start_delta[idx[0]] = _convert(cal, idx[0], unit, float(val), ps[r], False, at) \
+                        - value_table[r, idx[0]]
+                d_start.append(np.where(variant[r], start_delta, 0.0))
                 cols = np.full(P, -1, dtype=np.int64)
                 k = int(variant[r].sum())
                 cols[variant[r]] = column + np.arange(k)
@@ -367,7 +374,7 @@ def build_intrinsics(scene: Scene, cameras: tuple[CameraOptions, ...], obs_image
             delta_columns=delta_columns, delta_camera=np.array(d_cam, dtype=np.int64), delta_label=tuple(d_label),
             obs_delta=obs_delta, pixel_size_mm=ps))
         values.append(value_table)
-        deltas.append(np.zeros(delta_columns.shape))
+        deltas.append(np.array(d_start, dtype=np.float64).reshape(delta_columns.shape))
 
     rows = list(zip(*prior_rows)) if prior_rows else [()] * 8
     priors = ParameterPriors(
@@ -399,3 +406,30 @@ def write_back_cameras(intrinsics: Intrinsics, state, cameras: CameraTable) -> t
             logger.info("camera %d: %s written as %s (fit rms %.3g px, max %.3g px)", cameras.camera_id[c],
                         group.calibration.name, _WRITE_BACK_MODEL, rms, worst)
     return replace(cameras, model=tuple(models), params=tuple(params)), fits
+
+
+def calibration_entries(intrinsics: Intrinsics, state, cameras: CameraTable) -> list[dict]:
+    """The adjusted calibrations in the ``cameras:`` schema of the config (held: ``refine: []``), one per
+    observed camera; image-variant values as ``image_values`` {group: {parameter: block + delta}}."""
+    out = []
+    for g, group in enumerate(intrinsics.groups):
+        cal = group.calibration
+        for r, c in enumerate(group.cameras):
+            values = state.intrinsics[g][r]
+            entry: dict = {"camera_id": int(cameras.camera_id[c])}
+            if isinstance(cal, PhotogrammetricCalibration):
+                entry.update(model=cal.formulation, pixel_size_mm=cal.pixel_size_mm, radial=cal.radial,
+                             tangential=cal.tangential, affinity=cal.affinity)
+            else:
+                entry["model"] = "colmap"
+            entry["values"] = {n: float(v) for n, v in zip(cal.param_names, values)}
+            entry["refine"] = []
+            rows = np.flatnonzero(group.delta_camera == r)
+            if rows.size:
+                free = group.delta_columns[rows] >= 0
+                total = values[None, :] + state.intrinsics_delta[g][rows]
+                entry["image_values"] = {group.delta_label[k]: {cal.param_names[j]: float(total[i, j])
+                                                                for j in np.flatnonzero(free[i])}
+                                         for i, k in enumerate(rows)}
+            out.append(entry)
+    return out

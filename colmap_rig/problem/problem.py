@@ -24,7 +24,7 @@ from colmap_rig.problem.linearization import CameraBlock, Linearization
 from colmap_rig.problem.priors import ExposurePriors, PointPriors, SensorPriors
 from colmap_rig.problem.projection import project_fused
 from colmap_rig.problem.state import State, gather_increments, perturb_rigid
-from colmap_rig.scene.types import RigLayout, Scene
+from colmap_rig.scene.types import CameraTable, RigLayout, Scene
 
 logger = logging.getLogger(__name__)
 
@@ -286,13 +286,16 @@ class Problem:
         return State(sensor_from_rig=scene.sensor_from_rig, rig_from_world=scene.rig_from_world,
                      points=scene.points_in_world.copy(), **held)
 
-    def to_scene(self, state: State, scene: Scene) -> Scene:
+    def to_scene(self, state: State, scene: Scene, *, cameras: CameraTable | None = None) -> Scene:
         """The refined poses, points and intrinsics written into ``scene`` (the scene the problem was
-        built from); photogrammetric cameras as their closest COLMAP model (``write_back_cameras``).
+        built from); photogrammetric cameras as their closest COLMAP model (``write_back_cameras``, or
+        ``cameras`` when the caller has written them back already).
 
         Unconstrained mode returns trivial rigs: one rig per camera, one frame per image.
         """
-        if self.intrinsics.adjusted or self.intrinsics.converted:
+        if cameras is not None:
+            scene = scene.with_changes(cameras=cameras)
+        elif self.intrinsics.adjusted or self.intrinsics.converted:
             scene = scene.with_changes(cameras=write_back_cameras(self.intrinsics, state, scene.cameras)[0])
         lay = scene.layout
         if (scene.num_images, lay.num_frames, lay.num_sensors) != self._scene_shape:
@@ -341,8 +344,8 @@ def _point_priors(control: PointControl | None, points: np.ndarray) -> PointPrio
     held[control.point] = sigma == 0
     weighted = sigma > 0
     inv = np.where(weighted, 1.0 / np.where(weighted, sigma, 1.0), 0.0)
-    return PointPriors(point=np.asarray(control.point, dtype=np.int64), value=np.asarray(control.value, dtype=np.float64),
-                       inv_sigma=inv, held=held)
+    value = np.where(weighted | (sigma == 0), np.asarray(control.value, dtype=np.float64), 0.0)   # free axes: no value
+    return PointPriors(point=np.asarray(control.point, dtype=np.int64), value=value, inv_sigma=inv, held=held)
 
 
 def _exposure_priors(exposure: ExposureControl | None, scene: Scene, mode: Mode, image_frame: np.ndarray,
@@ -375,8 +378,8 @@ def _exposure_priors(exposure: ExposureControl | None, scene: Scene, mode: Mode,
 
 
 def _control_defines_datum(positions: np.ndarray, has_xy: np.ndarray, has_z: np.ndarray) -> tuple[bool, str]:
-    """Whether controlled positions (n,3) define the datum: ≥ 2 planimetric and ≥ 3 height positions,
-    not all on one line. Returns (ok, what is there)."""
+    """Whether controlled positions (n,3) (their model coordinates) define the datum: ≥ 2 planimetric and
+    ≥ 3 height positions, not all on one line. Returns (ok, what is there)."""
     n_xy, n_z = int(np.count_nonzero(has_xy)), int(np.count_nonzero(has_z))
     used = positions[has_xy | has_z]
     spread = np.linalg.svd(used - used.mean(axis=0), compute_uv=False) if len(used) >= 2 else np.zeros(3)
@@ -453,14 +456,15 @@ def _sensor_priors(sensor_name: tuple[str, ...], sensor_options: list[SensorOpti
 
 def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig: Rigid | None = None,
                   fix_gauge: bool = True, control: PointControl | None = None,
-                  exposure: ExposureControl | None = None) -> Problem:
+                  exposure: ExposureControl | None = None, observation_sigma_px: np.ndarray | None = None) -> Problem:
     """The adjustment problem of ``scene`` in ``options.mode``, self-calibrating per ``options.cameras``.
 
     given_sensor_from_rig (S,): value of the sensor_from_rig priors (default: the scene's).
     fix_gauge=False holds no gauge dofs (the system then has rank deficiency ``counts['datum_defect']``).
     control, exposure: control points and GNSS exposure positions in the scene's local coordinates;
     when they define the datum (≥ 2 planimetric and 3 height positions, not collinear) d = 0 and no
-    gauge is held.
+    gauge is held. observation_sigma_px (scene observations,): a σ per image point (marks), NaN: the
+    sensor's.
     """
     lay = scene.layout
     mode = Mode(options.mode)
@@ -534,10 +538,10 @@ def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig
     exposure_priors = _exposure_priors(exposure, scene, mode, image_frame, frame_free)
     if len(point_priors.point) or exposure_priors is not None:
         observed = np.isin(point_priors.point, obs_point)
-        positions = [point_priors.value[observed]]
+        positions = [state.points[point_priors.point[observed]]]     # where they are in the model: always finite
         axes = [((point_priors.inv_sigma > 0) | point_priors.held[point_priors.point])[observed]]
         if exposure_priors is not None:
-            positions.append(exposure_priors.value)
+            positions.append(state.rig_from_world[exposure_priors.frame].target_origin_in_source())
             axes.append(exposure_priors.inv_sigma > 0)
         positions, axes = np.concatenate(positions), np.concatenate(axes)
         ok, what = _control_defines_datum(positions, axes[:, :2].all(axis=1), axes[:, 2])
@@ -575,6 +579,9 @@ def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig
     n_pose = n_frame + int(sensor_mask.sum())
     intrinsics = build_intrinsics(scene, options.cameras, obs_image, n_pose)
     obs_sigma = sigma_scene_sensor[lay.image_sensor[obs_image]]
+    if observation_sigma_px is not None:
+        given = np.asarray(observation_sigma_px, dtype=np.float64)[keep]
+        obs_sigma = np.where(np.isfinite(given), given, obs_sigma)
     state = State(sensor_from_rig=state.sensor_from_rig, rig_from_world=state.rig_from_world, points=state.points,
                   intrinsics=intrinsics.values, intrinsics_delta=intrinsics.deltas)
 

@@ -100,7 +100,46 @@ def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
             row += [_fmt(e.get("rotation_arcsec"), ".2f"), _fmt(e.get("lever_arm_error"), ".2e")]
         rows.append(row)
     lines += ["", _table(header, rows)]
+    lines += _camera_lines(report.get("cameras") or [], report.get("camera_write_back") or [])
+    lines += _control_lines(report.get("control") or {})
     return "\n".join(lines)
+
+
+def _camera_lines(cameras: list[dict], fits: list[dict]) -> list[str]:
+    """One row per adjusted camera: its calibration, the refined values ± σ, flags."""
+    if not cameras:
+        return []
+    fit = {f["camera_id"]: f for f in fits}
+    rows = []
+    for c in cameras:
+        values = "  ".join(f"{n} {c['values'][n]:.6g}±{_fmt(c['std'][n], '.2g')}" for n in c["refined"][:3])
+        more = len(c["refined"]) - 3
+        flags = [f"|ρ|>0.95: {len(c['high_correlations'])}"] if c["high_correlations"] else []
+        insignificant = [t["parameter"] for t in c["significance"]["tests"] if not t["significant"]]
+        if insignificant:
+            flags.append("not significant: " + ",".join(insignificant))
+        if c["camera_id"] in fit:
+            flags.append(f"as {fit[c['camera_id']]['model']} (fit {fit[c['camera_id']]['fit_rms_px']:.1e} px)")
+        rows.append([str(c["camera_id"]), c["calibration"].split("(")[0].ljust(15),
+                     values + (f"  (+{more})" if more > 0 else ""), "; ".join(flags)])
+    return ["", _table(["camera", "model", "refined (value ± σ)", "notes"], rows)]
+
+
+def _control_lines(control: dict) -> list[str]:
+    """RMS per axis of control points, exposure priors and check points (control units)."""
+    rows = []
+    for key, label in (("control_points", "control points"), ("exposure_priors", "exposure priors"),
+                       ("check_points", "check points")):
+        if key in control:
+            rms = control[key]["rms"]
+            rows.append([label, str(len(control[key]["points"])), _fmt(rms["x"], ".4f"), _fmt(rms["y"], ".4f"),
+                         _fmt(rms["z"], ".4f")])
+    if not rows:
+        return []
+    a = control.get("alignment", {})
+    head = f"control frame: similarity from {a.get('from')} (scale {a.get('scale', float('nan')):.6g}, " \
+           f"rms {a.get('rms', float('nan')):.3g})" if a else "control frame"
+    return ["", head, _table(["residuals (adjusted − given)", "n", "rms x", "rms y", "rms z"], rows)]
 
 
 def compare_rows(doc: dict) -> list[list[str]]:

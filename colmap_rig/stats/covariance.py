@@ -96,13 +96,10 @@ def block_covariance(problem: Problem, solution: SolveResult, columns: np.ndarra
     return out
 
 
-def joint_covariance(problem: Problem, solution: SolveResult, columns: np.ndarray, sigma0: float) -> np.ndarray:
-    """σ0² · S⁻¹ over *all* the dofs of ``columns`` (K,6) jointly -> (6K, 6K), cross terms included;
-    0 rows/columns for held dofs, NaN when S was singular or σ0 is not finite."""
-    columns = np.asarray(columns, dtype=np.int64)
-    if columns.ndim != 2 or columns.shape[1] != 6:
-        raise ValueError(f"{columns.shape=} but expected (K,6)")
-    flat = columns.ravel()
+def columns_covariance(problem: Problem, solution: SolveResult, columns: np.ndarray, sigma0: float) -> np.ndarray:
+    """σ0² · S⁻¹ over reduced-system ``columns`` (k,) (−1: a held dof, 0 row and column) -> (k, k);
+    NaN when S was singular or σ0 is not finite."""
+    flat = np.asarray(columns, dtype=np.int64).ravel()
     out = np.zeros((flat.size, flat.size))
     if solution.factorization is None or not np.isfinite(sigma0):
         return np.full_like(out, np.nan)
@@ -112,6 +109,15 @@ def joint_covariance(problem: Problem, solution: SolveResult, columns: np.ndarra
     X = np.asarray(solution.factorization.solve(unit))[flat[free]]          # (F, F) of S⁻¹
     out[np.ix_(free, free)] = sigma0 ** 2 * 0.5 * (X + X.T)
     return out
+
+
+def joint_covariance(problem: Problem, solution: SolveResult, columns: np.ndarray, sigma0: float) -> np.ndarray:
+    """σ0² · S⁻¹ over *all* the dofs of ``columns`` (K,6) jointly -> (6K, 6K), cross terms included;
+    0 rows/columns for held dofs, NaN when S was singular or σ0 is not finite."""
+    columns = np.asarray(columns, dtype=np.int64)
+    if columns.ndim != 2 or columns.shape[1] != 6:
+        raise ValueError(f"{columns.shape=} but expected (K,6)")
+    return columns_covariance(problem, solution, columns, sigma0)
 
 
 MAX_INNER_CONSTRAINT_EXPOSURES = 600   # the joint (6K)² covariance: 600 exposures ≈ 100 MB

@@ -1,0 +1,139 @@
+"""`colmap-rig refine` end to end with self-calibration, control/check points and GNSS exposure priors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_rig.cli import main
+from colmap_rig.config import load_options
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "m"
+    assert main(["-q", "simulate", "maltese", str(out)]) == 0
+    return out
+
+
+def _truth(sim: Path) -> dict:
+    return json.loads((sim / "truth.json").read_text())
+
+
+def _spread_points(truth: dict, k: int, seed: int) -> list[tuple[int, np.ndarray]]:
+    """k truth points spread over the block (farthest-point order from a random start)."""
+    ids = np.array([int(i) for i in truth["points3D"]])
+    xyz = np.array([truth["points3D"][str(i)] for i in ids])
+    rng = np.random.default_rng(seed)
+    chosen = [int(rng.integers(len(ids)))]
+    d = np.linalg.norm(xyz - xyz[chosen[0]], axis=1)
+    for _ in range(k - 1):
+        chosen.append(int(np.argmax(d)))
+        d = np.minimum(d, np.linalg.norm(xyz - xyz[chosen[-1]], axis=1))
+    return [(int(ids[c]), xyz[c]) for c in chosen]
+
+
+def _write_control(path: Path, rows: list[tuple[int, np.ndarray]], sigmas: list[tuple]) -> None:
+    lines = ["point3D_id,x,y,z,sx,sy,sz"]
+    for (pid, xyz), sig in zip(rows, sigmas):
+        vals = [f"{v:.6f}" if s != "" else "" for v, s in zip(xyz, sig)]
+        lines.append(",".join([str(pid), *vals, *(str(s) for s in sig)]))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _write_gnss(path: Path, truth: dict, sigma: float, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    lines = ["image_name,x,y,z,sx,sy,sz"]
+    for name, pose in truth["cam_from_world"].items():
+        if not name.startswith("nadir/"):
+            continue
+        q, t = np.array(pose["quat_wxyz"]), np.array(pose["translation"])
+        R = pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])).matrix()
+        centre = -R.T @ t + rng.normal(0, sigma, 3)
+        lines.append(f"{name},{centre[0]:.4f},{centre[1]:.4f},{centre[2]:.4f},{sigma},{sigma},{sigma}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_self_calibration_with_control_check_points_and_gnss(sim, tmp_path, capsys):
+    truth = _truth(sim)
+    points = _spread_points(truth, 10, seed=1)
+    control, check = points[:7], points[7:]
+    # fixed, weighted, planimetric-only, height-only
+    sig = [(0, 0, 0), (0.02, 0.02, 0.02), (0.02, 0.02, 0.02), (0.02, 0.02, ""), ("", "", 0.02), (0.02, 0.02, 0.03),
+           (0.02, 0.02, 0.02)]
+    _write_control(tmp_path / "gcp.csv", control, sig)
+    _write_control(tmp_path / "chk.csv", check, [(0.0, 0.0, 0.0)] * len(check))
+    _write_gnss(tmp_path / "gnss.csv", truth, 0.05, seed=2)
+    (tmp_path / "cfg.yaml").write_text(
+        "image_sigma_px: 0.5\n"
+        "cameras:\n  - {camera_id: all, refine: [focal, principal_point], priors: {}}\n"
+        "control_points: gcp.csv\ncheck_points: chk.csv\nexposure_priors: gnss.csv\n")
+    out = tmp_path / "r"
+    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
+                 "--config", str(tmp_path / "cfg.yaml")]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["counts"]["datum_defect"] == 0 and report["counts"]["gauge"] == []
+    assert abs(report["sigma0_px"] - 0.5) < 0.05
+    ctl = report["control"]
+    assert ctl["control_points"]["rms"]["x"] < 0.05 and ctl["control_points"]["rms"]["z"] < 0.1
+    fixed = ctl["control_points"]["points"][0]
+    np.testing.assert_allclose(fixed["residual"], 0.0, atol=1e-6)
+    height_only = ctl["control_points"]["points"][4]
+    assert height_only["residual"][0] is None and height_only["residual"][2] is not None
+    assert ctl["check_points"]["rms"]["x"] < 0.2 and ctl["check_points"]["rms"]["z"] < 0.3
+    assert ctl["exposure_priors"]["num_exposures"] == 80 and ctl["exposure_priors"]["rms"]["z"] < 0.1
+    cams = report["cameras"]
+    assert len(cams) == 5 and all(c["std"]["fx"] > 0 for c in cams)
+    # the output is in the control frame: a check point's adjusted coordinates are near the truth
+    rec = pycolmap.Reconstruction(str(out))
+    pid, xyz = check[0]
+    assert np.linalg.norm(rec.points3D[pid].xyz - xyz) < 0.5
+    assert len(rec.rigs) == 1 and len(rec.frames) == 80
+    # cameras.yaml is a config the loader reads back, holding every parameter
+    options = load_options(out / "cameras.yaml")
+    assert len(options.cameras) == 5 and all(c.refine == () for c in options.cameras)
+    assert "cameras.yaml" not in capsys.readouterr().err
+
+
+def test_photogrammetric_camera_is_written_back_and_reused(sim, tmp_path):
+    truth = _truth(sim)
+    _write_control(tmp_path / "gcp.csv", _spread_points(truth, 6, seed=3), [(0.02, 0.02, 0.02)] * 6)
+    (tmp_path / "cfg.yaml").write_text(
+        "cameras:\n  - {camera_id: all, model: photogrammetric, pixel_size_mm: 0.004, radial: 2, tangential: 2,\n"
+        "     refine: [focal, principal_point, radial]}\ncontrol_points: gcp.csv\n")
+    out = tmp_path / "p"
+    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
+                 "--config", str(tmp_path / "cfg.yaml"), "--image-sigma-px", "0.5"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert abs(report["sigma0_px"] - 0.5) < 0.05
+    cam = report["cameras"][0]
+    assert cam["calibration"].startswith("photogrammetric") and "c_mm" in cam["values"]
+    assert {"K1", "K2"} <= {t["parameter"] for t in cam["significance"]["tests"]}
+    assert report["camera_write_back"][0]["model"] == "FULL_OPENCV"
+    assert report["camera_write_back"][0]["fit_rms_px"] < 0.05
+    rec = pycolmap.Reconstruction(str(out))
+    assert all(c.model.name == "FULL_OPENCV" for c in rec.cameras.values())
+    # reuse: cameras.yaml as the config (all held) reproduces the adjusted calibration's residuals
+    reuse = tmp_path / "cfg2.yaml"
+    reuse.write_text((out / "cameras.yaml").read_text() + "control_points: gcp.csv\nimage_sigma_px: 0.5\n")
+    out2 = tmp_path / "p2"
+    assert main(["-q", "refine", str(sim / "model"), str(out2), "--rig-config", str(sim / "rig_config.json"),
+                 "--config", str(reuse)]) == 0
+    again = json.loads((out2 / "report.json").read_text())
+    assert again["counts"]["parameters"] == report["counts"]["parameters"] - 5 * 5
+    assert again["cameras"][0]["values"]["c_mm"] == pytest.approx(cam["values"]["c_mm"], rel=1e-12)
+    assert again["rmsre_px"] == pytest.approx(report["rmsre_px"], rel=2e-3)
+
+
+def test_partial_control_is_one_clear_error(sim, tmp_path, capsys):
+    truth = _truth(sim)
+    _write_control(tmp_path / "gcp.csv", _spread_points(truth, 2, seed=4), [(0.02, 0.02, 0.02)] * 2)
+    rc = main(["-q", "refine", str(sim / "model"), str(tmp_path / "x"), "--rig-config", str(sim / "rig_config.json"),
+               "--control-points", str(tmp_path / "gcp.csv")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0 and len(err) == 1 and "gcp.csv" in err[0] and "at least 3" in err[0]
+    assert not (tmp_path / "x").exists()
