@@ -13,6 +13,7 @@ import logging
 import numpy as np
 import scipy.stats
 
+from colmap_rig.camera.calibration import PhotogrammetricCalibration
 from colmap_rig.stats.covariance import Adjusted, _sigma0, columns_covariance
 
 logger = logging.getLogger(__name__)
@@ -61,6 +62,8 @@ def intrinsics_report(outcome: Adjusted, *, correlation_threshold: float = 0.95,
             entry = {
                 "camera_id": int(cams.camera_id[c]),
                 "calibration": cal.name,
+                "width": int(cal.width), "height": int(cal.height),
+                "structure": _structure(cal),
                 "param_names": list(names),
                 "units": list(cal.param_units),
                 "values": {n: float(v) for n, v in zip(names, values[row])},
@@ -81,6 +84,14 @@ def intrinsics_report(outcome: Adjusted, *, correlation_threshold: float = 0.95,
                                ", ".join(f"{names[i]}/{names[k]}" for i, k in zip(i_up[pair], j_up[pair])))
             out.append(entry)
     return out
+
+
+def _structure(calibration) -> dict:
+    """What rebuilds the calibration from the report: {model: colmap name} or the photogrammetric options."""
+    if isinstance(calibration, PhotogrammetricCalibration):
+        return {"formulation": calibration.formulation, "pixel_size_mm": calibration.pixel_size_mm,
+                "radial": calibration.radial, "tangential": calibration.tangential, "affinity": calibration.affinity}
+    return {"model": calibration.name}
 
 
 def _deltas(outcome: Adjusted, g: int, rows: np.ndarray, s0: float) -> dict:
