@@ -137,3 +137,34 @@ def test_partial_control_is_one_clear_error(sim, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc != 0 and len(err) == 1 and "gcp.csv" in err[0] and "at least 3" in err[0]
     assert not (tmp_path / "x").exists()
+
+
+def test_rig_self_calibrates_per_sensor_with_gnss_only(sim, tmp_path):
+    """Constrained mode, one camera per sensor self-calibrated, the datum from GNSS antenna positions alone."""
+    truth = _truth(sim)
+    _write_gnss(tmp_path / "gnss.csv", truth, 0.03, seed=5)
+    (tmp_path / "cfg.yaml").write_text(
+        "image_sigma_px: 0.5\nexposure_priors: gnss.csv\n"
+        "cameras:\n  - {camera_id: all, refine: [focal, principal_point]}\n")
+    out = tmp_path / "g"
+    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
+                 "--config", str(tmp_path / "cfg.yaml")]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["mode"] == "constrained" and report["counts"]["datum_defect"] == 0
+    assert abs(report["sigma0_px"] - 0.5) < 0.05
+    assert report["datum"]["consistent"] is True
+    cams = {c["camera_id"]: c for c in report["cameras"]}
+    assert len(cams) == 5
+    truth_focal = json.loads((sim / "truth.json").read_text())["settings"].get("focal_px")
+    for c in cams.values():
+        assert c["refined"] == ["fx", "fy", "cx", "cy"]
+        if truth_focal is not None:      # the simulated cameras are exact: within 4 σ of the truth
+            assert abs(c["values"]["fx"] - truth_focal) < 4 * c["std"]["fx"] + 1e-9
+    assert report["control"]["exposure_priors"]["rms"]["z"] < 0.06
+    # the output is georeferenced: projection centres of nadir images near their GNSS positions
+    rec = pycolmap.Reconstruction(str(out))
+    image = next(i for i in rec.images.values() if i.name.startswith("nadir/"))
+    pose = truth["cam_from_world"][image.name]
+    q, t = np.array(pose["quat_wxyz"]), np.array(pose["translation"])
+    R = pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])).matrix()
+    assert np.linalg.norm(image.projection_center() - (-R.T @ t)) < 0.2
