@@ -4,7 +4,8 @@ Before it (:func:`georeference`): read the files, add the marked (named) control
 scene, move the scene into the control frame by a 7-parameter similarity fitted to the full
 control points and the GNSS positions (camera centres; the antenna offset is left to the
 adjustment), and hand the engine its :class:`PointControl` / :class:`ExposureControl` in local
-coordinates. After it (:func:`control_report`): residuals of the control points and exposure
+coordinates. Attitudes (ω, φ, κ in degrees) are of the rig frame with photogrammetric axes, Kraus's
+convention (``geometry.so3.world_from_rig_omega_phi_kappa``); σ about the rig axes. After it (:func:`control_report`): residuals of the control points and exposure
 priors, and the check points — by point3D_id the adjusted tie point, by name the forward
 intersection of their marks from the adjusted poses (check points never enter the adjustment).
 """
@@ -19,6 +20,7 @@ import numpy as np
 from colmap_rig.camera.models import get_model
 from colmap_rig.config import RefineOptions
 from colmap_rig.errors import InputError
+from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
 from colmap_rig.geometry.similarity import fit_similarity
 from colmap_rig.io.control_files import read_control_points, read_database_pose_priors, read_exposure_priors, read_marks
@@ -107,8 +109,6 @@ def georeference(scene: Scene, options: RefineOptions) -> Georeference:
                                                    "(a free network has no control frame to check against)")
         return Georeference(scene=scene, control=None, exposure=None, control_points=None, exposure_priors=None,
                             check_points=None, marks=marks, marks_sigma_px=None, report={})
-    if priors is not None and priors.attitude_deg is not None:
-        logger.warning("%s: attitude priors are read but not used (positions only)", priors.source)
 
     named_control = [n for n in (control.name if control is not None else ()) if n is not None]
     named_check = [n for n in (check.name if check is not None else ()) if n is not None]
@@ -155,8 +155,14 @@ def georeference(scene: Scene, options: RefineOptions) -> Georeference:
             antenna = np.broadcast_to(np.asarray(options.antenna_lever_arm, dtype=np.float64), (len(images), 3))
         else:   # database priors are camera centres: the antenna is the image's sensor centre in the rig
             antenna = scene.sensor_from_rig[scene.layout.image_sensor[images]].target_origin_in_source()
+        attitude = attitude_sigma = None
+        if priors.attitude_deg is not None:     # ω, φ, κ of the rig frame (photogrammetric axes), degrees
+            angles = np.deg2rad(np.asarray(priors.attitude_deg, dtype=np.float64))
+            attitude = np.swapaxes(so3.world_from_rig_omega_phi_kappa(np.nan_to_num(angles)), 1, 2)
+            attitude[~np.isfinite(angles).all(axis=1)] = np.nan
+            attitude_sigma = np.deg2rad(np.asarray(priors.attitude_sigma_deg, dtype=np.float64))
         exposure = ExposureControl(image=images, value=np.asarray(priors.xyz) - scene.origin, sigma=priors.sigma,
-                                   antenna=antenna)
+                                   antenna=antenna, attitude=attitude, attitude_sigma=attitude_sigma)
     return Georeference(scene=scene, control=point_control, exposure=exposure, control_points=control,
                         exposure_priors=priors, check_points=check, marks=marks, marks_sigma_px=marks_sigma,
                         report={"alignment": alignment})
@@ -192,6 +198,13 @@ def control_report(geo: Georeference, refined: Scene, state, problem) -> dict:
         out["exposure_priors"] = {"source": str(geo.exposure_priors.source), "num_exposures": int(len(ep.frame)),
                                   **_residual_table(names, antenna, ep.value + origin,
                                                     np.where(observed, 1.0, np.nan))}
+        if len(ep.rot_frame):
+            angle = so3.log(state.rig_from_world.rotation[ep.rot_frame] @ np.swapaxes(ep.rot_value, 1, 2))
+            rms = np.sqrt(np.mean(np.rad2deg(angle) ** 2, axis=0)) * 3600.0
+            out["exposure_priors"]["attitude"] = {
+                "num_exposures": int(len(ep.rot_frame)),
+                "rms_arcsec": {"x": float(rms[0]), "y": float(rms[1]), "z": float(rms[2])},
+                "definition": "Log(R_adjusted · R_priorᵀ) of rig_from_world, about the rig axes (COLMAP camera axes)"}
     if geo.check_points is not None:
         check = geo.check_points
         labels, adjusted, given, sigma = [], [], [], []

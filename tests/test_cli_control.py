@@ -11,6 +11,7 @@ import pytest
 
 from colmap_rig.cli import main
 from colmap_rig.config import load_options
+from colmap_rig.geometry import so3
 
 
 @pytest.fixture(scope="module")
@@ -45,16 +46,22 @@ def _write_control(path: Path, rows: list[tuple[int, np.ndarray]], sigmas: list[
     path.write_text("\n".join(lines) + "\n")
 
 
-def _write_gnss(path: Path, truth: dict, sigma: float, seed: int) -> None:
+def _write_gnss(path: Path, truth: dict, sigma: float, seed: int, attitude_sigma_deg: float | None = None) -> None:
+    """GNSS positions of the nadir (reference) cameras, optionally with their INS attitude (ω, φ, κ)."""
     rng = np.random.default_rng(seed)
-    lines = ["image_name,x,y,z,sx,sy,sz"]
+    lines = ["image_name,x,y,z,sx,sy,sz" + (",omega,phi,kappa,somega,sphi,skappa" if attitude_sigma_deg else "")]
     for name, pose in truth["cam_from_world"].items():
         if not name.startswith("nadir/"):
             continue
         q, t = np.array(pose["quat_wxyz"]), np.array(pose["translation"])
         R = pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])).matrix()
         centre = -R.T @ t + rng.normal(0, sigma, 3)
-        lines.append(f"{name},{centre[0]:.4f},{centre[1]:.4f},{centre[2]:.4f},{sigma},{sigma},{sigma}")
+        line = f"{name},{centre[0]:.4f},{centre[1]:.4f},{centre[2]:.4f},{sigma},{sigma},{sigma}"
+        if attitude_sigma_deg:
+            opk = np.rad2deg(so3.omega_phi_kappa_from_world_from_rig(R.T[None])[0])
+            opk += rng.normal(0, attitude_sigma_deg, 3)
+            line += "," + ",".join(f"{a:.6f}" for a in opk) + f",{attitude_sigma_deg}" * 3
+        lines.append(line)
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -142,7 +149,7 @@ def test_partial_control_is_one_clear_error(sim, tmp_path, capsys):
 def test_rig_self_calibrates_per_sensor_with_gnss_only(sim, tmp_path):
     """Constrained mode, one camera per sensor self-calibrated, the datum from GNSS antenna positions alone."""
     truth = _truth(sim)
-    _write_gnss(tmp_path / "gnss.csv", truth, 0.03, seed=5)
+    _write_gnss(tmp_path / "gnss.csv", truth, 0.03, seed=5, attitude_sigma_deg=0.005)
     (tmp_path / "cfg.yaml").write_text(
         "image_sigma_px: 0.5\nexposure_priors: gnss.csv\n"
         "cameras:\n  - {camera_id: all, refine: [focal, principal_point]}\n")
@@ -161,6 +168,8 @@ def test_rig_self_calibrates_per_sensor_with_gnss_only(sim, tmp_path):
         if truth_focal is not None:      # the simulated cameras are exact: within 4 σ of the truth
             assert abs(c["values"]["fx"] - truth_focal) < 4 * c["std"]["fx"] + 1e-9
     assert report["control"]["exposure_priors"]["rms"]["z"] < 0.06
+    attitude = report["control"]["exposure_priors"]["attitude"]
+    assert attitude["num_exposures"] == 80 and max(attitude["rms_arcsec"].values()) < 3 * 0.005 * 3600
     # the output is georeferenced: projection centres of nadir images near their GNSS positions
     rec = pycolmap.Reconstruction(str(out))
     image = next(i for i in rec.images.values() if i.name.startswith("nadir/"))

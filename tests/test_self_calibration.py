@@ -5,6 +5,7 @@ import pytest
 
 from colmap_rig.config import CameraOptions, ImageVariantOptions, Mode, RefineOptions
 from colmap_rig.errors import InputError
+from colmap_rig.geometry import so3
 from colmap_rig.problem import build_problem, dense_system
 from colmap_rig.problem.problem import ExposureControl, PointControl
 from colmap_rig.solve.lm import solve
@@ -37,7 +38,30 @@ def _exposure(scene):
     centres = scene.cam_from_world()[images].target_origin_in_source()
     sigma = np.tile([0.05, 0.05, 0.1], (len(images), 1))
     sigma[0, 2] = np.nan
-    return ExposureControl(image=images, value=centres + 0.02, sigma=sigma, antenna=np.array([0.1, -0.2, 0.3]))
+    rng = np.random.default_rng(7)
+    attitude = so3.exp(rng.normal(0, 0.01, (len(images), 3))) @ scene.rig_from_world.rotation[
+        scene.layout.image_frame[images]]
+    attitude_sigma = np.tile(np.deg2rad([0.05, 0.05, 0.1]), (len(images), 1))
+    attitude_sigma[1] = np.nan                    # an image without attitude
+    return ExposureControl(image=images, value=centres + 0.02, sigma=sigma, antenna=np.array([0.1, -0.2, 0.3]),
+                           attitude=attitude, attitude_sigma=attitude_sigma)
+
+
+def test_omega_phi_kappa_convention():
+    """ω = φ = κ = 0 is a nadir view, image x east and image y south; R = R_x(ω)R_y(φ)R_z(κ)·diag(1,−1,−1)."""
+    R0 = so3.world_from_rig_omega_phi_kappa(np.zeros((1, 3)))[0]
+    np.testing.assert_allclose(R0 @ [0, 0, 1], [0, 0, -1], atol=1e-15)     # viewing direction: down
+    np.testing.assert_allclose(R0 @ [1, 0, 0], [1, 0, 0], atol=1e-15)
+    np.testing.assert_allclose(R0 @ [0, 1, 0], [0, -1, 0], atol=1e-15)
+    w, p, k = 0.3, -0.2, 1.1
+    Rx = np.array([[1, 0, 0], [0, np.cos(w), -np.sin(w)], [0, np.sin(w), np.cos(w)]])
+    Ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
+    Rz = np.array([[np.cos(k), -np.sin(k), 0], [np.sin(k), np.cos(k), 0], [0, 0, 1]])
+    R = so3.world_from_rig_omega_phi_kappa(np.array([[w, p, k]]))[0]
+    np.testing.assert_allclose(R, Rx @ Ry @ Rz @ np.diag([1, -1, -1]), atol=1e-15)
+    angles = np.random.default_rng(0).uniform(-1.5, 1.5, (20, 3))
+    np.testing.assert_allclose(so3.omega_phi_kappa_from_world_from_rig(so3.world_from_rig_omega_phi_kappa(angles)),
+                               angles, atol=1e-12)
 
 
 @pytest.mark.parametrize("mode", [Mode.CONSTRAINED, Mode.UNCONSTRAINED])

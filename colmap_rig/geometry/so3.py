@@ -125,3 +125,32 @@ def project_to_so3(M: np.ndarray) -> np.ndarray:
 def angle_between(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     """Geodesic angle (rad) between rotation batches (N, 3, 3), (N, 3, 3) -> (N,)."""
     return np.linalg.norm(log(np.swapaxes(R_a, -1, -2) @ R_b), axis=-1)
+
+
+# photogrammetric camera axes (x right, y up, looking along −z) -> COLMAP's (x right, y down, along +z)
+PHOTOGRAMMETRIC_FROM_COLMAP_AXES = np.diag([1.0, -1.0, -1.0])
+
+
+def world_from_rig_omega_phi_kappa(angles_rad: np.ndarray) -> np.ndarray:
+    """Photogrammetric attitude angles (N, 3) = (ω, φ, κ) in rad -> world_from_rig rotations (N, 3, 3).
+
+    Kraus's convention: R = R_x(ω)·R_y(φ)·R_z(κ) (active rotations about the world axes) maps the
+    photogrammetric camera axes to world axes; the rig frame has COLMAP's camera axes, so
+    world_from_rig = R · diag(1, −1, −1). ω = φ = κ = 0 is a nadir view with image x east, image y south.
+    """
+    a = _as_batch(angles_rad, (3,), "angles_rad")
+    c, s = np.cos(a), np.sin(a)
+    n = a.shape[0]
+    Rx, Ry, Rz = (np.tile(np.eye(3), (n, 1, 1)) for _ in range(3))
+    Rx[:, 1, 1], Rx[:, 1, 2], Rx[:, 2, 1], Rx[:, 2, 2] = c[:, 0], -s[:, 0], s[:, 0], c[:, 0]
+    Ry[:, 0, 0], Ry[:, 0, 2], Ry[:, 2, 0], Ry[:, 2, 2] = c[:, 1], s[:, 1], -s[:, 1], c[:, 1]
+    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1] = c[:, 2], -s[:, 2], s[:, 2], c[:, 2]
+    return Rx @ Ry @ Rz @ PHOTOGRAMMETRIC_FROM_COLMAP_AXES
+
+
+def omega_phi_kappa_from_world_from_rig(world_from_rig: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`world_from_rig_omega_phi_kappa`: (N, 3, 3) -> (ω, φ, κ) (N, 3) in rad,
+    φ in [−π/2, π/2] (ω and κ are not unique at φ = ±π/2)."""
+    R = _as_batch(world_from_rig, (3, 3), "world_from_rig") @ PHOTOGRAMMETRIC_FROM_COLMAP_AXES
+    phi = np.arcsin(np.clip(R[:, 0, 2], -1.0, 1.0))
+    return np.stack([np.arctan2(-R[:, 1, 2], R[:, 2, 2]), phi, np.arctan2(-R[:, 0, 1], R[:, 0, 0])], axis=1)

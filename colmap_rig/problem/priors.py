@@ -9,7 +9,7 @@ Translation rows: r = (t_s − t_prior) / σ (3,) in model units; ∂r/∂δt_s 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -28,6 +28,15 @@ def left_jacobian_inverse(phi: np.ndarray) -> np.ndarray:
                      1.0 / (safe * safe) - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe)))
     K = so3.hat(phi)
     return np.eye(3) - 0.5 * K + coeff[:, None, None] * (K @ K)
+
+
+def rotation_prior_rows(R: np.ndarray, R_prior: np.ndarray, inv_sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Whitened rotation prior rows r = Log(R·R_priorᵀ)·(1/σ) (A,3) and ∂r/∂δθ (A,3,3) for the left
+    perturbation R ← Exp(δθ)R: diag(1/σ)·J_l⁻¹(Log(R·R_priorᵀ))."""
+    if len(R) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3, 3))
+    phi = so3.log(R @ np.swapaxes(R_prior, 1, 2))
+    return phi * inv_sigma, inv_sigma[:, :, None] * left_jacobian_inverse(phi)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -50,10 +59,9 @@ class SensorPriors:
 
     def residual(self, sensor_from_rig: Rigid) -> np.ndarray:
         """Whitened prior residuals (Q,)."""
-        R = sensor_from_rig.rotation[self.rot_sensor]
-        phi = so3.log(R @ np.swapaxes(self.rot_value, 1, 2)) if len(R) else np.zeros((0, 3))
+        rot, _ = rotation_prior_rows(sensor_from_rig.rotation[self.rot_sensor], self.rot_value, self.rot_inv_sigma)
         dt = sensor_from_rig.translation[self.trans_sensor] - self.trans_value
-        return np.concatenate([(phi * self.rot_inv_sigma).ravel(), (dt * self.trans_inv_sigma).ravel()])
+        return np.concatenate([rot.ravel(), (dt * self.trans_inv_sigma).ravel()])
 
     def jacobian(self, sensor_from_rig: Rigid, sensor_columns: np.ndarray, num_columns: int) -> np.ndarray:
         """Dense ∂r/∂x (Q, num_columns); sensor_columns (S,6) with rotation and translation dofs of every
@@ -61,9 +69,8 @@ class SensorPriors:
         A, B = len(self.rot_sensor), len(self.trans_sensor)
         J = np.zeros((self.num_rows, num_columns))
         if A:
-            R = sensor_from_rig.rotation[self.rot_sensor]
-            phi = so3.log(R @ np.swapaxes(self.rot_value, 1, 2))
-            blocks = self.rot_inv_sigma[:, :, None] * left_jacobian_inverse(phi)      # (A,3,3)
+            _, blocks = rotation_prior_rows(sensor_from_rig.rotation[self.rot_sensor], self.rot_value,
+                                            self.rot_inv_sigma)                          # (A,3,3)
             rows = 3 * np.arange(A)[:, None, None] + np.arange(3)[None, :, None]     # (A,3,1)
             cols = sensor_columns[self.rot_sensor, :3][:, None, :]                   # (A,1,3)
             J[rows, cols] = blocks
@@ -75,26 +82,30 @@ class SensorPriors:
 
 @dataclass(frozen=True, kw_only=True)
 class ExposurePriors:
-    """GNSS antenna positions, N rows on frames: r = (R_fᵀ(a − t_f) − value) / σ (3 per row).
+    """GNSS/INS observations of frames: N antenna positions, then A attitudes.
 
-    a (N,3) is the antenna in the frame's rig coordinates (in unconstrained mode, where a frame is an
-    image, the antenna in that camera's frame); with the left perturbation of rig_from_world
-    ∂C/∂δθ = R_fᵀ [a − t_f]×, ∂C/∂δt = −R_fᵀ. Axes without an observation have inv_sigma 0 (their rows
-    are kept, all zero, so that the row layout is fixed; they are not counted in ℓ).
+    Position rows r = (R_fᵀ(a − t_f) − value) / σ (3 per row): a (N,3) is the antenna in the frame's rig
+    coordinates (in unconstrained mode, where a frame is an image, in that camera's frame); with the
+    left perturbation of rig_from_world ∂C/∂δθ = R_fᵀ [a − t_f]×, ∂C/∂δt = −R_fᵀ. Attitude rows
+    r = Log(R_f·R_priorᵀ)/σ (3 per row, about the rig axes; see :func:`rotation_prior_rows`).
+    Axes without an observation have inv_sigma 0 (rows kept, all zero; not counted in ℓ).
     """
 
     frame: np.ndarray        # (N,) int64 frame index
     antenna: np.ndarray      # (N,3)
     value: np.ndarray        # (N,3) local coordinates of the control frame
     inv_sigma: np.ndarray    # (N,3) 1/σ, 0 where the axis is not observed
+    rot_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))   # (A,)
+    rot_value: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))     # (A,3,3) rig_from_world
+    rot_inv_sigma: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))    # (A,3) rad⁻¹
 
     @property
     def num_rows(self) -> int:
-        return 3 * len(self.frame)
+        return 3 * (len(self.frame) + len(self.rot_frame))
 
     @property
     def num_observations(self) -> int:
-        return int(np.count_nonzero(self.inv_sigma))
+        return int(np.count_nonzero(self.inv_sigma) + np.count_nonzero(self.rot_inv_sigma))
 
     def antenna_in_world(self, rig_from_world: Rigid) -> np.ndarray:
         """(N,3) the antenna positions at the current poses."""
@@ -102,21 +113,26 @@ class ExposurePriors:
         return np.einsum("nji,nj->ni", pose.rotation, self.antenna - pose.translation)
 
     def residual(self, rig_from_world: Rigid) -> np.ndarray:
-        return ((self.antenna_in_world(rig_from_world) - self.value) * self.inv_sigma).ravel()
+        rot, _ = rotation_prior_rows(rig_from_world.rotation[self.rot_frame], self.rot_value, self.rot_inv_sigma)
+        return np.concatenate([((self.antenna_in_world(rig_from_world) - self.value) * self.inv_sigma).ravel(),
+                               rot.ravel()])
 
     def jacobian(self, rig_from_world: Rigid, frame_columns: np.ndarray, num_columns: int) -> sp.csr_matrix:
-        """Sparse (3N, num_columns) ∂r/∂x over the frames' free columns."""
-        N = len(self.frame)
+        """Sparse (num_rows, num_columns) ∂r/∂x over the frames' free columns."""
+        N, A = len(self.frame), len(self.rot_frame)
         pose = rig_from_world[self.frame]
         Rt = np.swapaxes(pose.rotation, 1, 2)
-        blocks = np.empty((N, 3, 6))
-        blocks[:, :, :3] = Rt @ so3.hat(self.antenna - pose.translation)
-        blocks[:, :, 3:] = -Rt
-        blocks *= self.inv_sigma[:, :, None]
-        cols = np.broadcast_to(frame_columns[self.frame][:, None, :], (N, 3, 6))
-        rows = np.broadcast_to(3 * np.arange(N)[:, None, None] + np.arange(3)[None, :, None], (N, 3, 6))
+        blocks = np.zeros((N + A, 3, 6))
+        blocks[:N, :, :3] = Rt @ so3.hat(self.antenna - pose.translation)
+        blocks[:N, :, 3:] = -Rt
+        blocks[:N] *= self.inv_sigma[:, :, None]
+        _, blocks[N:, :, :3] = rotation_prior_rows(rig_from_world.rotation[self.rot_frame], self.rot_value,
+                                                   self.rot_inv_sigma)
+        frames = np.concatenate([self.frame, self.rot_frame])
+        cols = np.broadcast_to(frame_columns[frames][:, None, :], (N + A, 3, 6))
+        rows = np.broadcast_to(3 * np.arange(N + A)[:, None, None] + np.arange(3)[None, :, None], (N + A, 3, 6))
         keep = (cols >= 0) & (blocks != 0)
-        return sp.csr_matrix((blocks[keep], (rows[keep], cols[keep])), shape=(3 * N, num_columns))
+        return sp.csr_matrix((blocks[keep], (rows[keep], cols[keep])), shape=(3 * (N + A), num_columns))
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -15,6 +15,7 @@ import numpy as np
 
 from colmap_rig.config import Gauge, Mode, Refine, RefineOptions, SensorOptions
 from colmap_rig.errors import InputError
+from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
 import scipy.sparse as sp
 
@@ -53,13 +54,16 @@ class PointControl:
 
 @dataclass(frozen=True, kw_only=True)
 class ExposureControl:
-    """GNSS antenna positions for build_problem: scene image (N,), value (N,3) local, sigma (N,3)
-    (> 0, NaN where not observed), antenna (3,) in the rig frame."""
+    """GNSS/INS data for build_problem: scene image (N,), value (N,3) local, sigma (N,3) (> 0, NaN where
+    not observed), antenna (N,3) or (3,) in the rig frame; optionally the attitude rig_from_world
+    (N,3,3) with σ (N,3) rad about the rig axes (NaN rows: no attitude)."""
 
     image: np.ndarray
     value: np.ndarray
     sigma: np.ndarray
     antenna: np.ndarray
+    attitude: np.ndarray | None = None
+    attitude_sigma: np.ndarray | None = None
 
 
 def resolve_sensor_options(scene: Scene, options: RefineOptions) -> list[SensorOptions]:
@@ -350,13 +354,16 @@ def _point_priors(control: PointControl | None, points: np.ndarray) -> PointPrio
 
 def _exposure_priors(exposure: ExposureControl | None, scene: Scene, mode: Mode, image_frame: np.ndarray,
                      frame_free: np.ndarray) -> ExposurePriors | None:
-    """GNSS rows per free frame; rows of one exposure (images of a rig) are averaged."""
+    """GNSS/INS rows per free frame; rows of one exposure (the images of a rig) are averaged."""
     if exposure is None or len(exposure.image) == 0:
         return None
     image = np.asarray(exposure.image, dtype=np.int64)
     antenna = np.broadcast_to(np.asarray(exposure.antenna, dtype=np.float64), (len(image), 3))
-    if mode == Mode.UNCONSTRAINED:           # a frame is an image: the antenna in that camera's frame
-        antenna = scene.sensor_from_rig[scene.layout.image_sensor[image]].apply(antenna)
+    attitude = exposure.attitude
+    if mode == Mode.UNCONSTRAINED:           # a frame is an image: antenna and attitude of that camera
+        sensor = scene.sensor_from_rig[scene.layout.image_sensor[image]]
+        antenna = sensor.apply(antenna)
+        attitude = None if attitude is None else sensor.rotation @ attitude
     frame = image_frame[image]
     use = frame_free[frame]
     if not use.all():
@@ -364,17 +371,31 @@ def _exposure_priors(exposure: ExposureControl | None, scene: Scene, mode: Mode,
     frame, antenna = frame[use], antenna[use]
     value, sigma = np.asarray(exposure.value, dtype=np.float64)[use], np.asarray(exposure.sigma, dtype=np.float64)[use]
     frames, inverse, count = np.unique(frame, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
     if np.any(count > 1):
-        logger.info("%d exposures have several position priors (one per image): averaged", int(np.sum(count > 1)))
-    def mean(a):
-        out = np.zeros((len(frames), a.shape[1]))
-        np.add.at(out, inverse, np.nan_to_num(a))
-        return out / count[:, None]
+        logger.info("%d exposures have several priors (one per image): averaged", int(np.sum(count > 1)))
+
+    def mean(a: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(frames),) + a.shape[1:])
+        np.add.at(out, inverse, np.nan_to_num(a) * weight.reshape((-1,) + (1,) * (a.ndim - 1)))
+        total = np.bincount(inverse, weights=weight, minlength=len(frames))
+        return out / np.maximum(total, 1e-300).reshape((-1,) + (1,) * (a.ndim - 1))
+
+    ones = np.ones(len(frame))
     observed = np.zeros((len(frames), 3), dtype=bool)
     np.logical_or.at(observed, inverse, np.isfinite(sigma) & (sigma > 0))
-    sig = mean(np.where(np.isfinite(sigma), sigma, 0.0))
-    return ExposurePriors(frame=frames, antenna=mean(antenna), value=mean(value),
-                          inv_sigma=np.where(observed, 1.0 / np.where(observed, sig, 1.0), 0.0))
+    sig = mean(np.where(np.isfinite(sigma), sigma, 0.0), ones)
+    rot = dict(rot_frame=np.zeros(0, np.int64), rot_value=np.zeros((0, 3, 3)), rot_inv_sigma=np.zeros((0, 3)))
+    if attitude is not None:
+        a_sig = np.asarray(exposure.attitude_sigma, dtype=np.float64)[use]
+        has = np.all(np.isfinite(a_sig) & (a_sig > 0), axis=1) & np.all(np.isfinite(attitude[use]), axis=(1, 2))
+        if has.any():
+            w = has.astype(np.float64)
+            with_rot = np.bincount(inverse, weights=w, minlength=len(frames)) > 0
+            R = so3.project_to_so3(mean(np.where(has[:, None, None], attitude[use], 0.0), w)[with_rot])
+            rot = dict(rot_frame=frames[with_rot], rot_value=R, rot_inv_sigma=1.0 / mean(a_sig, w)[with_rot])
+    return ExposurePriors(frame=frames, antenna=mean(antenna, ones), value=mean(value, ones),
+                          inv_sigma=np.where(observed, 1.0 / np.where(observed, sig, 1.0), 0.0), **rot)
 
 
 def _control_defines_datum(positions: np.ndarray, has_xy: np.ndarray, has_z: np.ndarray) -> tuple[bool, str]:
