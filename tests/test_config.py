@@ -60,3 +60,18 @@ def test_cli_overrides_win_and_are_checked(tmp_path):
     assert opt.solver.max_iterations == 3 and opt.image_sigma_px == 2.0
     with pytest.raises(InputError, match="--max-iterations"):
         apply_overrides(RefineOptions(), {"solver.max_iterations": -1})
+
+
+def test_readme_calibration_example_loads(tmp_path):
+    """The self-calibration YAML shown in the README is a valid config."""
+    import re
+
+    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    block = re.search(r"```yaml\n(# colmap-rig refine IN OUT --rig-config rig.json --config calib.yaml\n.*?)```",
+                      readme, re.S).group(1)
+    (tmp_path / "calib.yaml").write_text(block)
+    options = load_options(tmp_path / "calib.yaml")
+    (camera,) = options.cameras
+    assert camera.camera_id == "all" and camera.affinity == "before_distortion" and camera.refine[-1] == "b1"
+    assert camera.image_variant.groups == r"flight(?P<group>\d+)"
+    assert options.control_points == tmp_path / "gcp.csv" and options.antenna_lever_arm == (0.0, 0.0, 0.1)
