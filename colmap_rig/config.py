@@ -149,6 +149,15 @@ class CameraOptions:
         for name, (_, sigma) in self.priors.items():
             if not sigma > 0:
                 raise ValueError(f"priors.{name}: σ={sigma} must be > 0")
+        if self.model != CameraModelKind.COLMAP:     # the parameter set is known without the model: check it now
+            from colmap_rig.camera.calibration import PhotogrammetricCalibration, admissible
+
+            calibration = PhotogrammetricCalibration(
+                formulation=str(self.model), pixel_size_mm=self.pixel_size_mm or 1.0, width=2, height=2,
+                radial=self.radial, tangential=self.tangential, affinity=str(self.affinity))
+            admissible(calibration, self.refine)
+            if self.image_variant is not None:
+                admissible(calibration, self.image_variant.params)
 
 
 @dataclass(frozen=True, kw_only=True)

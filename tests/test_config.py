@@ -75,3 +75,22 @@ def test_readme_calibration_example_loads(tmp_path):
     assert camera.camera_id == "all" and camera.affinity == "before_distortion" and camera.refine[-1] == "b1"
     assert camera.image_variant.groups == r"flight(?P<group>\d+)"
     assert options.control_points == tmp_path / "gcp.csv" and options.antenna_lever_arm == (0.0, 0.0, 0.1)
+
+
+@pytest.mark.parametrize("entry, message", [
+    ("{camera_id: 1, model: photogrammetric, refine: [focal]}", "pixel_size_mm or sensor_size_mm is required"),
+    ("{camera_id: 1, model: photogrammetric, pixel_size_mm: 0.004, refine: [b1]}", "affinity='none'"),
+    ("{camera_id: 1, model: computer_vision, pixel_size_mm: 0.004, tangential: 0, refine: [tangential]}",
+     "tangential=0"),
+    ("{camera_id: 1, model: photogrammetric, pixel_size_mm: 0.004, refine: [focus]}", "known names"),
+    ("{camera_id: 1, model: photogrammetric, pixel_size_mm: 0.004, radial: 4}", "radial=4 must be 0..3"),
+    ("{camera_id: 1, priors: {fx: [400, 0]}}", "must be > 0"),
+    ("{camera_id: 1, lens: x}", "unknown key cameras[0].lens"),
+    ("{camera_id: best}", "'best' must be a camera id or 'all'"),
+])
+def test_camera_entries_are_checked_when_loading(tmp_path, entry, message):
+    path = tmp_path / "c.yaml"
+    path.write_text(f"cameras:\n  - {entry}\n")
+    with pytest.raises(InputError) as err:
+        load_options(path)
+    assert str(path) in str(err.value) and message in str(err.value)
