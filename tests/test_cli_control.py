@@ -177,3 +177,34 @@ def test_rig_self_calibrates_per_sensor_with_gnss_only(sim, tmp_path):
     q, t = np.array(pose["quat_wxyz"]), np.array(pose["translation"])
     R = pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])).matrix()
     assert np.linalg.norm(image.projection_center() - (-R.T @ t)) < 0.2
+
+
+def test_database_pose_priors_are_exposure_priors(sim, tmp_path):
+    """`--database`: COLMAP's pose priors (camera centres of the nadir images) georeference the block."""
+    truth = _truth(sim)
+    rec = pycolmap.Reconstruction(str(sim / "model"))
+    db = pycolmap.Database.open(str(tmp_path / "db.db"))
+    for cam in rec.cameras.values():
+        db.write_camera(cam, use_camera_id=True)
+    rng = np.random.default_rng(6)
+    for image_id in sorted(rec.images):
+        image = rec.images[image_id]
+        db.write_image(pycolmap.Image(name=image.name, camera_id=image.camera_id, image_id=image_id),
+                       use_image_id=True)
+        if image.name.startswith("nadir/"):
+            pose = truth["cam_from_world"][image.name]
+            q, t = np.array(pose["quat_wxyz"]), np.array(pose["translation"])
+            R = pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])).matrix()
+            db.write_pose_prior(pycolmap.PosePrior(
+                position=-R.T @ t + rng.normal(0, 0.03, 3), position_covariance=np.eye(3) * 0.03 ** 2,
+                corr_data_id=db.read_image(image_id).data_id,
+                coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))
+    db.close()
+    out = tmp_path / "d"
+    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
+                 "--database", str(tmp_path / "db.db"), "--image-sigma-px", "0.5"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["counts"]["datum_defect"] == 0
+    priors = report["control"]["exposure_priors"]
+    assert priors["num_exposures"] == 80 and max(priors["rms"].values()) < 0.06
+    assert abs(report["sigma0_px"] - 0.5) < 0.05
