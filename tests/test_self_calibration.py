@@ -143,3 +143,44 @@ def test_control_defines_the_datum_whatever_the_start():
     b = solve(pb, pb.initial_state, solver)
     np.testing.assert_allclose(a.state.points, b.state.points, atol=1e-7)
     np.testing.assert_allclose(a.summary.final_cost, b.summary.final_cost, rtol=1e-8)
+
+
+def test_intrinsics_covariance_equals_the_dense_inverse():
+    """σ0²·S⁻¹ over intrinsics columns from the factored reduced system = the block of (JᵀJ)⁻¹."""
+    from colmap_rig.stats.covariance import columns_covariance
+
+    scene = make_scene(5, n_frames=5, n_points=50, noise_px=0.3)
+    opts = RefineOptions(cameras=_cameras(False))
+    problem = build_problem(scene, opts, control=_control(scene), exposure=_exposure(scene))
+    solution = solve(problem, problem.initial_state, SolverOptions(max_iterations=30))
+    columns = np.array([i for i, n in enumerate(problem.column_names) if n.startswith("intrinsics")])
+    ours = columns_covariance(problem, solution, columns, 1.0)
+    _, J = dense_system(problem.linearize(solution.state))
+    used = np.flatnonzero(np.any(J != 0, axis=0))            # held control-point axes are zero columns
+    inverse = np.linalg.inv(J[:, used].T @ J[:, used])
+    at = np.searchsorted(used, columns)
+    reference = inverse[np.ix_(at, at)]
+    np.testing.assert_allclose(ours, reference, rtol=1e-7, atol=1e-12 * np.abs(reference).max())
+
+
+def test_image_groups_from_a_csv_and_starting_values(tmp_path):
+    scene = make_scene(1, n_frames=4, n_points=30)
+    groups = tmp_path / "groups.csv"
+    groups.write_text("image_name,group\n" + "".join(f"{n},{'early' if i < 6 else 'late'}\n"
+                                                     for i, n in enumerate(scene.image_name)))
+    camera = CameraOptions(camera_id=12, refine=("focal",), image_values={"late": {"f": 402.5}},
+                           image_variant=ImageVariantOptions(params=("focal",), group_file=groups,
+                                                             prior_sigma={"focal_px": 1.0}))
+    problem = build_problem(scene, RefineOptions(cameras=(camera,)))
+    (group,) = [g for g in problem.intrinsics.groups if g.delta_columns.size]
+    assert set(group.delta_label) <= {"early", "late"} and len(group.delta_label) == 2
+    g = problem.intrinsics.groups.index(group)
+    late = group.delta_label.index("late")
+    block = problem.initial_state.intrinsics[g][group.delta_camera[late], 0]
+    assert problem.initial_state.intrinsics_delta[g][late, 0] == pytest.approx(402.5 - block)
+    missing = tmp_path / "missing.csv"
+    missing.write_text("image_name,group\nimg1,a\n")
+    camera = CameraOptions(camera_id=12, image_variant=ImageVariantOptions(params=("focal",), group_file=missing,
+                                                                           prior_sigma={"focal_px": 1.0}))
+    with pytest.raises(InputError, match="missing.csv.*has no group"):
+        build_problem(scene, RefineOptions(cameras=(camera,)))
