@@ -208,3 +208,66 @@ def test_database_pose_priors_are_exposure_priors(sim, tmp_path):
     priors = report["control"]["exposure_priors"]
     assert priors["num_exposures"] == 80 and max(priors["rms"].values()) < 0.06
     assert abs(report["sigma0_px"] - 0.5) < 0.05
+
+
+def _project_truth(truth: dict, rec: pycolmap.Reconstruction, xyz: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """(image name, pixel) of a world point in every image that sees it, through the true poses and the
+    model's (exact, PINHOLE) cameras."""
+    out = []
+    for image in rec.images.values():
+        pose = truth["cam_from_world"][image.name]
+        q, t = np.array(pose["quat_wxyz"]), np.array(pose["translation"])
+        R = pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])).matrix()
+        p = R @ xyz + t
+        if p[2] <= 0:
+            continue
+        cam = rec.cameras[image.camera_id]
+        fx, fy, cx, cy = cam.params
+        uv = np.array([fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy])
+        if 0 < uv[0] < cam.width and 0 < uv[1] < cam.height:
+            out.append((image.name, uv))
+    return out
+
+
+def test_named_control_and_check_points_measured_in_the_images(sim, tmp_path):
+    """Ground control as it is surveyed: named points with their image marks, not SfM tie points."""
+    truth = _truth(sim)
+    rec = pycolmap.Reconstruction(str(sim / "model"))
+    rng = np.random.default_rng(8)
+    pts = np.array(list(truth["points3D"].values()))
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    names, xyz = [], []
+    for k, (fx, fy) in enumerate([(0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75), (0.5, 0.5), (0.35, 0.6),
+                                  (0.65, 0.4)]):
+        names.append(f"GCP{k}")
+        x, y = lo[0] + fx * (hi[0] - lo[0]), lo[1] + fy * (hi[1] - lo[1])
+        nearest = np.argmin(np.hypot(pts[:, 0] - x, pts[:, 1] - y))          # on the terrain (40 m relief)
+        xyz.append([x, y, pts[nearest, 2]])
+    xyz = np.array(xyz)
+    marks = ["image_name,point_name,u,v,sigma_px"]
+    for name, X in zip(names, xyz):
+        seen = _project_truth(truth, rec, X)
+        assert len(seen) >= 3
+        for image, uv in seen:
+            uv = uv + rng.normal(0, 0.3, 2)
+            marks.append(f"{image},{name},{uv[0]:.3f},{uv[1]:.3f},0.3")
+    (tmp_path / "marks.csv").write_text("\n".join(marks) + "\n")
+    control = ["name,x,y,z,sx,sy,sz"] + [f"{n},{x:.4f},{y:.4f},{z:.4f},0.01,0.01,0.02" for n, (x, y, z) in
+                                          zip(names[:5], xyz[:5])]
+    check = ["name,x,y,z,sx,sy,sz"] + [f"{n},{x:.4f},{y:.4f},{z:.4f},0,0,0" for n, (x, y, z) in
+                                        zip(names[5:], xyz[5:])]
+    (tmp_path / "gcp.csv").write_text("\n".join(control) + "\n")
+    (tmp_path / "chk.csv").write_text("\n".join(check) + "\n")
+    out = tmp_path / "n"
+    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
+                 "--image-sigma-px", "0.5", "--control-points", str(tmp_path / "gcp.csv"),
+                 "--check-points", str(tmp_path / "chk.csv"), "--marks", str(tmp_path / "marks.csv")]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["counts"]["datum_defect"] == 0
+    assert report["counts"]["points"] == len(truth["points3D"]) + 5          # the control points were added
+    ctl = report["control"]
+    assert max(ctl["control_points"]["rms"].values()) < 0.05
+    assert [p["label"] for p in ctl["check_points"]["points"]] == names[5:]
+    assert max(ctl["check_points"]["rms"].values()) < 0.3
+    refined = pycolmap.Reconstruction(str(out))
+    assert len(refined.points3D) == len(truth["points3D"]) + 5
