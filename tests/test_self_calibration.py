@@ -184,3 +184,19 @@ def test_image_groups_from_a_csv_and_starting_values(tmp_path):
                                                                            prior_sigma={"focal_px": 1.0}))
     with pytest.raises(InputError, match="missing.csv.*has no group"):
         build_problem(scene, RefineOptions(cameras=(camera,)))
+
+
+def test_sparse_and_dense_reduced_systems_agree_with_intrinsics_and_control():
+    scene = make_scene(6, n_frames=5, n_points=50, noise_px=0.3)
+    opts = RefineOptions(cameras=_cameras(True))
+    results = []
+    for dense_max in (6000, 0):
+        problem = build_problem(scene, opts, control=_control(scene), exposure=_exposure(scene))
+        results.append(solve(problem, problem.initial_state, SolverOptions(max_iterations=40,
+                                                                            dense_max_unknowns=dense_max)))
+    dense, sparse = results
+    assert str(dense.summary.linear_solver) != str(sparse.summary.linear_solver)
+    assert dense.summary.status.converged and sparse.summary.status.converged
+    np.testing.assert_allclose(sparse.summary.final_cost, dense.summary.final_cost, rtol=1e-9)
+    for a, b in zip(dense.state.intrinsics, sparse.state.intrinsics):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
