@@ -65,7 +65,8 @@ def _options(args: argparse.Namespace):
     for key, attr in (("mode", "mode"), ("image_sigma_px", "image_sigma_px"),
                       ("solver.max_iterations", "max_iterations"), ("solver.loss", "loss"),
                       ("solver.loss_scale_px", "loss_scale"), ("statistics.reject_outliers", "reject_outliers"),
-                      ("statistics.outlier_tests", "outlier_tests"), ("control_points", "control_points"),
+                      ("statistics.outlier_tests", "outlier_tests"),
+                      ("statistics.point_covariances", "point_covariances"), ("control_points", "control_points"),
                       ("check_points", "check_points"), ("marks", "marks"), ("exposure_priors", "exposure_priors"),
                       ("database", "database")):
         if hasattr(args, attr):
@@ -216,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-html", action="store_true", help="skip report.html and its figures (faster)")
     p.add_argument("--no-outlier-tests", action="store_false", dest="outlier_tests", default=True,
                    help="skip the redundancy numbers and outlier tests per image point (faster)")
+    p.add_argument("--no-point-covariances", action="store_false", dest="point_covariances", default=True,
+                   help="skip the 3×3 covariance of every point (faster)")
     p.add_argument("--compare-colmap", action="store_true",
                    help="also adjust with COLMAP's rig bundle adjustment and report both side by side")
     p.set_defaults(func=cmd_refine)

@@ -195,9 +195,11 @@ class SolverOptions:
 
 @dataclass(frozen=True, kw_only=True)
 class StatisticsOptions:
-    """Opt-in statistics (stats/): per-observation redundancy numbers, outlier tests and rejection."""
+    """Opt-in statistics (stats/): per-observation redundancy numbers, outlier tests and rejection,
+    per-point covariances."""
 
     outlier_tests: bool = False           # exact redundancy numbers and a χ²₂ test per image point
+    point_covariances: bool = False       # the 3×3 covariance of every point (report: precision summary)
     alpha: float = 0.001                  # significance of the test per image point
     reject_outliers: float | None = None  # remove image points whose statistic exceeds this, re-adjust
     max_rejection_rounds: int = 5

@@ -35,6 +35,7 @@ from colmap_rig.stats.covariance import covariance_report
 from colmap_rig.stats.intrinsics import intrinsics_report
 from colmap_rig.stats.network import network_report
 from colmap_rig.stats.outliers import outlier_report, outlier_table, point_tests, rejected_observations
+from colmap_rig.stats.points import point_precision_report
 
 log = logging.getLogger(__name__)
 
@@ -148,6 +149,8 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
     if stats.outlier_tests or stats.reject_outliers is not None:
         outcome.report["outliers"] = outlier_report(outcome, alpha=stats.alpha, threshold=stats.reject_outliers)
         outcome.report["outliers"]["removed"] = removed
+    if stats.point_covariances:
+        outcome.report["points"], _ = point_precision_report(outcome)
     return outcome
 
 

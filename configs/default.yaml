@@ -41,6 +41,7 @@ solver:                      # Levenberg–Marquardt, points eliminated by the S
 
 statistics:                  # opt-in in the Python API; `colmap-rig refine` turns outlier_tests on
   outlier_tests: false       # exact redundancy numbers and a χ²₂ test per image point (report.json outliers)
+  point_covariances: false   # 3×3 covariance of every point: precision summary in report.json (CLI: on)
   alpha: 0.001               # significance of that test
   reject_outliers: null      # remove image points whose statistic exceeds this and re-adjust (CLI --reject-outliers K)
   max_rejection_rounds: 5

@@ -85,6 +85,9 @@ def test_self_calibration_with_control_check_points_and_gnss(sim, tmp_path, caps
     report = json.loads((out / "report.json").read_text())
     assert report["counts"]["datum_defect"] == 0 and report["counts"]["gauge"] == []
     assert abs(report["sigma0_px"] - 0.5) < 0.05
+    points = report["points"]                      # per-point covariances: on by default in the CLI
+    assert points["adjustment"]["num_points"] > 800 and "control" in points["adjustment"]["datum"]
+    assert points["inner_constraint"] is None      # the control defines the datum
     ctl = report["control"]
     assert ctl["control_points"]["rms"]["x"] < 0.05 and ctl["control_points"]["rms"]["z"] < 0.1
     fixed = ctl["control_points"]["points"][0]
@@ -271,3 +274,25 @@ def test_named_control_and_check_points_measured_in_the_images(sim, tmp_path):
     assert max(ctl["check_points"]["rms"].values()) < 0.3
     refined = pycolmap.Reconstruction(str(out))
     assert len(refined.points3D) == len(truth["points3D"]) + 5
+
+
+def test_image_variant_focal_per_group_is_written_to_cameras_yaml(sim, tmp_path):
+    truth = _truth(sim)
+    _write_control(tmp_path / "gcp.csv", _spread_points(truth, 6, seed=9), [(0.02, 0.02, 0.02)] * 6)
+    (tmp_path / "cfg.yaml").write_text(
+        "control_points: gcp.csv\nimage_sigma_px: 0.5\n"
+        "cameras:\n  - {camera_id: all, refine: [focal],\n"
+        "     image_variant: {params: [focal], groups: '/\\d\\d(?P<group>\\d)', prior_sigma: {focal_px: 2.0}}}\n")
+    out = tmp_path / "v"
+    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
+                 "--config", str(tmp_path / "cfg.yaml")]) == 0
+    report = json.loads((out / "report.json").read_text())
+    cam = report["cameras"][0]
+    groups = cam["image_variant"]["groups"]
+    assert {g["group"] for g in groups} == set("012345678")         # tens of the exposure number
+    assert all(abs(g["delta"]["fx"]) < 5 * g["std"]["fx"] for g in groups)   # no true variation: deltas ~ 0
+    assert any("image-variant" in w for w in report["warnings"])
+    options = load_options(out / "cameras.yaml")
+    values = options.cameras[0].image_values
+    assert set(values) == {g["group"] for g in groups}
+    assert values["3"]["fx"] == pytest.approx(cam["values"]["fx"] + groups[3]["delta"]["fx"], rel=1e-12)

@@ -102,6 +102,7 @@ def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
     lines += ["", _table(header, rows)]
     lines += _camera_lines(report.get("cameras") or [], report.get("camera_write_back") or [])
     lines += _control_lines(report.get("control") or {})
+    lines += [f"warning: {w}" for w in report.get("warnings") or []]
     return "\n".join(lines)
 
 

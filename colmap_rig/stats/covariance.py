@@ -52,7 +52,7 @@ class Adjusted(Protocol):
     rig_scene: Scene
 
 
-def _sigma0(outcome: Adjusted, sigma0: float | None) -> float:
+def report_sigma0(outcome: Adjusted, sigma0: float | None) -> float:
     s0 = outcome.report.get("sigma0") if sigma0 is None else sigma0
     return float("nan") if s0 is None else float(s0)
 
@@ -135,7 +135,7 @@ def exposure_centres_inner_constraint(outcome: Adjusted, *, sigma0: float | None
     has no null space and returns the gauge-datum covariance.
     """
     problem, solution = outcome.problem, outcome.solution
-    s0 = _sigma0(outcome, sigma0)
+    s0 = report_sigma0(outcome, sigma0)
     frames = np.unique(problem.obs_frame)
     pose = solution.state.rig_from_world[frames]
     K = len(frames)
@@ -176,7 +176,7 @@ def sensor_from_rig_covariance(outcome: Adjusted, *, sigma0: float | None = None
     if Mode(outcome.problem.mode) == Mode.UNCONSTRAINED:
         return np.full((S, 6, 6), np.nan)
     return block_covariance(outcome.problem, outcome.solution, outcome.problem.sensor_columns,
-                            _sigma0(outcome, sigma0))
+                            report_sigma0(outcome, sigma0))
 
 
 def rig_from_world_covariance(outcome: Adjusted, frames, *, sigma0: float | None = None) -> np.ndarray:
@@ -191,7 +191,7 @@ def rig_from_world_covariance(outcome: Adjusted, frames, *, sigma0: float | None
     if frames.ndim != 1 or (frames.size and (frames.min() < 0 or frames.max() >= F)):
         raise ValueError(f"{frames.shape=} but expected (K,) frame indices in [0, {F})")
     return block_covariance(outcome.problem, outcome.solution, outcome.problem.frame_columns[frames],
-                            _sigma0(outcome, sigma0))
+                            report_sigma0(outcome, sigma0))
 
 
 def rotation_std_arcsec(covariance: np.ndarray) -> np.ndarray:
@@ -289,7 +289,7 @@ def covariance_report(outcome: Adjusted, *, correlation_threshold: float = 0.95)
                       "lever arm = -R^T t in the rig frame",
         "datum": "rotations: datum-invariant; translations and lever arms: in the gauge held by the problem ("
                  + ("; ".join(outcome.problem.counts.get("gauge") or []) or "none") + ")",
-        "sigma0": _sigma0(outcome, None),
+        "sigma0": report_sigma0(outcome, None),
         "dofs": list(DOF_NAMES),
         "correlation_threshold": correlation_threshold,
         "sensors": sensors,

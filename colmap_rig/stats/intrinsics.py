@@ -14,7 +14,7 @@ import numpy as np
 import scipy.stats
 
 from colmap_rig.camera.calibration import PhotogrammetricCalibration
-from colmap_rig.stats.covariance import Adjusted, _sigma0, columns_covariance
+from colmap_rig.stats.covariance import Adjusted, report_sigma0, columns_covariance
 
 logger = logging.getLogger(__name__)
 
@@ -32,7 +32,7 @@ def intrinsics_report(outcome: Adjusted, *, correlation_threshold: float = 0.95,
     """One entry per observed camera whose intrinsics are adjusted or not a COLMAP model."""
     problem, solution = outcome.problem, outcome.solution
     intr = problem.intrinsics
-    s0 = _sigma0(outcome, None)
+    s0 = report_sigma0(outcome, None)
     r = int(problem.counts["redundancy"])
     cams = outcome.rig_scene.cameras
     out = []

@@ -46,7 +46,7 @@ logger = logging.getLogger(__name__)
 
 DENSE_INVERSE_MAX = 4000        # reduced systems up to this many columns: a dense S⁻¹
 MIN_REDUNDANCY = 1e-6           # min eigenvalue of R_m below this: the observation is untestable
-_CHUNK_FLOATS = 4_000_000       # floats per point chunk (padded S⁻¹ gathers and G stacks)
+CHUNK_FLOATS = 4_000_000       # floats per point chunk (padded S⁻¹ gathers and G stacks)
 _COLUMN_BATCH = 256             # right-hand sides per solve on the selected-inverse path
 
 
@@ -80,7 +80,7 @@ def _camera_stack(lin) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(cols, axis=1), np.concatenate(jacs, axis=2)
 
 
-class _InverseEntries:
+class InverseEntries:
     """Entries of S⁻¹ (n×n) at (rows, cols): a dense inverse, or solved on S's sparsity pattern."""
 
     def __init__(self, S, factorization, dense_inverse_max: int):
@@ -149,7 +149,7 @@ def _redundancy(outcome: Adjusted, dense_inverse_max: int) -> tuple[np.ndarray, 
     cols, C = _camera_stack(lin)                                    # (M,Kc), (M,2,Kc)
     C = sw[:, None, None] * C
     E = sw[:, None, None] * np.asarray(lin.point_jacobian, dtype=np.float64)    # (M,2,3)
-    inverse = _InverseEntries(sol.reduced.matrix, sol.factorization, dense_inverse_max)
+    inverse = InverseEntries(sol.reduced.matrix, sol.factorization, dense_inverse_max)
 
     pe = np.full(st.num_points, -1, dtype=np.int64)
     pe[st.eliminated] = np.arange(st.num_eliminated)
@@ -173,7 +173,7 @@ def _redundancy(outcome: Adjusted, dense_inverse_max: int) -> tuple[np.ndarray, 
     return out, prior
 
 
-def _eliminated_blocks(out, obs, point, cols, C, E, v_inv, ok, inverse: _InverseEntries, n: int) -> None:
+def _eliminated_blocks(out, obs, point, cols, C, E, v_inv, ok, inverse: InverseEntries, n: int) -> None:
     """Fill out[obs] for observations of eliminated points ``point (Mo,)`` (see the module docstring)."""
     Mo = cols.shape[0]
     order = np.argsort(point, kind="stable")
@@ -195,11 +195,11 @@ def _eliminated_blocks(out, obs, point, cols, C, E, v_inv, ok, inverse: _Inverse
     by_size = np.lexsort((Tp, Kp))
     start = 0
     while start < by_size.size:               # a loop over chunks of points, not over points
-        window = by_size[start:start + _CHUNK_FLOATS]
+        window = by_size[start:start + CHUNK_FLOATS]
         kmax = np.maximum.accumulate(Kp[window])
         tmax = np.maximum.accumulate(Tp[window])
         padded = np.arange(1, window.size + 1) * (kmax ** 2 + 2 * tmax * kmax + 8 * tmax + 1)
-        size = max(1, int(np.searchsorted(padded, _CHUNK_FLOATS, side="right")))
+        size = max(1, int(np.searchsorted(padded, CHUNK_FLOATS, side="right")))
         chunk = window[:size]
         _chunk_blocks(out, chunk, upts, obs_first, Tp, Kp, first_of, ent_col, local, obs, point,
                       rank_in_point, C, E, v_inv, ok, inverse, n)
@@ -207,7 +207,7 @@ def _eliminated_blocks(out, obs, point, cols, C, E, v_inv, ok, inverse: _Inverse
 
 
 def _chunk_blocks(out, chunk, upts, obs_first, Tp, Kp, first_of, ent_col, local, obs, point, rank_in_point,
-                  C, E, v_inv, ok, inverse: _InverseEntries, n: int) -> None:
+                  C, E, v_inv, ok, inverse: InverseEntries, n: int) -> None:
     """R blocks of the observations of the points ``upts[chunk]``, padded to the chunk's largest K and T."""
     Pc, T, K = chunk.size, int(Tp[chunk].max()), int(Kp[chunk].max())
     members = _ranges(obs_first[chunk], Tp[chunk])
@@ -247,7 +247,7 @@ def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return np.repeat(starts, lengths) + np.arange(total) - offsets
 
 
-def _prior_share(lin, inverse: _InverseEntries) -> float:
+def _prior_share(lin, inverse: InverseEntries) -> float:
     """Redundancy share of the prior rows: Q − tr(S⁻¹ J_qᵀ J_q) (priors touch camera columns only)."""
     Jq = lin.prior_jacobian
     if Jq.shape[0] == 0:
