@@ -145,16 +145,23 @@ def exposure_centres_inner_constraint(outcome: Adjusted, *, sigma0: float | None
     for_rows = np.arange(K)
     d = int(problem.counts["datum_defect"])
     if d > 0:
-        c = pose.target_origin_in_source()
-        c = c - c.mean(axis=0)                                     # better conditioned; same column space
-        G = [np.tile(np.eye(3), (K, 1)), -so3.hat(c).reshape(3 * K, 3)]
-        if d >= 7:
-            G.append(c.reshape(3 * K, 1))
-        G = np.hstack(G)
+        G = inner_constraint_basis(pose.target_origin_in_source(), d).reshape(3 * K, d)
         Pm = np.eye(3 * K) - G @ np.linalg.solve(G.T @ G, G.T)
         sigma_c = Pm @ sigma_c @ Pm.T
     blocks = sigma_c.reshape(K, 3, K, 3)[for_rows, :, for_rows, :]
     return frames, 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
+
+
+def inner_constraint_basis(points: np.ndarray, datum_defect: int) -> np.ndarray:
+    """G (P,3,d) of the datum's null space on point coordinates (P,3): translation I, rotation
+    −[X]× and, for d = 7, scale X, about the points' centroid (the same column space)."""
+    if datum_defect not in (6, 7):
+        raise ValueError(f"{datum_defect=} but expected 6 or 7")
+    X = points - points.mean(axis=0)
+    parts = [np.broadcast_to(np.eye(3), (len(X), 3, 3)), -so3.hat(X)]
+    if datum_defect == 7:
+        parts.append(X[:, :, None])
+    return np.concatenate(parts, axis=2)
 
 
 def held_dofs(outcome: Adjusted) -> np.ndarray:

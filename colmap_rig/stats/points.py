@@ -31,12 +31,11 @@ from typing import Protocol
 import numpy as np
 import scipy.sparse as sp
 
-from colmap_rig.geometry import so3
 from colmap_rig.problem.problem import Problem
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult
 from colmap_rig.solve.schur import symmetric_inverse_3x3
-from colmap_rig.stats.covariance import report_sigma0
+from colmap_rig.stats.covariance import inner_constraint_basis, report_sigma0
 from colmap_rig.stats.outliers import CHUNK_FLOATS, DENSE_INVERSE_MAX, InverseEntries
 
 logger = logging.getLogger(__name__)
@@ -157,18 +156,6 @@ def point_covariances(outcome: Adjusted, *, sigma0: float | None = None, points=
     """
     index = _point_index(outcome, points)
     return index, _covariances(outcome, index, report_sigma0(outcome, sigma0), dense_inverse_max, inner=False)[0]
-
-
-def inner_constraint_basis(points: np.ndarray, datum_defect: int) -> np.ndarray:
-    """G (P,3,d) of the datum's null space on point coordinates (P,3): translation I, rotation
-    −[X]× and, for d = 7, scale X, about the points' centroid (the same column space)."""
-    if datum_defect not in (6, 7):
-        raise ValueError(f"{datum_defect=} but expected 6 or 7")
-    X = points - points.mean(axis=0)
-    parts = [np.broadcast_to(np.eye(3), (len(X), 3, 3)), -so3.hat(X)]
-    if datum_defect == 7:
-        parts.append(X[:, :, None])
-    return np.concatenate(parts, axis=2)
 
 
 def points_inner_constraint(outcome: Adjusted, *, sigma0: float | None = None, points=None,
