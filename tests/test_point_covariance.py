@@ -14,25 +14,14 @@ from colmap_rig.config import Gauge, Loss, Refine, RefineOptions, SensorOptions,
 from colmap_rig.pipeline import refine_scene
 from colmap_rig.problem import build_problem, dense_system
 from colmap_rig.problem.problem import PointControl
-from colmap_rig.simulate.generic import generic_block
 from colmap_rig.solve.lm import solve
 from colmap_rig.solve.loss import RobustLoss
 from colmap_rig.stats import points as pc
 from tests.test_problem import make_scene
 
-TIGHT = SolverOptions(function_tolerance=1e-15, gradient_tolerance=1e-13, parameter_tolerance=1e-13)
+from tests.test_covariance import TIGHT, block, outcome  # noqa: F401  (the same block and its fixtures)
+
 AT_STATE = SolverOptions(max_iterations=0)          # linearise and factorise at the given state only
-
-
-@pytest.fixture(scope="module")
-def block():
-    return generic_block(num_rigs=1, num_cameras_per_rig=3, num_frames_per_rig=6, num_points3D=150,
-                         noise_px=0.5, seed=3)
-
-
-@pytest.fixture(scope="module")
-def outcome(block):
-    return refine_scene(block.observed, RefineOptions(solver=TIGHT))
 
 
 def normal_matrix(lin, loss: Loss = Loss.TRIVIAL, loss_scale_px: float = 1.0, obs_sigma_px=None) -> np.ndarray:
