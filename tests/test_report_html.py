@@ -194,3 +194,16 @@ def test_importing_the_report_does_not_import_matplotlib():
     code = ("import sys, colmap_rig.report.html, colmap_rig.report.figures; "
             "sys.exit(1 if 'matplotlib' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+def test_a_free_network_page_has_no_camera_or_control_section(page, outcome):
+    assert "cameras" not in outcome.report and "control" not in outcome.report
+    for ident in ('id="cameras"', 'id="control"', "fig-camera-", "fig-control-residuals", "Image-variant"):
+        assert ident not in page
+
+
+def test_report_warnings_are_listed(outcome):
+    rep = {**outcome.report, "warnings": ["image-variant intrinsics: <cameras.bin> holds the block values"]}
+    text = render_report_html(rep, figure_data(outcome))
+    warnings = re.search(r'<div class="warn" id="warnings">(.*?)</div>', text, re.S).group(1)
+    assert "image-variant intrinsics: &lt;cameras.bin&gt; holds the block values" in warnings

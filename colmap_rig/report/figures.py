@@ -4,7 +4,9 @@ matplotlib is imported inside the drawing functions (object API, Agg canvas, no 
 so that importing this module — and the CLI — does not pay for it. Data preparation is
 vectorised over observations; loops run over sensors (panels) only.
 
-Residuals ``v`` are measured − projected, in pixels (DESIGN.md "Counting").
+Residuals ``v`` are measured − projected, in pixels (DESIGN.md "Counting"). The camera (correlation,
+distortion) and control figures are drawn from report.json's ``cameras[]`` entries and ``control``
+alone (the calibration is rebuilt from its ``structure``), so ``colmap-rig report`` can draw them again.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import math
 import numpy as np
 import scipy.sparse as sp
 
+from colmap_rig.camera.calibration import Calibration, ColmapCalibration, PhotogrammetricCalibration
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
 from colmap_rig.scene.types import RigLayout
@@ -22,6 +25,7 @@ from colmap_rig.scene.types import RigLayout
 RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
 _PANEL_W, _PANEL_H = 3.9, 3.0     # inches per per-sensor panel
 _DPI = 100
+_MAX_POINT_LABELS = 60            # control / check points labelled by name in the plan view
 
 
 def _figure(width_in: float, height_in: float):
@@ -353,4 +357,243 @@ def network_geometry(network: dict) -> bytes:
         ax_cover.legend(fontsize=7)
     else:
         _empty(ax_cover, "no images")
+    return _png(fig)
+
+
+# ---------------------------------------------------------------- cameras (self-calibration)
+
+
+def camera_from_report(entry: dict) -> tuple[Calibration, np.ndarray]:
+    """The calibration and its parameter vector (P,) rebuilt from one report.json ``cameras[]`` entry
+    (``structure``, ``width``, ``height``, ``values``)."""
+    structure = entry["structure"]
+    if "model" in structure:
+        calibration: Calibration = ColmapCalibration(structure["model"], entry["width"], entry["height"])
+    else:
+        calibration = PhotogrammetricCalibration(**structure, width=entry["width"], height=entry["height"])
+    params = np.array([entry["values"][n] for n in calibration.param_names], dtype=np.float64)
+    return calibration, params
+
+
+def ideal_pinhole(calibration: Calibration, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Focal lengths (2,) and principal point (2,) [px] of the calibration's own pinhole: c/s and
+    (W/2 + xp/s, H/2 + yp/s) for a photogrammetric camera, f or fx, fy and cx, cy for a COLMAP one."""
+    if isinstance(calibration, PhotogrammetricCalibration):
+        s = calibration.pixel_size_mm
+        return (np.full(2, params[0] / s),
+                np.array([calibration.width / 2 + params[1] / s, calibration.height / 2 + params[2] / s]))
+    v = dict(zip(calibration.param_names, params))
+    focal = np.array([v["fx"], v["fy"]]) if "fx" in v else np.full(2, v["f"])
+    return focal, np.array([v["cx"], v["cy"]])
+
+
+def distortion_at(entry: dict, ideal_px: np.ndarray) -> np.ndarray:
+    """Displacement (N, 2) px from the ideal pinhole pixels ``ideal_px`` (N, 2) to where the camera of a
+    report.json ``cameras[]`` entry images the same rays (distortion and affinity together); NaN where
+    the camera does not project the ray (a backward model whose inverse does not converge)."""
+    xy = _check_rows("ideal_px", ideal_px, 2)
+    calibration, params = camera_from_report(entry)
+    focal, pp = ideal_pinhole(calibration, params)
+    rays = np.concatenate([(xy - pp) / focal, np.ones((len(xy), 1))], axis=1)
+    with np.errstate(all="ignore"):
+        projected = calibration.project(rays, params)
+        check = calibration.residual(rays, projected, params)[0]
+    ok = np.all(np.isfinite(projected), axis=1) & np.all(np.abs(check) < 1e-6, axis=1)
+    return np.where(ok[:, None], projected - xy, np.nan)
+
+
+def distortion_grid(entry: dict, cells: int = 24) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The displacement field of a ``cameras[]`` entry on a grid of ``cells`` cells along the image's long
+    side (cell centres): x (nx,), y (ny,) px and the displacement (ny, nx, 2) px (:func:`distortion_at`)."""
+    w, h = float(entry["width"]), float(entry["height"])
+    step = max(w, h) / cells
+    nx, ny = max(2, round(w / step)), max(2, round(h / step))
+    x = (np.arange(nx) + 0.5) * w / nx
+    y = (np.arange(ny) + 0.5) * h / ny
+    gx, gy = np.meshgrid(x, y)
+    d = distortion_at(entry, np.stack([gx.ravel(), gy.ravel()], axis=1))
+    return x, y, d.reshape(ny, nx, 2)
+
+
+def radial_profile(entry: dict, *, num_radii: int = 80, num_directions: int = 36
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Radii (R,) px from the principal point up to the farthest image corner, and the radial and
+    tangential (u × d, u the unit radius) components (D, R) px of the displacement along
+    ``num_directions`` evenly spread directions plus the four corner directions; NaN outside the image."""
+    calibration, params = camera_from_report(entry)
+    _, pp = ideal_pinhole(calibration, params)
+    w, h = float(entry["width"]), float(entry["height"])
+    corners = np.array([[0.0, 0.0], [w, 0.0], [0.0, h], [w, h]]) - pp
+    angles = np.concatenate([np.arange(num_directions) * 2 * math.pi / num_directions,
+                             np.arctan2(corners[:, 1], corners[:, 0])])
+    radii = np.linspace(0.0, float(np.linalg.norm(corners, axis=1).max()), num_radii)
+    u = np.stack([np.cos(angles), np.sin(angles)], axis=1)                       # (D, 2)
+    xy = pp + radii[None, :, None] * u[:, None, :]                                # (D, R, 2)
+    inside = (xy[..., 0] >= 0) & (xy[..., 0] <= w) & (xy[..., 1] >= 0) & (xy[..., 1] <= h)
+    d = distortion_at(entry, xy.reshape(-1, 2)).reshape(xy.shape)
+    radial = np.where(inside, np.einsum("drk,dk->dr", d, u), np.nan)
+    tangential = np.where(inside, d[..., 1] * u[:, None, 0] - d[..., 0] * u[:, None, 1], np.nan)
+    return radii, radial, tangential
+
+
+def intrinsics_correlation(entry: dict, *, threshold: float = 0.95) -> bytes:
+    """The correlation matrix of a camera's refined intrinsics (report.json ``cameras[]`` entry) as an
+    image (paper 000 Fig. 9 style): signed ρ in colour, values in the cells, |ρ| > ``threshold`` boxed;
+    held parameters (no correlation) are left out."""
+    from matplotlib.patches import Rectangle
+
+    names = list(entry["param_names"])
+    keep = [j for j, n in enumerate(names) if n in set(entry["refined"])]
+    P = len(keep)
+    side = min(7.0, 1.4 + 0.3 * max(P, 1))
+    fig = _figure(side + 0.9, side)
+    ax = fig.subplots()
+    ax.set_title(f"camera {entry['camera_id']}: correlation of the refined intrinsics", fontsize=9)
+    if P == 0:
+        _empty(ax, "no refined intrinsics")
+        return _png(fig)
+    rho = np.array([[entry["correlation"][i][k] for k in keep] for i in keep], dtype=np.float64)  # None → NaN
+    im = ax.imshow(np.ma.masked_invalid(rho), cmap="RdBu_r", vmin=-1.0, vmax=1.0, interpolation="nearest")
+    fig.colorbar(im, ax=ax, label="correlation ρ", shrink=0.8)
+    labels = [names[j] for j in keep]
+    ax.set_xticks(np.arange(P), labels, rotation=45, ha="right", fontsize=8)
+    ax.set_yticks(np.arange(P), labels, fontsize=8)
+    if P <= 16:
+        for i, k in np.ndindex(P, P):
+            if np.isfinite(rho[i, k]):
+                ax.text(k, i, f"{rho[i, k]:.2f}", ha="center", va="center", fontsize=6.5 if P <= 10 else 5,
+                        color="white" if abs(rho[i, k]) > 0.6 else "black")
+    for i, k in zip(*np.nonzero(np.triu(np.abs(np.nan_to_num(rho)) > threshold, 1))):
+        for a, b in ((i, k), (k, i)):
+            ax.add_patch(Rectangle((b - 0.5, a - 0.5), 1, 1, fill=False, edgecolor="gold", lw=2.2))
+    return _png(fig)
+
+
+def distortion(entry: dict, *, cells: int = 16) -> bytes:
+    """Two panels for one camera (report.json ``cameras[]`` entry): the displacement field of the camera
+    against its ideal pinhole over the image (magnitude [px] in colour, arrows on a grid exaggerated by a
+    stated factor, image y down, principal point marked), and the radial profile (radial and tangential
+    components against the distance from the principal point, range over the directions)."""
+    x, y, d = distortion_grid(entry, cells)
+    fine_x, fine_y, fine = distortion_grid(entry, 5 * cells)
+    radii, radial, tangential = radial_profile(entry)
+    calibration, params = camera_from_report(entry)
+    _, pp = ideal_pinhole(calibration, params)
+    w, h = float(entry["width"]), float(entry["height"])
+    mag = np.linalg.norm(fine, axis=2)
+    peak = float(np.nanmax(mag)) if np.isfinite(mag).any() else 0.0
+
+    fig = _figure(11.5, 4.3)
+    ax_field, ax_prof = fig.subplots(1, 2, width_ratios=[1.35, 1.0])
+    fig.suptitle(f"camera {entry['camera_id']} against its ideal pinhole "
+                 f"(max |d| {peak:.3g} px over the image)", fontsize=10)
+    mesh = ax_field.pcolormesh(fine_x, fine_y, np.ma.masked_invalid(mag), cmap="viridis", shading="nearest",
+                               vmin=0.0, vmax=max(peak, 1e-6))
+    fig.colorbar(mesh, ax=ax_field, label="|d| [px]")
+    spacing = w / len(x)
+    arrow_peak = float(np.nanmax(np.linalg.norm(d, axis=2))) if np.isfinite(d).any() else 0.0
+    gain = _nice(1.2 * spacing / arrow_peak) if arrow_peak > 1e-9 else 0.0
+    if gain > 0:
+        gx, gy = np.meshgrid(x, y)
+        ax_field.quiver(gx, gy, d[..., 0] * gain, d[..., 1] * gain, angles="xy", scale_units="xy", scale=1.0,
+                        width=0.004, color="white", edgecolor="black", linewidth=0.5)
+        ax_field.set_title(f"displacement, arrows × {gain:g}", fontsize=9)
+    else:
+        ax_field.set_title("displacement: none (below 1e-9 px)", fontsize=9)
+    ax_field.plot(pp[0], pp[1], "+", color="red", ms=10, mew=1.5)
+    ax_field.set_xlim(0, w)
+    ax_field.set_ylim(h, 0)
+    ax_field.set_aspect("equal")
+    ax_field.tick_params(labelsize=7)
+    ax_field.set_xlabel("x [px]", fontsize=8)
+    ax_field.set_ylabel("y [px]", fontsize=8)
+
+    seen = np.isfinite(radial).any(axis=0)           # radii inside the image in some direction
+    for comp, colour, label in ((radial, "tab:blue", "radial"), (tangential, "tab:orange", "tangential")):
+        c = comp[:, seen]
+        lo, hi, mid = np.nanmin(c, 0), np.nanmax(c, 0), np.nanmean(c, 0)
+        ax_prof.fill_between(radii[seen], lo, hi, color=colour, alpha=0.25, lw=0)
+        ax_prof.plot(radii[seen], mid, color=colour, lw=1.5, label=f"{label} (mean, range)")
+    ax_prof.axhline(0.0, color="0.6", lw=0.8)
+    for r, what in ((min(w, h) / 2, "short half-side"), (max(w, h) / 2, "long half-side")):
+        ax_prof.axvline(r, color="0.75", lw=0.8, ls="--")
+        ax_prof.text(r, 1.0, what, transform=ax_prof.get_xaxis_transform(), rotation=90, va="top", ha="right",
+                     fontsize=7, color="0.45")
+    ax_prof.set_xlabel("distance from the principal point [px]", fontsize=8)
+    ax_prof.set_ylabel("displacement component [px]", fontsize=8)
+    ax_prof.tick_params(labelsize=7)
+    ax_prof.legend(fontsize=7, loc="best")
+    ax_prof.set_title("radial profile over all directions", fontsize=9)
+    return _png(fig)
+
+
+# ---------------------------------------------------------------- control and check points
+
+
+def _control_rows(table: dict | None) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Adjusted positions (n, 3), residuals (n, 3) (None → NaN) and labels (n) of a control report table."""
+    points = (table or {}).get("points", [])
+    if not points:
+        return np.zeros((0, 3)), np.zeros((0, 3)), []
+    xyz = np.array([p["adjusted"] for p in points], dtype=np.float64)
+    res = np.array([[np.nan if v is None else v for v in p["residual"]] for p in points], dtype=np.float64)
+    return xyz, res, [str(p["label"]) for p in points]
+
+
+def control_residuals(control: dict) -> bytes:
+    """Plan view of report.json's ``control``, one panel for the control and one for the check points
+    (each with its own scales): the points at their adjusted positions, the xy residuals (adjusted −
+    given) as arrows exaggerated by a stated factor with a scale bar, the z residual as colour (hollow
+    grey where z is not given); exposure positions as grey dots for orientation."""
+    from matplotlib.colors import TwoSlopeNorm
+
+    exp_xyz = _control_rows(control.get("exposure_priors"))[0]
+    kinds = [(label, marker, *_control_rows(control.get(key))) for key, label, marker in
+             (("control_points", "control points", "^"), ("check_points", "check points", "o"))]
+    kinds = [k for k in kinds if len(k[2])]
+    if not kinds:
+        fig = _figure(6.2, 4.0)
+        _empty(fig.subplots(), "no control or check points")
+        return _png(fig)
+    xy_all = np.concatenate([exp_xyz[:, :2]] + [k[2][:, :2] for k in kinds])
+    lo, hi = xy_all.min(axis=0), xy_all.max(axis=0)
+    extent = float((hi - lo).max()) or 1.0
+    pad = 0.08 * extent
+    aspect = float(np.clip((hi[1] - lo[1] + 2 * pad) / (hi[0] - lo[0] + 2 * pad), 0.4, 1.6))
+    fig = _figure(6.2 * len(kinds), 4.2 * aspect + 1.3)
+    axes = fig.subplots(1, len(kinds), squeeze=False)[0]
+    for ax, (label, marker, pts, res, names) in zip(axes, kinds):
+        if len(exp_xyz):
+            ax.plot(exp_xyz[:, 0], exp_xyz[:, 1], ".", ms=2.5, color="0.7", label="exposure positions", zorder=1)
+        dxy = np.nan_to_num(res[:, :2])
+        peak_xy = float(np.linalg.norm(dxy, axis=1).max())
+        gain = _nice(0.1 * extent / peak_xy) if peak_xy > 0 else 1.0
+        z = res[:, 2]
+        has_z = np.isfinite(z)
+        z_peak = max(float(np.abs(z[has_z]).max()) if has_z.any() else 0.0, 1e-12)
+        sc = ax.scatter(pts[has_z, 0], pts[has_z, 1], c=z[has_z], cmap="RdBu_r",
+                        norm=TwoSlopeNorm(vcenter=0.0, vmin=-z_peak, vmax=z_peak), marker=marker, s=80,
+                        edgecolors="black", linewidths=0.7, label=label, zorder=3)
+        if (~has_z).any():
+            ax.scatter(pts[~has_z, 0], pts[~has_z, 1], marker=marker, s=80, facecolors="none", edgecolors="0.4",
+                       label=f"{label}, no z given", zorder=3)
+        if len(names) <= _MAX_POINT_LABELS:
+            for (px, py), name in zip(pts[:, :2], names):
+                ax.annotate(name, (px, py), xytext=(5, 5), textcoords="offset points", fontsize=6.5, color="0.25")
+        q = ax.quiver(pts[:, 0], pts[:, 1], dxy[:, 0] * gain, dxy[:, 1] * gain, angles="xy", scale_units="xy",
+                      scale=1.0, width=0.005, color="black", zorder=4)
+        if peak_xy > 0:
+            bar = _nice(peak_xy)
+            ax.quiverkey(q, 0.88, 1.035, bar * gain, f"{bar:g}", labelpos="W", coordinates="axes",
+                         fontproperties={"size": 8})
+        fig.colorbar(sc, ax=ax, label="z residual (adjusted − given)", shrink=0.8)
+        ax.set_title(f"{len(pts)} {label}: xy residual arrows × {gain:g}", fontsize=9, loc="left")
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[1] - pad, hi[1] + pad)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (control frame)", fontsize=8)
+        ax.set_ylabel("y (control frame)", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.ticklabel_format(useOffset=False, style="plain")
+        ax.legend(fontsize=7, loc="lower right", framealpha=0.85)
     return _png(fig)

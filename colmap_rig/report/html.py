@@ -18,6 +18,9 @@ from colmap_rig.report.summary import compare_rows
 log = logging.getLogger(__name__)
 
 _LIST_MAX = 20   # names listed in full before "… and N more"
+_DELTA_ROWS = 100   # image-variant groups listed per camera
+_PRIOR_ROWS = 10    # exposure priors listed (largest residuals)
+_CORRELATION_THRESHOLD = 0.95   # stats.intrinsics.intrinsics_report's default, for entries that do not carry it
 
 _CSS = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0 auto;max-width:1250px;
@@ -37,6 +40,10 @@ table.kv th{width:17em}td.v{font-family:ui-monospace,Menlo,Consolas,monospace}
 figure{margin:1em 0 2em}figure img{max-width:100%;height:auto;border:1px solid #e3e6ea}
 figcaption{color:#444;font-size:.9em;max-width:60em}
 .note{color:#555;font-size:.88em}
+.figrow{display:flex;flex-wrap:wrap;gap:0 24px;align-items:flex-start}
+.figrow>figure{margin:.3em 0 1.5em;flex:1 1 360px;min-width:0;max-width:560px}
+tr.held td{color:#777}td.no{color:#a04000}
+.camera{border-top:1px solid #e3e6ea;margin-top:1.4em}
 """
 
 
@@ -114,6 +121,7 @@ def _warnings(report: dict) -> list[str]:
         out.append(f"{len(g['unmatched_images'])} images matched no sensor/exposure: {_names(g['unmatched_images'])}")
     if g.get("exposures_missing_sensors"):
         out.append(f"{len(g['exposures_missing_sensors'])} exposures miss some of their rig's sensors.")
+    out += [str(w) for w in report.get("warnings") or []]
     a = report.get("averaging") or {}
     rejected = [(s["name"], len(s.get("exposures_rejected", []))) for s in a.get("sensors", [])
                 if s.get("exposures_rejected")]
@@ -314,6 +322,171 @@ def _averaging(report: dict) -> str:
                            "exposures (raw and after the outlier test, with the bounds in report.json).</p>")
 
 
+def _png_tag(ident: str, heading: str, png: bytes | None, caption: str) -> str:
+    """One ``<figure>`` with its heading, the embedded PNG (none when ``png`` is None) and caption."""
+    body = (f'<img alt="{_e(heading)}" src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}">'
+            if png is not None else "")
+    return (f'<figure id="{_e(ident)}"><h3>{_e(heading)}</h3>{body}'
+            f"<figcaption>{_e(caption)}</figcaption></figure>")
+
+
+def _camera_parameters(c: dict) -> str:
+    """Every parameter of one camera: value, σ, unit, refined or held, and its significance test."""
+    tests = {t["parameter"]: t for t in c["significance"]["tests"]}
+    refined = set(c["refined"])
+    rows = []
+    for name, unit in zip(c["param_names"], c["units"]):
+        t = tests.get(name)
+        status = "refined" if name in refined else "held"
+        cells = [("", name), ("n", _fmt(c["values"][name], ".7g")), ("n", _fmt(c["std"][name], ".3g")), ("", unit),
+                 ("", status)]
+        if t is None:
+            cells += [("n", "–")] * 3
+        else:
+            cells += [("n", _fmt(t["t"], "+.3f")), ("n", _fmt(t["p_value"], ".3g")),
+                      ("" if t["significant"] else "no", "yes" if t["significant"] else "no")]
+        row = "".join(f'<td class="{cls}">{_e(v)}</td>' if cls else f"<td>{_e(v)}</td>" for cls, v in cells)
+        rows.append(f'<tr class="{status}">{row}</tr>')
+    head = "".join(f"<th>{_e(h)}</th>" for h in ("parameter", "value", "σ", "unit", "", "t", "p-value",
+                                                   "significant"))
+    return (f'<div class="scroll"><table id="camera-{_e(c["camera_id"])}-parameters"><thead><tr>{head}</tr></thead>'
+            f"<tbody>{''.join(rows)}</tbody></table></div>")
+
+
+def _camera_variant(c: dict, warnings: list[str]) -> str:
+    """The image-variant deltas of one camera: per group delta ± σ of each varying parameter."""
+    iv = c.get("image_variant")
+    if not iv:
+        return ""
+    params = iv["parameters"]
+
+    def cell(g, n):
+        if n not in g["delta"]:
+            return "–"
+        return f"{g['delta'][n]:+.4g} ± {_fmt(g['std'].get(n), '.2g')}"
+    rows = [[(_e(g["group"]), False)] + [(_e(cell(g, n)), True) for n in params] for g in iv["groups"]]
+    warn = "".join(f'<div class="warn">{_e(w)}</div>' for w in warnings if "image-variant" in w)
+    return (f"<h4>Image-variant deltas ({len(iv['groups'])} groups)</h4>" + warn
+            + _table(["group"] + [f"Δ{n} ± σ" for n in params], rows[:_DELTA_ROWS])
+            + (f'<p class="note">… and {len(rows) - _DELTA_ROWS} more groups in report.json.</p>'
+               if len(rows) > _DELTA_ROWS else "")
+            + '<p class="note">Per group, the delta added to the block value above (the group\'s value is block '
+              '+ delta), with its posterior σ (– when not computed).</p>')
+
+
+def _cameras(report: dict) -> str:
+    """The self-calibration section (empty when no camera was adjusted or converted)."""
+    cams = report.get("cameras")
+    if not cams:
+        return ""
+    fits = {f["camera_id"]: f for f in report.get("camera_write_back") or []}
+    warnings = list(report.get("warnings") or [])
+    parts = ['<h2 id="cameras">Cameras (self-calibration)</h2>',
+             '<p class="note">Posterior σ = σ0·sqrt(diag (JᵀPJ)⁻¹) over the camera\'s intrinsics columns; the '
+             "tests of H0 \"parameter = 0\" for the distortion, affinity and extra terms use Student's t with r "
+             "degrees of freedom (two-sided); focal length and principal point are not tested. Units as "
+             "docs/camera_models.md: photogrammetric cameras in mm about the image centre, K in mm⁻²ⁱ and P in mm⁻¹ "
+             "(backward formulation), COLMAP cameras in px. A photogrammetric camera is written to cameras.bin as the "
+             "closest COLMAP camera, fitted over a 30 × 20 pixel grid (rms and max of the 2-D pixel distance).</p>"]
+    for c in cams:
+        cid = c["camera_id"]
+        threshold = c.get("correlation_threshold", _CORRELATION_THRESHOLD)
+        pairs = ", ".join(f"{h['parameters'][0]}–{h['parameters'][1]} {h['rho']:+.3f}" for h in c["high_correlations"])
+        flags = (f'<div class="warn" id="camera-{_e(cid)}-correlations">|ρ| &gt; {threshold:g}: {_e(pairs)}</div>'
+                 if pairs else f'<p class="note" id="camera-{_e(cid)}-correlations">No pair of refined intrinsics '
+                               f"with |ρ| &gt; {threshold:g}.</p>")
+        fit = fits.get(cid)
+        write_back = (f"{fit['model']}, fit rms {_fmt(fit['fit_rms_px'], '.3g')} px, "
+                      f"max {_fmt(fit['fit_max_px'], '.3g')} px" if fit else "as it is (a COLMAP model)")
+        kv = _kv([("refined · held", _e(f"{len(c['refined'])} · {len(c['param_names']) - len(c['refined'])}"), None),
+                  ("tests t = value / σ", _e(f"α = {c['significance']['alpha']:g}, r = {c['significance']['dof']} "
+                                             "degrees of freedom"), None),
+                  ("written to cameras.bin", _e(write_back), f"camera-{cid}-write-back")])
+        correlation = _png_tag(
+            f"fig-camera-{cid}-correlation", f"Camera {cid}: correlation of the intrinsics",
+            figures.intrinsics_correlation(c, threshold=threshold),
+            f"Correlation ρ of the refined intrinsics (held ones left out), |ρ| > {threshold:g} boxed "
+            "(paper 000 Fig. 9 style).")
+        distortion = _png_tag(
+            f"fig-camera-{cid}-distortion", f"Camera {cid}: distortion", figures.distortion(c),
+            "Left: displacement d = projection by the adjusted camera − projection by its ideal pinhole (the same "
+            "principal distance, or focal lengths, and principal point; no distortion, no affinity) of the same ray, "
+            "drawn at the ideal pixel: distortion and affinity together; magnitude [px] in colour, arrows "
+            "exaggerated by the stated factor, principal point +, image y down. Right: radial and tangential "
+            "(perpendicular) components of d against the distance from the principal point, mean and range over "
+            "the directions that stay inside the image (towards the corners fewer and fewer).")
+        parts += [f'<div class="camera" id="camera-{_e(cid)}"><h3>Camera {_e(cid)}: {_e(c["calibration"])}, '
+                  f'{_e(c["width"])} × {_e(c["height"])} px</h3>',
+                  f'<div class="figrow"><div>{kv}{_camera_parameters(c)}{flags}</div>{correlation}</div>',
+                  _camera_variant(c, warnings), distortion, "</div>"]
+    return "".join(parts)
+
+
+def _xyz(v, spec: str = "+.4f") -> str:
+    return " ".join(_fmt(x, spec) for x in v)
+
+
+def _control_table(table: dict, ident: str, what: str = "point") -> str:
+    """Per point: label, adjusted position, residual adjusted − given per axis (– not given), its norm."""
+    rows = []
+    for p in table["points"]:
+        given = [x for x in p["residual"] if x is not None]
+        norm = math.sqrt(sum(x * x for x in given)) if given else None
+        rows.append([(_e(p["label"]), False), (_e(_xyz(p["adjusted"], ".4f")), True)]
+                    + [(_e(_fmt(x, "+.4f")), True) for x in p["residual"]] + [(_e(_fmt(norm, ".4f")), True)])
+    return f'<div id="{_e(ident)}">' + _table([what, "adjusted x y z", "Δx", "Δy", "Δz",
+                                               "‖Δ‖ (given axes)"], rows) + "</div>"
+
+
+def _control(report: dict) -> str:
+    """The georeference section: alignment, residual RMS per kind, per-point tables, plan-view figure
+    (empty without control points and exposure priors)."""
+    ctl = report.get("control")
+    if not ctl:
+        return ""
+    parts = ['<h2 id="control">Control points, check points and exposure priors</h2>']
+    a = ctl.get("alignment")
+    if a:
+        R = a.get("rotation")
+        angle = (math.degrees(math.acos(max(-1.0, min(1.0, (R[0][0] + R[1][1] + R[2][2] - 1.0) / 2.0))))
+                 if R else None)
+        parts.append(_kv([
+            ("initial alignment", _e(f"similarity model → control frame fitted to {a.get('from')} "
+                                     f"({a.get('num_positions')} positions with x, y and z)"), "control-alignment"),
+            ("scale", _e(_fmt(a.get("scale"), ".7g")), None),
+            ("rotation angle [°]", _e(_fmt(angle, ".5f")), None),
+            ("translation", _e(_xyz(a.get("translation") or [], ".4f")), None),
+            ("rms of the fit (before the adjustment)", _e(_fmt(a.get("rms"), ".4g")), None)]))
+    kinds = (("control_points", "control points (weighted or fixed)"), ("exposure_priors", "exposure priors"),
+             ("check_points", "check points (not in the adjustment)"))
+    rows = [[(_e(label), False), (_e(ctl[k]["source"]), False), (_e(len(ctl[k]["points"])), True)]
+            + [(_e(_fmt(ctl[k]["rms"][ax], ".4f")), True) for ax in "xyz"] for k, label in kinds if k in ctl]
+    parts.append('<div id="control-summary">' + _table(["", "file", "n", "rms Δx", "rms Δy", "rms Δz"], rows)
+                 + "</div>")
+    parts.append('<p class="note">Residuals Δ = adjusted − given in the control file\'s units and axes; RMS over '
+                 "the points that give the axis; an axis not given (empty in the file) is shown as –. Exposure "
+                 "priors: the adjusted antenna position (the exposure's rig pose applied to the antenna lever arm) "
+                 "against the prior position.</p>")
+    if "control_points" in ctl:
+        parts += ["<h3>Control points</h3>", _control_table(ctl["control_points"], "control-points")]
+    if "check_points" in ctl:
+        parts += ["<h3>Check points</h3>", f'<p class="note">{_e(ctl["check_points"].get("note", ""))}</p>',
+                  _control_table(ctl["check_points"], "check-points")]
+    if "exposure_priors" in ctl:
+        ep = ctl["exposure_priors"]
+        worst = sorted(ep["points"], key=lambda p: -sum((x or 0.0) ** 2 for x in p["residual"]))[:_PRIOR_ROWS]
+        parts += [f"<h3>Exposure priors: the {len(worst)} largest residuals of {len(ep['points'])}</h3>",
+                  _control_table({"points": worst}, "exposure-priors", "exposure")]
+    if "control_points" in ctl or "check_points" in ctl:
+        parts.append(_png_tag("fig-control-residuals", "Control and check point residuals (plan view)",
+                              figures.control_residuals(ctl),
+                              "Control and check points at their adjusted positions (control frame, x right, y "
+                              "up); arrows: the xy residual adjusted − given exaggerated by the stated factor, "
+                              "with a scale bar in control units; colour: the z residual (hollow grey: z not "
+                              "given); grey dots: the exposure positions. Each panel has its own scales."))
+    return "".join(parts)
+
+
 # ---------------------------------------------------------------- figures
 
 
@@ -359,13 +532,7 @@ def _figure_data(report: dict, data: FigureData) -> list[tuple[str, str, bytes |
 
 
 def _figures_html(items) -> str:
-    parts = []
-    for ident, heading, png, caption in items:
-        body = (f'<img alt="{_e(heading)}" src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}">'
-                if png is not None else "")
-        parts.append(f'<figure id="{_e(ident)}"><h3>{_e(heading)}</h3>{body}'
-                     f"<figcaption>{_e(caption)}</figcaption></figure>")
-    return "".join(parts)
+    return "".join(_png_tag(*item) for item in items)
 
 
 # ---------------------------------------------------------------- page
@@ -397,6 +564,8 @@ def render_report_html(report: dict, data: FigureData, *, title: str | None = No
         '<h2 id="sensors">Sensors (adjusted relative orientations)</h2>', _sensors(report),
         '<h2 id="grouping">Grouping</h2>', _grouping(report),
         '<h2 id="averaging">Averaging of the initial relative orientations</h2>', _averaging(report),
+        _cameras(report),
+        _control(report),
         _outliers(report),
         _compare(report),
         '<h2 id="figures">Figures</h2>', figs,

@@ -71,6 +71,7 @@ def intrinsics_report(outcome: Adjusted, *, correlation_threshold: float = 0.95,
                 "refined": [names[j] for j in np.flatnonzero(free)],
                 "correlation": [[float(x) if free[i] and free[k] else None for k, x in enumerate(line)]
                                 for i, line in enumerate(rho)],
+                "correlation_threshold": correlation_threshold,
                 "high_correlations": [{"parameters": [names[i], names[k]], "rho": float(rho[i, k])}
                                       for i, k in zip(i_up[pair], j_up[pair])],
                 "significance": {"alpha": alpha, "dof": r, "tests": tests},
