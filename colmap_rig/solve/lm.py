@@ -236,6 +236,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
             nu = 2.0
             gauss_newton_rejected = False
             history.append(cost)
+            lin = system = step = None      # not needed any more: freed before their successors are built
             lin = clock("linearize", problem.linearize, state)
             _, weights = cost_of(lin.residual, lin.all_prior_residual)
             system = clock("schur", ReducedSystem, structure, lin, weights, options.min_diagonal)

@@ -15,6 +15,12 @@ intrinsics, …), with every index array built once per problem structure (:clas
   C loops over the entry pairs of each point); a few-instance type (sensors, intrinsics: at most
   ``_DENSE_STACK_MAX`` columns) is stacked densely per point, so that its blocks — which land in
   a handful of places — come from one dense GEMM over all points.
+- a many-instance type whose points see windows of instances densely (a forward-moving rig:
+  each point in a run of consecutive frames) gets W_b V⁻¹ W_bᵀ, and its products with the
+  few-instance types, from *point chunks* instead: points sorted by their first instance, cut
+  into chunks, each chunk one dense GEMM over the instances it sees (BLAS runs ~20× faster than
+  the block-sparse product), when the estimated dense work is below ``_GEMM_ADVANTAGE`` times
+  the block-sparse one. Same sums, in another order.
 """
 
 from __future__ import annotations
@@ -28,6 +34,10 @@ from colmap_rig.problem.linearization import Linearization
 
 _DEGENERATE_POINT_RCOND = 1e-12   # det of the diagonally normalised 3×3 point block below this: not eliminated
 _DENSE_STACK_MAX = 64             # block types with at most this many columns (B·k) are stacked densely
+_GEMM_ADVANTAGE = 3.0             # point chunks when their dense multiply-adds < this × the block-sparse ones
+_CHUNK_SIZES = (32, 64, 128)      # candidate points per chunk (the cheapest estimate is taken)
+_CHUNK_OVERHEAD = 6e5             # fixed cost of one chunk (a few numpy calls), in multiply-adds
+_ROWS_PER_PASS = 256              # rows of a W_b V⁻¹ W_bᵀ formed (block-sparse, then dense) at a time
 
 
 def symmetric_inverse_3x3(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -58,6 +68,13 @@ def symmetric_inverse_3x3(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     out[:, 2, 2] = F
     out *= inv_det[:, None, None]
     return out, ok
+
+
+def _bsr_rows(W: sp.bsr_matrix, i0: int, i1: int) -> sp.bsr_matrix:
+    """Block rows i0 … i1−1 of a BSR matrix W (views of its arrays)."""
+    p0, p1 = W.indptr[i0], W.indptr[i1]
+    return sp.bsr_matrix((W.data[p0:p1], W.indices[p0:p1], W.indptr[i0:i1 + 1] - p0),
+                         shape=((i1 - i0) * W.blocksize[0], W.shape[1]))
 
 
 def _segment_matrix(group: np.ndarray, num_groups: int, members: np.ndarray, num_items: int) -> sp.csr_matrix:
@@ -133,6 +150,112 @@ class _Placement:
         return _Placement(rows, cols, sel)
 
 
+def _square_index(rows: np.ndarray, cols: np.ndarray):
+    """Index of the S entries rows × cols: slices (a view) where they are runs of consecutive columns."""
+    def run(v):
+        return slice(int(v[0]), int(v[-1]) + 1) if v.size and np.all(np.diff(v) == 1) else None
+    r, c = run(rows), run(cols)
+    if r is not None and c is not None:
+        return r, c
+    return np.ix_(rows, cols)
+
+
+@dataclass(frozen=True)
+class _Window:
+    """Where a dense block (R1, R2) of a point chunk lands in S: its rows ``row_sel`` (F1,) at S rows
+    ``rows`` (F1,), its columns ``col_sel`` (F2,) at S columns ``cols`` (F2,); ``mirror`` adds the
+    transpose (a pair of different types). Index vectors only: no per-entry arrays kept."""
+
+    rows: np.ndarray
+    cols: np.ndarray
+    row_sel: np.ndarray
+    col_sel: np.ndarray
+    mirror: bool
+    full: bool                # every row and column of the block lands in S
+    key: tuple                # index of rows × cols in S (slices where runs), and of cols × rows
+    mirror_key: tuple
+
+    @staticmethod
+    def of(row_columns: np.ndarray, col_columns: np.ndarray, mirror: bool) -> "_Window":
+        """From the S columns of the block's rows (R1,) and columns (R2,), -1 held."""
+        rs, cs = np.flatnonzero(row_columns >= 0), np.flatnonzero(col_columns >= 0)
+        rows, cols = row_columns[rs], col_columns[cs]
+        return _Window(rows, cols, rs, cs, mirror, full=rs.size == row_columns.size and cs.size == col_columns.size,
+                       key=_square_index(rows, cols), mirror_key=_square_index(cols, rows))
+
+    def subtract_from(self, S: np.ndarray, blocks: np.ndarray) -> None:
+        """S −= the block (and its transpose when mirrored), dense S (n × n)."""
+        term = blocks if self.full else blocks[np.ix_(self.row_sel, self.col_sel)]
+        S[self.key] -= term
+        if self.mirror:
+            S[self.mirror_key] -= term.T
+
+    def triplets(self, blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rows, cols, values) of −block (and its transpose when mirrored), for a sparse S."""
+        term = -(blocks if self.full else blocks[np.ix_(self.row_sel, self.col_sel)])
+        rows = np.repeat(self.rows, self.cols.size)
+        cols = np.tile(self.cols, self.rows.size)
+        if not self.mirror:
+            return rows, cols, term.ravel()
+        return np.concatenate([rows, cols]), np.concatenate([cols, rows]), np.concatenate([term.ravel()] * 2)
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    """Points of one chunk and the L instances they see: entries ``pos`` (m,) (positions in the
+    point-major entry order) at instance row ``row`` (m,) < L and point column ``col`` (m,) < C;
+    ``columns`` (L·k,) their S columns (-1 held)."""
+
+    points: np.ndarray
+    pos: np.ndarray
+    entries: np.ndarray   # (m,) the same entries in instance-major order (rows of W's data)
+    row: np.ndarray
+    col: np.ndarray
+    num_instances: int
+    columns: np.ndarray
+
+
+def _point_chunks(ent_inst: np.ndarray, ent_point: np.ndarray, ent_by_point: np.ndarray, num_points: int,
+                  columns: np.ndarray) -> tuple[_Chunk, ...]:
+    """Point chunks of one block type (entries instance-major ``ent_inst``, ``ent_point`` (E,)), or ()
+    when the block-sparse product is estimated cheaper (see the module docstring)."""
+    B, k = columns.shape
+    if num_points == 0 or ent_inst.size == 0:
+        return ()
+    inst_p, point_p = ent_inst[ent_by_point], ent_point[ent_by_point]       # point-major
+    per_point = np.bincount(point_p, minlength=num_points)
+    sparse_cost = float(np.sum(per_point.astype(np.float64) ** 2)) * k * k * 3
+    first = np.full(num_points, B, dtype=np.int64)
+    last = np.zeros(num_points, dtype=np.int64)
+    np.minimum.at(first, point_p, inst_p)
+    np.maximum.at(last, point_p, inst_p)
+    order = np.lexsort((last, first))                                        # points by first, last instance
+    rank = np.empty(num_points, dtype=np.int64)
+    rank[order] = np.arange(num_points)
+    best = None
+    for size in _CHUNK_SIZES:
+        chunk = rank[point_p] // size
+        window = np.unique(chunk * B + inst_p)                               # (chunk, instance) pairs
+        L = np.bincount(window // B, minlength=-(-num_points // size)).astype(np.float64)
+        points = np.bincount(rank // size).astype(np.float64)
+        cost = float(np.sum((L * k) ** 2 * 3 * points)) + _CHUNK_OVERHEAD * L.size
+        if best is None or cost < best[0]:
+            best = (cost, size)
+    cost, size = best
+    if cost >= _GEMM_ADVANTAGE * sparse_cost:
+        return ()
+    pos_all = np.argsort(rank[point_p], kind="stable")                      # entries by chunk order
+    bounds = np.searchsorted(rank[point_p][pos_all] // size, np.arange(-(-num_points // size) + 1))
+    chunks = []
+    for c in range(bounds.size - 1):
+        pos = pos_all[bounds[c]:bounds[c + 1]]
+        insts, row = np.unique(inst_p[pos], return_inverse=True)
+        chunks.append(_Chunk(points=order[c * size:(c + 1) * size], pos=pos, entries=ent_by_point[pos],
+                             row=row.ravel(), col=rank[point_p[pos]] - c * size, num_instances=insts.size,
+                             columns=columns[insts].ravel()))
+    return tuple(chunks)
+
+
 @dataclass(frozen=True)
 class _BlockType:
     """One kind of camera-side block: B instances of k dofs, columns (B, k) with -1 held."""
@@ -155,7 +278,8 @@ class _BlockType:
     ent_point_indptr: np.ndarray  # (Pe+1,) point segments of ``ent_by_point``
     dense: bool               # stacked densely per point (few columns)
     stack_columns: np.ndarray  # (K,) columns of the instances with free dofs, K = k·#free (dense types)
-    stack_index: np.ndarray   # (E, k) flat index into a (Pe, K) stack of each entry's rows (dense types)
+    stack_index: np.ndarray   # (E, k) flat index into a (K, Pe) stack of each entry's rows (dense types)
+    chunks: tuple[_Chunk, ...]  # point chunks (many-instance types seeing dense windows), else ()
 
     @property
     def free_dofs(self) -> tuple[np.ndarray, np.ndarray]:
@@ -233,9 +357,9 @@ class SchurStructure:
                 ent_point_indptr=np.searchsorted(ent_point[ent_by_point], np.arange(Pe + 1)).astype(np.int64),
                 dense=dense,
                 stack_columns=columns[has_free].ravel(),
-                stack_index=(ent_point[:, None] * (K := k * int(has_free.sum())) +
-                             (np.cumsum(has_free) - 1)[ent_inst][:, None] * k + np.arange(k)) if dense
-                else np.zeros((0, k), dtype=np.int64)))
+                stack_index=((np.cumsum(has_free) - 1)[ent_inst][:, None] * k + np.arange(k)) * Pe +
+                ent_point[:, None] if dense else np.zeros((0, k), dtype=np.int64),
+                chunks=() if dense else _point_chunks(ent_inst, ent_point, ent_by_point, Pe, columns)))
         used = np.concatenate(all_columns) if all_columns else np.zeros(0, np.int64)
         if np.unique(used).size != used.size:
             raise ValueError("camera blocks share reduced-system columns")
@@ -265,6 +389,14 @@ class SchurStructure:
                     whole = np.zeros(1, dtype=np.int64)
                     rows, cols = (t.stack_columns[None] if t.dense else t.columns.reshape(1, -1) for t in (t1, t2))
                     self.pair_placements[(b1, b2)] = _Placement.of_blocks(rows, cols, whole, whole, mirror=b1 != b2)
+        # per chunk of a chunked type b1: the window of its block with itself and with each dense type
+        self.chunk_windows: dict[tuple[int, int], list[_Window]] = {}
+        for b1, t1 in enumerate(types):
+            for b2, t2 in enumerate(types):
+                if t1.chunks and (b2 == b1 or t2.dense):
+                    self.chunk_windows[(b1, b2)] = [
+                        _Window.of(c.columns, c.columns if b2 == b1 else t2.stack_columns, mirror=b2 != b1)
+                        for c in t1.chunks]
         self._bsr_placements: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, _Placement]] = {}
 
     def check(self, lin: Linearization) -> None:
@@ -392,38 +524,66 @@ class ReducedSystem:
         """Yield (placement, blocks) of W_b1 V⁻¹ W_b2ᵀ for every type pair b1 ≤ b2."""
         st = self.structure
         Pe = st.num_eliminated
-        YT, stacks = [], []
+        YT, stacks, Y_entries = [], [], []
         for t, data in zip(st.types, self.W_data):
-            if t.dense:                     # (Pe, K, 3) stack of W and (Pe, 3, K) stack of V⁻¹ Wᵀ
+            if t.dense:                     # (K, Pe, 3) stack of W and (Pe, 3, K) stack of V⁻¹ Wᵀ
                 K = t.stack_columns.size
-                stack = np.zeros((Pe * K, 3))
+                stack = np.zeros((K * Pe, 3))
                 stack[t.stack_index.ravel()] = data.reshape(-1, 3)
-                stack = stack.reshape(Pe, K, 3)
+                stack = stack.reshape(K, Pe, 3)
                 stacks.append(stack)
-                YT.append(np.matmul(v_inv, np.swapaxes(stack, 1, 2)))
-            else:
-                Wt = np.swapaxes(np.take(data, t.ent_by_point, axis=0), 1, 2)               # (E,3,k)
+                YT.append(np.matmul(v_inv, stack.transpose(1, 2, 0)))
+                Y_entries.append(None)
+            else:                           # V⁻¹ Wᵀ per entry (E,3,k), point-major
+                Y = np.matmul(np.take(v_inv, t.ent_by_point_point, axis=0),
+                              np.swapaxes(np.take(data, t.ent_by_point, axis=0), 1, 2))
                 stacks.append(None)
-                YT.append(sp.bsr_matrix((np.matmul(np.take(v_inv, t.ent_by_point_point, axis=0), Wt),
-                                         t.ent_by_point_inst, t.ent_point_indptr),
+                Y_entries.append(Y)
+                YT.append(sp.bsr_matrix((Y, t.ent_by_point_inst, t.ent_point_indptr),
                                         shape=(3 * Pe, t.num_instances * t.k)))
+        for b1, t1 in enumerate(st.types):          # pairs of dense types first: then their stacks go
+            for b2 in range(b1, len(st.types)):
+                if t1.dense and st.types[b2].dense:
+                    yield st.pair_placements[(b1, b2)], stacks[b1].reshape(-1, 3 * Pe) @ YT[b2].reshape(3 * Pe, -1)
+        del stacks
         for b1, t1 in enumerate(st.types):
+            if t1.chunks:
+                yield from self._chunk_terms(b1, Y_entries[b1], YT)
             for b2 in range(b1, len(st.types)):
                 t2 = st.types[b2]
-                if t1.dense and t2.dense:
-                    blocks = np.swapaxes(stacks[b1], 0, 1).reshape(-1, 3 * Pe) @ YT[b2].reshape(3 * Pe, -1)
-                elif t2.dense:
+                if (t1.chunks and (b2 == b1 or t2.dense)) or (t2.chunks and t1.dense) or (t1.dense and t2.dense):
+                    continue                # from the chunks, or done above
+                if t2.dense:
                     blocks = self.W[b1] @ YT[b2].reshape(3 * Pe, -1)
                 elif t1.dense:
                     blocks = (self.W[b2] @ YT[b1].reshape(3 * Pe, -1)).T
+                elif b1 == b2:              # a symmetric block of S: the caller forms block rows i0…i1−1 (reduce)
+                    yield None, (b1, lambda i0, i1, b=b1: _bsr_rows(self.W[b], i0, i1) @ YT[b])
+                    continue
                 else:
                     R = self.W[b1] @ YT[b2]
-                    if b1 == b2:            # a symmetric block of S: placed by the caller (see reduce)
-                        yield None, (b1, R)
-                    else:
-                        yield st.bsr_placement(b1, b2, R), R.data
+                    yield st.bsr_placement(b1, b2, R), R.data
                     continue
                 yield st.pair_placements[(b1, b2)], blocks
+
+    def _chunk_terms(self, b: int, Y: np.ndarray, YT: list):
+        """Yield (placement, blocks) of W_b V⁻¹ W_bᵀ and of W_b V⁻¹ W_dᵀ (every dense type d) of a
+        chunked type b, one dense GEMM per chunk; ``Y`` (E,3,k): V⁻¹ Wᵀ per entry, point-major."""
+        st = self.structure
+        t = st.types[b]
+        k, data = t.k, self.W_data[b]
+        dense = [d for d, td in enumerate(st.types) if td.dense]
+        for c, chunk in enumerate(t.chunks):
+            L, C = chunk.num_instances, chunk.points.size
+            G = np.zeros((L, k, C, 3))                       # W of the chunk: (L·k) × (3C)
+            G[chunk.row, :, chunk.col, :] = data[chunk.entries]
+            H = np.zeros((C, 3, L, k))                       # V⁻¹ Wᵀ of the chunk: (3C) × (L·k)
+            H[chunk.col, :, chunk.row, :] = Y[chunk.pos]
+            G = G.reshape(L * k, 3 * C)
+            yield st.chunk_windows[(b, b)][c], G @ H.reshape(3 * C, L * k)
+            for d in dense:
+                blocks = G @ YT[d][chunk.points].reshape(3 * C, -1)            # (L·k) × K
+                yield st.chunk_windows[(b, d)][c], blocks
 
     def reduce(self, lam: float, sparse: bool) -> Reduced:
         """Assemble S = U + λD_c − W (V + λD_p)⁻¹ Wᵀ (+ priors) and its right-hand side."""
@@ -442,8 +602,13 @@ class ReducedSystem:
         if sparse:
             rows, cols, vals = [st.u_rows, np.arange(n)], [st.u_cols, np.arange(n)], [self.U_vals, lam * self.D_columns]
             for placement, blocks in self._pair_terms(v_inv):
+                if isinstance(placement, _Window):
+                    for out, part in zip((rows, cols, vals), placement.triplets(blocks)):
+                        out.append(part)
+                    continue
                 if placement is None:
-                    b, R = blocks
+                    b, product = blocks
+                    R = product(0, st.types[b].num_instances)
                     placement, blocks = st.bsr_placement(b, b, R), R.data
                 rows.append(placement.rows)
                 cols.append(placement.cols)
@@ -457,14 +622,19 @@ class ReducedSystem:
             S_flat = S.reshape(-1)
             S_flat[st.u_pos] = self.U_vals
             for placement, blocks in self._pair_terms(v_inv):
+                if isinstance(placement, _Window):
+                    placement.subtract_from(S, blocks)
+                    continue
                 if placement is None:      # W_b V⁻¹ W_bᵀ of one block type, densified: no index arrays
-                    b, R = blocks
-                    free, target = st.types[b].free_dofs
-                    term = R.toarray()[np.ix_(free, free)]
-                    if target.size and np.array_equal(target, np.arange(target[0], target[0] + target.size)):
-                        S[target[0]:target[0] + target.size, target[0]:target[0] + target.size] -= term
-                    else:
-                        S[np.ix_(target, target)] -= term
+                    b, product = blocks
+                    t = st.types[b]
+                    free, target = t.free_dofs
+                    step = max(1, _ROWS_PER_PASS // t.k)          # instances per band: no full-size temporaries
+                    for i0 in range(0, t.num_instances, step):
+                        i1 = min(i0 + step, t.num_instances)
+                        band = product(i0, i1).toarray()         # ((i1−i0)·k × B·k)
+                        rows = (free >= i0 * t.k) & (free < i1 * t.k)
+                        S[_square_index(target[rows], target)] -= band[free[rows] - i0 * t.k][:, free]
                     continue
                 S_flat[placement.rows * n + placement.cols] -= np.ravel(blocks)[placement.sel]
             S_flat[:: n + 1] += lam * self.D_columns
