@@ -145,6 +145,10 @@ class ToyRig:
     def cheirality(self, x):
         return self._camera_point(x)[0][:, 2] > 0
 
+    def evaluate(self, x):
+        image, prior = self.residuals(x)
+        return image, prior, self.cheirality(x)
+
     # --- the same problem for scipy, over the free parameters
     def free_theta(self):
         pts = 6 * (self.F + self.S) + 3 * np.flatnonzero(self.point_free)[:, None] + np.arange(3)

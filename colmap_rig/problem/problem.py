@@ -204,11 +204,15 @@ class Problem:
 
     def residuals(self, state: State) -> tuple[np.ndarray, np.ndarray]:
         """Whitened image residuals (M,2) and every whitened prior row (Q + 3K,); no Jacobians."""
+        return self.evaluate(state)[:2]
+
+    def evaluate(self, state: State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`residuals` and :meth:`cheirality` from one pose composition: (M,2), (Q + 3K,), (M,) bool."""
         state = self._complete(state)
         p_cam = points_in_cam(state, self.obs_sensor, self.obs_frame, self.obs_point)
         res, _, _ = self._project(p_cam, state, jacobian=False)
-        return res, np.concatenate([self._prior_residual(state),
-                                    self.point_priors.residual(state.points).ravel()])
+        prior = np.concatenate([self._prior_residual(state), self.point_priors.residual(state.points).ravel()])
+        return res, prior, p_cam[:, 2] > 0
 
     def linearize(self, state: State) -> Linearization:
         """Residuals and Jacobians (of the local increments) at ``state``."""

@@ -55,6 +55,9 @@ class Problem(Protocol):
     def cheirality(self, state: Any) -> np.ndarray:
         """(M,) bool: point in front of its camera."""
 
+    def evaluate(self, state: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``residuals`` and ``cheirality`` of one state at once (a trial step)."""
+
 
 @dataclass(frozen=True)
 class SolveResult:
@@ -217,7 +220,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         iteration += 1
         step_norm = float(np.sqrt(step.delta_columns @ step.delta_columns + np.sum(step.delta_points ** 2)))
         new_state = clock("evaluate", problem.retract, state, step.delta_columns, step.delta_points)
-        new_front = clock("evaluate", problem.cheirality, new_state)
+        image, prior, new_front = clock("evaluate", problem.evaluate, new_state)
         if np.any(front & ~new_front):
             rejected += 1
             cheirality_rejected += 1
@@ -226,7 +229,6 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
             record(False, float("nan"), step_norm,
                    note + f"rejected: {int(np.count_nonzero(front & ~new_front))} observations behind the camera")
             continue
-        image, prior = clock("evaluate", problem.residuals, new_state)
         new_cost = clock("evaluate", lambda: cost_of(image, prior)[0])
         change = cost - new_cost
         rho = change / step.predicted if (np.isfinite(new_cost) and step.predicted > 0) else -np.inf

@@ -33,11 +33,9 @@ def max_intersection_angle_deg(points_in_world: np.ndarray, centres: np.ndarray,
     b = a + 1 + (np.arange(len(a)) - np.repeat(np.cumsum(later) - later, later))
     cosine = np.clip(np.einsum("ij,ij->i", rays[a], rays[b]), -1.0, 1.0)
     angle = np.full(P, np.nan)
-    if len(a):
-        smallest = np.full(P, np.inf)
-        np.minimum.at(smallest, pts[a], cosine)
-        has = np.isfinite(smallest)
-        angle[has] = np.degrees(np.arccos(smallest[has]))
+    if len(a):                                            # pairs are grouped by point: one reduceat
+        with_pairs, first = np.unique(pts[a], return_index=True)
+        angle[with_pairs] = np.degrees(np.arccos(np.minimum.reduceat(cosine, first)))
     return angle
 
 
