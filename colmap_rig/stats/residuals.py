@@ -33,29 +33,24 @@ def grouped_rms(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tuple[n
     return counts, np.where(counts > 0, rms, np.nan)
 
 
-def _segment_median(values: np.ndarray, group: np.ndarray, num_groups: int) -> np.ndarray:
-    """Median of ``values (N,)`` per group (G,), NaN for empty groups; one sort, no loop over groups."""
-    order = np.lexsort((values, group))
-    v = values[order]
-    counts = np.bincount(group, minlength=num_groups)
-    starts = np.cumsum(counts) - counts
-    has = counts > 0
-    lo = np.where(has, starts + (counts - 1) // 2, 0)
-    hi = np.where(has, starts + counts // 2, 0)
-    out = np.full(num_groups, np.nan)
-    if v.size:
-        out[has] = 0.5 * (v[lo[has]] + v[hi[has]])
-    return out
-
-
 def grouped_robust(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tuple[np.ndarray, np.ndarray]:
     """Per-group median of the 2-D residual norm (G,) and MAD-based σ per coordinate (G,).
 
     The MAD scale is taken over both coordinates pooled: 1.4826 · median(|v − median(v)|).
     """
     group = np.asarray(group, dtype=np.int64)
-    median_norm = _segment_median(np.linalg.norm(v_px, axis=1), group, num_groups)
-    coords, coord_group = v_px.ravel(), np.repeat(group, 2)
-    centre = _segment_median(coords, coord_group, num_groups)
-    deviation = np.abs(coords - centre[coord_group]) if coords.size else coords
-    return median_norm, _MAD_TO_SIGMA * _segment_median(deviation, coord_group, num_groups)
+    order = np.argsort(group, kind="stable")
+    g_sorted = group[order]
+    starts = np.searchsorted(g_sorted, np.arange(num_groups), side="left")
+    ends = np.searchsorted(g_sorted, np.arange(num_groups), side="right")
+    norm = np.linalg.norm(v_px, axis=1)[order]
+    coords = v_px[order]
+    median_norm = np.full(num_groups, np.nan)
+    mad_sigma = np.full(num_groups, np.nan)
+    # segments are contiguous after sorting; a loop over groups (sensors, images), not observations
+    for g in np.flatnonzero(ends > starts):
+        seg = slice(starts[g], ends[g])
+        median_norm[g] = np.median(norm[seg])
+        c = coords[seg].ravel()
+        mad_sigma[g] = _MAD_TO_SIGMA * np.median(np.abs(c - np.median(c)))
+    return median_norm, mad_sigma
