@@ -232,6 +232,7 @@ class RefineOptions:
     exposure_priors: Path | None = None    # CSV image_name,x,y,z,sx,sy,sz (GNSS antenna positions)
     database: Path | None = None           # COLMAP database whose pose priors are exposure priors
     antenna_lever_arm: tuple[float, float, float] = (0.0, 0.0, 0.0)   # antenna in the rig frame, control units
+    source: Path | None = field(default=None, compare=False, metadata={"yaml": False})  # the YAML read, for messages
 
     def __post_init__(self) -> None:
         if self.exposure_priors is not None and self.database is not None:
@@ -329,7 +330,7 @@ def _build(cls, data, where: str, path: Path, base: Path):
     if not isinstance(data, dict):
         raise InputError(path, f"{where or 'top level'} must be a mapping")
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
+    names = {f.name for f in dataclasses.fields(cls) if f.metadata.get("yaml", True)}
     unknown = sorted(set(map(str, data)) - names)
     if unknown:
         raise InputError(path, f"unknown key {(where + '.') if where else ''}{unknown[0]} "
@@ -358,7 +359,7 @@ def load_options(path: str | Path, overrides: dict | None = None) -> RefineOptio
         data = yaml.load(text, Loader=_UniqueKeyLoader.get()) or {}
     except yaml.YAMLError as exc:
         raise InputError(path, f"invalid YAML: {str(exc).splitlines()[0]} {getattr(exc, 'problem_mark', '') or ''}".strip()) from None
-    options = _build(RefineOptions, data, "", path, path.parent.resolve())
+    options = dataclasses.replace(_build(RefineOptions, data, "", path, path.parent.resolve()), source=path)
     return apply_overrides(options, overrides or {})
 
 

@@ -162,8 +162,13 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
     geo = georeference(grouped.scene, options)
     grouped = dataclasses.replace(grouped, scene=geo.scene)
     t1 = time.perf_counter()
-    problem = build_problem(grouped.scene, options, control=geo.control, exposure=geo.exposure,
-                            observation_sigma_px=geo.marks_sigma_px)
+    try:
+        problem = build_problem(grouped.scene, options, control=geo.control, exposure=geo.exposure,
+                                observation_sigma_px=geo.marks_sigma_px)
+    except InputError as exc:        # an option that does not fit this model: name the config file
+        if exc.path is None and options.source is not None:
+            raise InputError(options.source, exc.problem) from None
+        raise
     initial_image, initial_prior = problem.residuals(problem.initial_state)
     bad = ~np.isfinite(initial_image).all(axis=1)
     if bad.any() or not np.isfinite(initial_prior).all():

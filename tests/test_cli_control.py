@@ -296,3 +296,30 @@ def test_image_variant_focal_per_group_is_written_to_cameras_yaml(sim, tmp_path)
     values = options.cameras[0].image_values
     assert set(values) == {g["group"] for g in groups}
     assert values["3"]["fx"] == pytest.approx(cam["values"]["fx"] + groups[3]["delta"]["fx"], rel=1e-12)
+
+
+@pytest.mark.parametrize("case", ["gnss_unknown_image", "camera_not_in_model", "named_without_marks",
+                                  "photogrammetric_refine_unknown"])
+def test_bad_control_and_camera_inputs_are_one_error_line(sim, tmp_path, capsys, case):
+    args = ["-q", "refine", str(sim / "model"), str(tmp_path / "out"), "--rig-config", str(sim / "rig_config.json")]
+    if case == "gnss_unknown_image":
+        (tmp_path / "gnss.csv").write_text("image_name,x,y,z,sx,sy,sz\nnadir/9999.jpg,1,2,3,0.1,0.1,0.1\n")
+        args += ["--exposure-priors", str(tmp_path / "gnss.csv")]
+        expected = ("gnss.csv", "nadir/9999.jpg")
+    elif case == "camera_not_in_model":
+        (tmp_path / "c.yaml").write_text("cameras:\n  - {camera_id: 77, refine: [focal]}\n")
+        args += ["--config", str(tmp_path / "c.yaml")]
+        expected = ("c.yaml", "no camera with id 77")
+    elif case == "named_without_marks":
+        (tmp_path / "gcp.csv").write_text("name,x,y,z,sx,sy,sz\nA,1,2,3,0.1,0.1,0.1\n")
+        args += ["--control-points", str(tmp_path / "gcp.csv")]
+        expected = ("gcp.csv", "marks")
+    else:
+        (tmp_path / "c.yaml").write_text("cameras:\n  - {camera_id: 1, model: photogrammetric, pixel_size_mm: 0.004,"
+                                         " refine: [K4]}\n")
+        args += ["--config", str(tmp_path / "c.yaml")]
+        expected = ("c.yaml", "K4")
+    assert main(args) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and all(e in err[0] for e in expected), err
+    assert not (tmp_path / "out").exists()
