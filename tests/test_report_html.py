@@ -207,3 +207,16 @@ def test_report_warnings_are_listed(outcome):
     text = render_report_html(rep, figure_data(outcome))
     warnings = re.search(r'<div class="warn" id="warnings">(.*?)</div>', text, re.S).group(1)
     assert "image-variant intrinsics: &lt;cameras.bin&gt; holds the block values" in warnings
+
+
+def test_point_precision_section_only_with_point_covariances():
+    from colmap_rig.report.html import _point_precision
+
+    stats = {"median": 0.01, "rms": 0.02, "max": 0.05}
+    report = {"points": {"definition": "sigma0^2 ...", "units": "model units",
+                         "adjustment": {"datum": "gauge held", **{k: stats for k in ("std_x", "std_y", "std_z",
+                                                                                     "std_3d")}},
+                         "inner_constraint": None}}
+    html = _point_precision(report)
+    assert 'id="points"' in html and "gauge held" in html and html.count("<tr>") == 1 + 4
+    assert _point_precision({}) == ""

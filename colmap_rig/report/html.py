@@ -169,6 +169,29 @@ def _summary(report: dict) -> str:
     return _kv(rows)
 
 
+def _point_precision(report: dict) -> str:
+    """Median / RMS / max of the points' standard deviations per axis, in each datum given."""
+    points = report.get("points")
+    if not points:
+        return ""
+    rows = []
+    for key, label in (("adjustment", "adjustment datum"), ("inner_constraint", "inner constraint")):
+        entry = points.get(key)
+        if not entry:
+            continue
+        for axis in ("std_x", "std_y", "std_z", "std_3d"):
+            s = entry[axis]
+            rows.append([(_e(label), False), (_e(axis.replace("std_", "σ ")), False),
+                         (_e(_fmt(s["median"])), True), (_e(_fmt(s["rms"])), True), (_e(_fmt(s["max"])), True)])
+    datums = "".join(f"<li>{_e(points[k]['datum'])}</li>" for k in ("adjustment", "inner_constraint") if points.get(k))
+    return "".join([
+        '<h2 id="points">Point precision</h2>',
+        f'<p class="note">{_e(points.get("definition", ""))}; {_e(points.get("units", ""))}.</p>',
+        f"<ul>{datums}</ul>",
+        _table(["datum", "", "median", "rms", "max"], rows, cls="point-precision"),
+    ])
+
+
 def _timings(report: dict) -> str:
     tm = report.get("timing_s") or {}
     stages = [(k, v) for k, v in tm.items() if not isinstance(v, dict)]
@@ -566,6 +589,7 @@ def render_report_html(report: dict, data: FigureData, *, title: str | None = No
         '<h2 id="averaging">Averaging of the initial relative orientations</h2>', _averaging(report),
         _cameras(report),
         _control(report),
+        _point_precision(report),
         _outliers(report),
         _compare(report),
         '<h2 id="figures">Figures</h2>', figs,

@@ -102,6 +102,12 @@ def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
     lines += ["", _table(header, rows)]
     lines += _camera_lines(report.get("cameras") or [], report.get("camera_write_back") or [])
     lines += _control_lines(report.get("control") or {})
+    points = report.get("points") or {}
+    for key, label in (("adjustment", "adjustment datum"), ("inner_constraint", "inner constraint")):
+        entry = points.get(key)
+        if entry:
+            lines.append(f"point σ x/y/z median ({label}): {_fmt(entry['std_x']['median'], '.3g')} / "
+                         f"{_fmt(entry['std_y']['median'], '.3g')} / {_fmt(entry['std_z']['median'], '.3g')}")
     lines += [f"warning: {w}" for w in report.get("warnings") or []]
     return "\n".join(lines)
 
