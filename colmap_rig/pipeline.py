@@ -136,6 +136,7 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
             break
         tests = point_tests(outcome, alpha=stats.alpha)
         rows = rejected_observations(outcome, tests, stats.reject_outliers)
+        rows = rows[rows < len(scene.obs_image)]   # the input's image points; marks (added after them) stay
         if rows.size == 0:
             break
         chosen = set(rows.tolist())
