@@ -21,6 +21,13 @@ def sim(tmp_path_factory) -> Path:
     return out
 
 
+def _refine(sim: Path, out: Path, *extra: str) -> dict:
+    """`colmap-rig refine` of the simulated block with its rig config and ``extra`` flags; the report."""
+    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
+                 *extra]) == 0
+    return json.loads((out / "report.json").read_text())
+
+
 def _truth(sim: Path) -> dict:
     return json.loads((sim / "truth.json").read_text())
 
@@ -80,9 +87,7 @@ def test_self_calibration_with_control_check_points_and_gnss(sim, tmp_path, caps
         "cameras:\n  - {camera_id: all, refine: [focal, principal_point], priors: {}}\n"
         "control_points: gcp.csv\ncheck_points: chk.csv\nexposure_priors: gnss.csv\n")
     out = tmp_path / "r"
-    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
-                 "--config", str(tmp_path / "cfg.yaml")]) == 0
-    report = json.loads((out / "report.json").read_text())
+    report = _refine(sim, out, "--config", str(tmp_path / "cfg.yaml"))
     assert report["counts"]["datum_defect"] == 0 and report["counts"]["gauge"] == []
     assert abs(report["sigma0_px"] - 0.5) < 0.05
     points = report["points"]                      # per-point covariances: on by default in the CLI
@@ -116,9 +121,7 @@ def test_photogrammetric_camera_is_written_back_and_reused(sim, tmp_path):
         "cameras:\n  - {camera_id: all, model: photogrammetric, pixel_size_mm: 0.004, radial: 2, tangential: 2,\n"
         "     refine: [focal, principal_point, radial]}\ncontrol_points: gcp.csv\n")
     out = tmp_path / "p"
-    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
-                 "--config", str(tmp_path / "cfg.yaml"), "--image-sigma-px", "0.5"]) == 0
-    report = json.loads((out / "report.json").read_text())
+    report = _refine(sim, out, "--config", str(tmp_path / "cfg.yaml"), "--image-sigma-px", "0.5")
     assert abs(report["sigma0_px"] - 0.5) < 0.05
     cam = report["cameras"][0]
     assert cam["calibration"].startswith("photogrammetric") and "c_mm" in cam["values"]
@@ -131,9 +134,7 @@ def test_photogrammetric_camera_is_written_back_and_reused(sim, tmp_path):
     reuse = tmp_path / "cfg2.yaml"
     reuse.write_text((out / "cameras.yaml").read_text() + "control_points: gcp.csv\nimage_sigma_px: 0.5\n")
     out2 = tmp_path / "p2"
-    assert main(["-q", "refine", str(sim / "model"), str(out2), "--rig-config", str(sim / "rig_config.json"),
-                 "--config", str(reuse)]) == 0
-    again = json.loads((out2 / "report.json").read_text())
+    again = _refine(sim, out2, "--config", str(reuse))
     assert again["counts"]["parameters"] == report["counts"]["parameters"] - 5 * 5
     assert again["cameras"][0]["values"]["c_mm"] == pytest.approx(cam["values"]["c_mm"], rel=1e-12)
     assert again["rmsre_px"] == pytest.approx(report["rmsre_px"], rel=2e-3)
@@ -157,9 +158,7 @@ def test_rig_self_calibrates_per_sensor_with_gnss_only(sim, tmp_path):
         "image_sigma_px: 0.5\nexposure_priors: gnss.csv\n"
         "cameras:\n  - {camera_id: all, refine: [focal, principal_point]}\n")
     out = tmp_path / "g"
-    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
-                 "--config", str(tmp_path / "cfg.yaml")]) == 0
-    report = json.loads((out / "report.json").read_text())
+    report = _refine(sim, out, "--config", str(tmp_path / "cfg.yaml"))
     assert report["mode"] == "constrained" and report["counts"]["datum_defect"] == 0
     assert abs(report["sigma0_px"] - 0.5) < 0.05
     assert report["datum"]["consistent"] is True
@@ -204,9 +203,7 @@ def test_database_pose_priors_are_exposure_priors(sim, tmp_path):
                 coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))
     db.close()
     out = tmp_path / "d"
-    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
-                 "--database", str(tmp_path / "db.db"), "--image-sigma-px", "0.5"]) == 0
-    report = json.loads((out / "report.json").read_text())
+    report = _refine(sim, out, "--database", str(tmp_path / "db.db"), "--image-sigma-px", "0.5")
     assert report["counts"]["datum_defect"] == 0
     priors = report["control"]["exposure_priors"]
     assert priors["num_exposures"] == 80 and max(priors["rms"].values()) < 0.06
@@ -262,10 +259,8 @@ def test_named_control_and_check_points_measured_in_the_images(sim, tmp_path):
     (tmp_path / "gcp.csv").write_text("\n".join(control) + "\n")
     (tmp_path / "chk.csv").write_text("\n".join(check) + "\n")
     out = tmp_path / "n"
-    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
-                 "--image-sigma-px", "0.5", "--control-points", str(tmp_path / "gcp.csv"),
-                 "--check-points", str(tmp_path / "chk.csv"), "--marks", str(tmp_path / "marks.csv")]) == 0
-    report = json.loads((out / "report.json").read_text())
+    report = _refine(sim, out, "--image-sigma-px", "0.5", "--control-points", str(tmp_path / "gcp.csv"),
+                     "--check-points", str(tmp_path / "chk.csv"), "--marks", str(tmp_path / "marks.csv"))
     assert report["counts"]["datum_defect"] == 0
     assert report["counts"]["points"] == len(truth["points3D"]) + 5          # the control points were added
     ctl = report["control"]
@@ -284,9 +279,7 @@ def test_image_variant_focal_per_group_is_written_to_cameras_yaml(sim, tmp_path)
         "cameras:\n  - {camera_id: all, refine: [focal],\n"
         "     image_variant: {params: [focal], groups: '/\\d\\d(?P<group>\\d)', prior_sigma: {focal_px: 2.0}}}\n")
     out = tmp_path / "v"
-    assert main(["-q", "refine", str(sim / "model"), str(out), "--rig-config", str(sim / "rig_config.json"),
-                 "--config", str(tmp_path / "cfg.yaml")]) == 0
-    report = json.loads((out / "report.json").read_text())
+    report = _refine(sim, out, "--config", str(tmp_path / "cfg.yaml"))
     cam = report["cameras"][0]
     groups = cam["image_variant"]["groups"]
     assert {g["group"] for g in groups} == set("012345678")         # tens of the exposure number

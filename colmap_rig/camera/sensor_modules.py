@@ -43,51 +43,48 @@ class Affinity(Module):
         return np.stack([(y[:, 0] - b2 * y[:, 1]) / (1.0 + b1), y[:, 1]], axis=1)
 
 
-def _check_sensor(pixel_size_mm: float, width: int, height: int) -> None:
-    if not (np.isfinite(pixel_size_mm) and pixel_size_mm > 0.0):
-        raise ValueError(f"pixel_size_mm={pixel_size_mm} but expected a positive number")
-    if width <= 0 or height <= 0:
-        raise ValueError(f"image size {width}x{height} but expected positive width and height")
+class _SensorGeometry(Module):
+    """Pixels ↔ sensor millimetres about the image centre, for a pixel size s (mm/px) and W × H px."""
+
+    def __init__(self, pixel_size_mm: float, width: int, height: int):
+        if not (np.isfinite(pixel_size_mm) and pixel_size_mm > 0.0):
+            raise ValueError(f"pixel_size_mm={pixel_size_mm} but expected a positive number")
+        if width <= 0 or height <= 0:
+            raise ValueError(f"image size {width}x{height} but expected positive width and height")
+        self.pixel_size_mm = float(pixel_size_mm)
+        self.centre_px = np.array([width / 2.0, height / 2.0])
+
+    def _to_sensor(self, uv: np.ndarray) -> np.ndarray:
+        return self.pixel_size_mm * (uv - self.centre_px)
+
+    def _to_pixels(self, x: np.ndarray) -> np.ndarray:
+        return x / self.pixel_size_mm + self.centre_px
+
+    def _jacobian(self, n: int, scale: float) -> np.ndarray:
+        return np.broadcast_to(scale * np.eye(2), (n, 2, 2)).copy()
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(s={self.pixel_size_mm} mm, centre={self.centre_px.tolist()} px)"
 
 
-class PixelToSensor(Module):
+class PixelToSensor(_SensorGeometry):
     """Pixels (N, 2) -> sensor millimetres about the image centre: s·(u − W/2, v − H/2)."""
 
-    def __init__(self, pixel_size_mm: float, width: int, height: int):
-        _check_sensor(pixel_size_mm, width, height)
-        self.pixel_size_mm = float(pixel_size_mm)
-        self.centre_px = np.array([width / 2.0, height / 2.0])
-
     def __call__(self, x, params):
-        s = self.pixel_size_mm
-        J = np.broadcast_to(s * np.eye(2), (len(x), 2, 2)).copy()
-        return s * (x - self.centre_px), J, np.zeros((len(x), 2, 0))
+        return self._to_sensor(x), self._jacobian(len(x), self.pixel_size_mm), np.zeros((len(x), 2, 0))
 
     def inverse(self, y, params):
-        return y / self.pixel_size_mm + self.centre_px
-
-    def __repr__(self) -> str:
-        return f"PixelToSensor(s={self.pixel_size_mm} mm, centre={self.centre_px.tolist()} px)"
+        return self._to_pixels(y)
 
 
-class SensorToPixel(Module):
+class SensorToPixel(_SensorGeometry):
     """Sensor millimetres about the image centre (N, 2) -> pixels: x/s + (W/2, H/2)."""
 
-    def __init__(self, pixel_size_mm: float, width: int, height: int):
-        _check_sensor(pixel_size_mm, width, height)
-        self.pixel_size_mm = float(pixel_size_mm)
-        self.centre_px = np.array([width / 2.0, height / 2.0])
-
     def __call__(self, x, params):
-        s = self.pixel_size_mm
-        J = np.broadcast_to(np.eye(2) / s, (len(x), 2, 2)).copy()
-        return x / s + self.centre_px, J, np.zeros((len(x), 2, 0))
+        return self._to_pixels(x), self._jacobian(len(x), 1.0 / self.pixel_size_mm), np.zeros((len(x), 2, 0))
 
     def inverse(self, y, params):
-        return self.pixel_size_mm * (y - self.centre_px)
-
-    def __repr__(self) -> str:
-        return f"SensorToPixel(s={self.pixel_size_mm} mm, centre={self.centre_px.tolist()} px)"
+        return self._to_sensor(y)
 
 
 class SubtractPrincipalPoint(Module):
