@@ -145,6 +145,8 @@ class ToyRig:
     def cheirality(self, x):
         return self._camera_point(x)[0][:, 2] > 0
 
+    round_off_cost = 0.0
+
     def evaluate(self, x):
         image, prior = self.residuals(x)
         return image, prior, self.cheirality(x)

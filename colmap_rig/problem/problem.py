@@ -33,6 +33,8 @@ logger = logging.getLogger(__name__)
 _GAUGE_BASELINE_MIN = 1e-9
 # a held lever arm fixes the scale when |t| exceeds this fraction of the scene extent
 _SCALE_FIXING_TRANSLATION = 1e-9
+# residuals within this many ulps of the measured coordinates count as exact (LM stops there)
+_ROUND_OFF_ULPS = 4.0
 
 _REFINE_MASK = {
     Refine.BOTH: np.ones(6, dtype=bool),
@@ -141,6 +143,13 @@ class Problem:
         if self.initial_behind_camera:
             logger.warning("%d of %d observations have their point behind the camera at the start",
                            self.initial_behind_camera, len(obs_index))
+
+    @property
+    def round_off_cost(self) -> float:
+        """½Σ(k·ε·|observed|/σ)² over the image coordinates, k = 4: below this cost the residuals are at
+        the floating-point resolution of the measurements (reached only by error-free data)."""
+        return 0.5 * float(np.sum((_ROUND_OFF_ULPS * np.finfo(float).eps * np.abs(self.obs_xy)
+                                   * self._inv_sigma[:, None]) ** 2))
 
     @property
     def num_observations(self) -> int:

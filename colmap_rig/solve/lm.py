@@ -43,6 +43,7 @@ class Problem(Protocol):
     """What the solver needs from a problem (colmap_rig.problem.Problem, or a test problem)."""
 
     obs_sigma_px: np.ndarray   # (M,) a-priori σ of each image observation, px (robust loss scale)
+    round_off_cost: float      # the cost at which residuals are at the floating-point resolution of the data
 
     def linearize(self, state: Any) -> Linearization: ...
 
@@ -185,6 +186,10 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         if cosine <= options.gradient_tolerance:
             status, message = Status.CONVERGENCE_GRADIENT, \
                 f"scaled gradient {cosine:.3e} <= gradient_tolerance {options.gradient_tolerance:g}"
+            break
+        if cost <= problem.round_off_cost:      # error-free data: nothing left that arithmetic can resolve
+            status, message = Status.CONVERGENCE_FUNCTION, \
+                f"cost {cost:.3e} at the floating-point resolution of the observations ({problem.round_off_cost:.3e})"
             break
         if iteration >= options.max_iterations:
             status, message = Status.MAX_ITERATIONS, f"{options.max_iterations} iterations"
