@@ -77,6 +77,28 @@ def _pixel_difference(calibration: Calibration, params: np.ndarray, rays: np.nda
     return float(np.sqrt(np.mean(dist * dist))), float(dist.max())
 
 
+def _grid_rays(source: Calibration, params: np.ndarray, grid: tuple[int, int], target: Calibration
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(rays, pixels) of ``source`` over the image grid; ValueError when too few for ``target``."""
+    rays, pixels = _defined_rays(source, params, image_grid(source.width, source.height, grid))
+    if len(rays) < target.num_params:
+        raise ValueError(f"{source.name}: only {len(rays)} grid pixels unproject to rays in "
+                         f"front of the camera; cannot fit {target.name}")
+    return rays, pixels
+
+
+def _fit(target: Calibration, rays: np.ndarray, pixels: np.ndarray, p0: np.ndarray, held: list[int],
+         what: str) -> tuple[np.ndarray, float, float]:
+    """``target``'s parameters (from p0) whose residual vanishes on (rays, pixels), and (rms, max)."""
+    def fun(p):
+        r, _, J = target.residual(rays, pixels, p)
+        return r, J
+
+    params = _least_squares(fun, p0, held, what)
+    rms, mx = _pixel_difference(target, params, rays, pixels)
+    return params, rms, mx
+
+
 def _least_squares(residual: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
                    p0: np.ndarray, held: list[int], what: str, max_iterations: int = 200
                    ) -> np.ndarray:
@@ -141,13 +163,8 @@ def photogrammetric_from_colmap(colmap: ColmapCalibration, colmap_params: np.nda
     q = np.asarray(colmap_params, dtype=np.float64)
     if q.shape != (colmap.num_params,):
         raise ValueError(f"colmap_params.shape={q.shape} but expected ({colmap.num_params},)")
-    rays, pixels = _defined_rays(colmap, q, image_grid(colmap.width, colmap.height, grid))
-    if len(rays) < target.num_params:
-        raise ValueError(f"{colmap.name}: only {len(rays)} grid pixels unproject to rays in "
-                         f"front of the camera; cannot fit {target.name}")
-    focal = q[list(colmap.groups["focal"])]
-    fx, fy = focal[0], focal[-1]
-    cx, cy = q[list(colmap.groups["principal_point"])]
+    rays, pixels = _grid_rays(colmap, q, grid, target)
+    fx, fy, cx, cy = _pixel_intrinsics(colmap, q)
     s = target.pixel_size_mm
     p0 = np.zeros(target.num_params)
     backward = target.formulation == "photogrammetric"
@@ -159,15 +176,7 @@ def photogrammetric_from_colmap(colmap: ColmapCalibration, colmap_params: np.nda
         p0[target.groups["b1"][0]] = fy / fx - 1.0 if backward else fx / fy - 1.0
     p0[1:3] = s * (cx - colmap.width / 2.0), s * (cy - colmap.height / 2.0)
 
-    held = _held_columns(target, hold)
-
-    def fun(p):
-        r, _, J = target.residual(rays, pixels, p)
-        return r, J
-
-    params = _least_squares(fun, p0, held, f"{target.name} from {colmap.name}")
-    rms, mx = _pixel_difference(target, params, rays, pixels)
-    return params, rms, mx
+    return _fit(target, rays, pixels, p0, _held_columns(target, hold), f"{target.name} from {colmap.name}")
 
 
 def _pixel_intrinsics(calibration: Calibration, params: np.ndarray) -> tuple[float, ...]:
@@ -199,19 +208,8 @@ def colmap_from_calibration(calibration: Calibration, params: np.ndarray,
         raise ValueError(f"params.shape={p.shape} but expected ({calibration.num_params},)")
     target = ColmapCalibration(model_name, calibration.width, calibration.height)
     held = _held_columns(target, _DEFAULT_HOLD.get(model_name, ()) if hold is None else hold)
-    rays, pixels = _defined_rays(calibration, p, image_grid(calibration.width,
-                                                             calibration.height, grid))
-    if len(rays) < target.num_params:
-        raise ValueError(f"{calibration.name}: only {len(rays)} grid pixels unproject to rays "
-                         f"in front of the camera; cannot fit {model_name}")
+    rays, pixels = _grid_rays(calibration, p, grid, target)
     fx, fy, cx, cy = _pixel_intrinsics(calibration, p)
     start = {"f": 0.5 * (fx + fy), "fx": fx, "fy": fy, "cx": cx, "cy": cy, **_COLMAP_START}
     q0 = np.array([start.get(n, 0.0) for n in target.param_names])
-
-    def fun(q):
-        r, _, J = target.residual(rays, pixels, q)
-        return r, J
-
-    q = _least_squares(fun, q0, held, f"{model_name} from {calibration.name}")
-    rms, mx = _pixel_difference(target, q, rays, pixels)
-    return q, rms, mx
+    return _fit(target, rays, pixels, q0, held, f"{model_name} from {calibration.name}")
