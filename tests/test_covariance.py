@@ -3,8 +3,6 @@ a Monte-Carlo simulation (scripts/monte_carlo_covariance.py)."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,8 +18,8 @@ from colmap_rig.problem.state import perturb_rigid
 from colmap_rig.simulate.generic import generic_block
 from colmap_rig.solve.loss import RobustLoss
 from colmap_rig.stats import covariance as cv
+from tests.script_loader import load_script
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "monte_carlo_covariance.py"
 TIGHT = SolverOptions(function_tolerance=1e-15, gradient_tolerance=1e-13, parameter_tolerance=1e-13)
 
 
@@ -194,10 +192,7 @@ def test_unconstrained_mode_has_no_relative_orientation_covariance(block):
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("monte_carlo_covariance", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("monte_carlo_covariance")
 
 
 def test_monte_carlo_errors_match_the_covariance(script, block):

@@ -4,30 +4,20 @@ noisy data recovering the true intrinsics within their predicted precision."""
 from __future__ import annotations
 
 import csv
-import importlib.util
-import os
-from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import numpy as np
+import pytest
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-from colmap_rig import RefineOptions, refine  # noqa: E402
-from colmap_rig.config import Mode  # noqa: E402
-from colmap_rig.io.colmap_model import reconstruction_from_scene  # noqa: E402
-from colmap_rig.simulate.convergent import B1_PAPER, convergent_network, dslr_camera  # noqa: E402
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "reproduce_borlin.py"
+from colmap_rig import RefineOptions, refine
+from colmap_rig.config import Mode
+from colmap_rig.io.colmap_model import reconstruction_from_scene
+from colmap_rig.simulate.convergent import B1_PAPER, convergent_network, dslr_camera
+from tests.script_loader import load_script
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("reproduce_borlin", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("reproduce_borlin")
 
 
 @pytest.fixture(scope="module")

@@ -3,30 +3,20 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
-import os
-from pathlib import Path
 
-# one BLAS thread, before numpy loads (as the script does; effective when this file runs alone)
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import numpy as np
+import pytest
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+from colmap_rig.simulate.maltese import maltese_block
+from tests.script_loader import load_script
 
-from colmap_rig.simulate.maltese import maltese_block  # noqa: E402
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "reproduce_maset2023.py"
 COLUMNS = ["noise_px", "mode", "trial", "seed", "rmsre_px", "sigma0_px", "rrv_paper_px", "points_rms_m",
            "centres_rms_m", "iterations", "converged", "seconds"]
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("reproduce_maset2023", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("reproduce_maset2023")
 
 
 @pytest.fixture(scope="module")
