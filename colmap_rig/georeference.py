@@ -21,17 +21,13 @@ from colmap_rig.camera.models import get_model
 from colmap_rig.config import RefineOptions
 from colmap_rig.errors import InputError
 from colmap_rig.geometry import so3
-from colmap_rig.geometry.se3 import Rigid
-from colmap_rig.geometry.similarity import fit_similarity
 from colmap_rig.io.control_files import read_control_points, read_database_pose_priors, read_exposure_priors, read_marks
 from colmap_rig.problem.problem import ExposureControl, PointControl
-from colmap_rig.scene.control import ControlPoints, ExposurePriors, Marks, add_marked_points, control_point_indices
+from colmap_rig.scene.control import (ControlPoints, ExposurePriors, Marks, add_marked_points, align_scene,
+                                      control_point_indices)
 from colmap_rig.scene.types import Scene
 
 logger = logging.getLogger(__name__)
-
-_COLLINEAR_RATIO = 1e-6
-
 
 @dataclass(frozen=True, kw_only=True)
 class Georeference:
@@ -61,35 +57,6 @@ def _image_index(scene: Scene, priors: ExposurePriors) -> np.ndarray:
         raise InputError(priors.source, f"exposure prior of image {missing[0]!r}: no such image in the model "
                                         f"({len(missing)} of {len(priors.image_name)} rows)")
     return np.array([index[n] for n in priors.image_name], dtype=np.int64)
-
-
-def _align(scene: Scene, model_local: np.ndarray, control_world: np.ndarray, what: str,
-           source) -> tuple[Scene, dict]:
-    """Similarity model → control frame from correspondences (n,3); new origin = control centroid."""
-    n = len(control_world)
-    if n < 3:
-        raise InputError(source, f"{what}: {n} positions with x, y and z all given; aligning the model to the "
-                               f"control frame needs at least 3")
-    origin = control_world.mean(axis=0)
-    dst = control_world - origin
-    sv = np.linalg.svd(dst, compute_uv=False)
-    if sv[0] == 0 or sv[1] / sv[0] < _COLLINEAR_RATIO:
-        raise InputError(source, f"{what}: the {n} positions with x, y and z are collinear; aligning the model "
-                               f"needs 3 that are not")
-    sim = fit_similarity(model_local, dst)
-    s, R, t = sim.scale, sim.rotation, sim.translation
-    residual = sim.apply(model_local) - dst
-    rms = float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))))
-    Rf = scene.rig_from_world.rotation @ R.T
-    moved = scene.with_changes(
-        points_in_world=sim.apply(scene.points_in_world),
-        rig_from_world=Rigid(Rf, s * scene.rig_from_world.translation - Rf @ t),
-        sensor_from_rig=Rigid(scene.sensor_from_rig.rotation, s * scene.sensor_from_rig.translation),
-        origin=origin)
-    logger.info("aligned the model to the control frame (%s): scale %.6g, rms %.4g", what, s, rms)
-    return moved, {"scale": float(s), "rotation": R.tolist(),
-                   "translation": (t + origin - s * R @ np.asarray(scene.origin)).tolist(),
-                   "rms": rms, "num_positions": n, "from": what}
 
 
 def georeference(scene: Scene, options: RefineOptions) -> Georeference:
@@ -144,8 +111,12 @@ def georeference(scene: Scene, options: RefineOptions) -> Georeference:
         pieces_model.append(scene.cam_from_world()[images[full]].target_origin_in_source())
         pieces_control.append(np.asarray(priors.xyz, dtype=np.float64)[full])
         what.append(f"{int(full.sum())} exposure positions")
-    scene, alignment = _align(scene, np.concatenate(pieces_model), np.concatenate(pieces_control), " and ".join(what),
-                           control.source if control is not None else priors.source)
+    scene, alignment = align_scene(scene, np.concatenate(pieces_model), np.concatenate(pieces_control),
+                                   what=" and ".join(what),
+                                   source=control.source if control is not None else priors.source)
+    alignment = {"from": " and ".join(what), "scale": alignment["scale"], "rotation": alignment["rotation"].tolist(),
+                 "translation": alignment["translation"].tolist(), "rms": alignment["rms"],
+                 "num_positions": alignment["num_positions"]}
 
     if control is not None:
         point_control = PointControl(point=index, value=np.asarray(control.xyz) - scene.origin, sigma=control.sigma)

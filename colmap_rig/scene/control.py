@@ -191,39 +191,34 @@ def control_point_indices(scene: Scene, control: ControlPoints, named_index: dic
     return out
 
 
-def align_scene_to_control(scene: Scene, point_index: np.ndarray, control: ControlPoints) -> tuple[Scene, dict]:
+def align_scene(scene: Scene, model_local: np.ndarray, control_world: np.ndarray, *, what: str,
+                source: Path | None) -> tuple[Scene, dict]:
     """Move ``scene`` into the control frame by the similarity (Helmert, 7 parameters) fitted to
-    the control points with all three axes given.
+    correspondences: ``model_local`` (n, 3) in the scene's local coordinates, ``control_world`` (n, 3)
+    absolute control coordinates (``what`` names them in messages, ``source`` is their file).
 
-    point_index (K,) point index of each control point in ``scene``. The new ``Scene.origin`` is
-    the centroid of those control points (coordinates stay small about it). Points and
-    ``rig_from_world`` move with the similarity; ``sensor_from_rig`` translations scale with it.
-    Returns the new scene and {scale, rotation (3, 3), translation (3,), rms, num_points, residuals
-    (n, 3), labels}: control ≈ scale · rotation · world + translation (world and control frames
-    absolute, not about their origins); rms and residuals in control units.
-    Fewer than 3 usable points, or collinear ones -> InputError naming ``control.source``.
+    The new ``Scene.origin`` is the centroid of ``control_world`` (coordinates stay small about it).
+    Points and ``rig_from_world`` move with the similarity; ``sensor_from_rig`` translations scale
+    with it. Returns the new scene and {scale, rotation (3, 3), translation (3,), rms,
+    num_positions, residuals (n, 3)}: control ≈ scale · rotation · world + translation (world and
+    control frames absolute, not about their origins); rms and residuals in control units.
+    Fewer than 3 positions, or collinear ones -> InputError naming ``source``.
     """
-    point_index = np.asarray(point_index, dtype=np.int64)
-    if point_index.shape != (len(control),):
-        raise ValueError(f"{point_index.shape=} but expected ({len(control)},)")
-    full = control.full
-    n_full = int(full.sum())
-    if n_full < 3:
-        raise InputError(control.source, f"{n_full} control point(s) with x, y and z all given "
-                                         f"({len(control)} in all; the others are planimetric, height-only "
-                                         f"or free); aligning the model needs at least 3")
-    dst_world = np.asarray(control.xyz, dtype=np.float64)[full]
+    n = len(control_world)
+    if n < 3:
+        raise InputError(source, f"{what}: {n} positions with x, y and z all given; aligning the model to the "
+                                 f"control frame needs at least 3")
+    dst_world = np.asarray(control_world, dtype=np.float64)
     origin = dst_world.mean(axis=0)
     dst = dst_world - origin
     sv = np.linalg.svd(dst, compute_uv=False)
     if sv[0] == 0 or sv[1] / sv[0] < _COLLINEAR_RATIO:
-        raise InputError(control.source, f"the {n_full} control point(s) with x, y and z all given are "
-                                         f"{'coincident' if sv[0] == 0 else 'collinear'}; aligning the model "
-                                         f"needs 3 that are not")
-    src = scene.points_in_world[point_index[full]]
-    sim = fit_similarity(src, dst)                       # old local -> new local
+        raise InputError(source, f"{what}: the {n} positions with x, y and z all given are "
+                                 f"{'coincident' if sv[0] == 0 else 'collinear'}; aligning the model "
+                                 f"needs 3 that are not")
+    sim = fit_similarity(model_local, dst)               # old local -> new local
     s, R, t = sim.scale, sim.rotation, sim.translation
-    residuals = sim.apply(src) - dst
+    residuals = sim.apply(model_local) - dst
     rms = float(np.sqrt(np.mean(np.sum(residuals * residuals, axis=1))))
 
     # world_old = local_old + origin_old, control = local_new + origin
@@ -234,6 +229,24 @@ def align_scene_to_control(scene: Scene, point_index: np.ndarray, control: Contr
     new_scene = scene.with_changes(points_in_world=sim.apply(scene.points_in_world), rig_from_world=rig_from_world,
                                    sensor_from_rig=sensor_from_rig, origin=origin)
     translation = t + origin - s * R @ np.asarray(scene.origin, dtype=np.float64)
-    logger.info("aligned to %d control point(s) of %s: scale %.6g, RMS %.4g", n_full, control.source, s, rms)
-    return new_scene, dict(scale=float(s), rotation=R, translation=translation, rms=rms, num_points=n_full,
-                           residuals=residuals, labels=tuple(np.asarray(control.label, dtype=object)[full]))
+    logger.info("aligned the model to the control frame (%s of %s): scale %.6g, RMS %.4g", what, source, s, rms)
+    return new_scene, dict(scale=float(s), rotation=R, translation=translation, rms=rms, num_positions=n,
+                           residuals=residuals)
+
+
+def align_scene_to_control(scene: Scene, point_index: np.ndarray, control: ControlPoints) -> tuple[Scene, dict]:
+    """:func:`align_scene` to the control points with all three axes given; point_index (K,) point
+    index of each control point in ``scene``. The dict also holds num_points and their labels."""
+    point_index = np.asarray(point_index, dtype=np.int64)
+    if point_index.shape != (len(control),):
+        raise ValueError(f"{point_index.shape=} but expected ({len(control)},)")
+    full = control.full
+    n_full = int(full.sum())
+    if n_full < 3:
+        raise InputError(control.source, f"{n_full} control point(s) with x, y and z all given "
+                                         f"({len(control)} in all; the others are planimetric, height-only "
+                                         f"or free); aligning the model needs at least 3")
+    new_scene, info = align_scene(scene, scene.points_in_world[point_index[full]],
+                                  np.asarray(control.xyz, dtype=np.float64)[full],
+                                  what=f"{n_full} control points", source=control.source)
+    return new_scene, dict(info, num_points=n_full, labels=tuple(np.asarray(control.label, dtype=object)[full]))
