@@ -179,7 +179,9 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
     t2 = time.perf_counter()
     solution = solve(problem, problem.initial_state, options.solver, progress=progress)
     t3 = time.perf_counter()
-    cameras, camera_fits = write_back_cameras(problem.intrinsics, solution.state, grouped.scene.cameras)
+    calibrated = problem.intrinsics.adjusted or problem.intrinsics.converted
+    cameras, camera_fits = write_back_cameras(problem.intrinsics, solution.state, grouped.scene.cameras) \
+        if calibrated else (grouped.scene.cameras, [])
     refined = problem.to_scene(solution.state, grouped.scene, cameras=cameras)
     if Mode(options.mode) == Mode.UNCONSTRAINED:
         implied = average_rig(refined.cam_from_world(), refined.image_posed, grouped.scene.layout, None,
@@ -213,7 +215,7 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
         for entry, cov in zip(report["sensors"], report["covariance"]["sensors"]):
             entry["sensor_from_rig_std"] = cov["sensor_from_rig_std"]
             entry["lever_arm_std"] = cov["lever_arm_std"]
-    if problem.intrinsics.adjusted or problem.intrinsics.converted:
+    if calibrated:
         report["cameras"] = intrinsics_report(outcome)
         report["camera_write_back"] = camera_fits
         if any("image_variant" in c for c in report["cameras"]):
