@@ -1,15 +1,15 @@
 """Projection of camera-frame points through COLMAP camera models, with ∂uv/∂p_cam.
 
-The pinhole family (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL) has a fused kernel here;
-``tests/test_problem_projection.py`` holds it equal to the generic chain of
-``colmap_rig.camera.models``. Every other model goes through the generic chain.
+The pinhole family (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL) with held intrinsics has a
+fused kernel here; ``tests/test_problem_projection.py`` holds it equal to the generic chain of
+``colmap_rig.camera.models``. Every other camera goes through its calibration's chain
+(``problem.intrinsics``).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from colmap_rig.camera.models import get_model
 
 FUSED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL")
 
@@ -58,15 +58,3 @@ def project_fused(model: str, points_in_cam: np.ndarray, params: np.ndarray,
     J[:, 1, 1] = d11 * inv_z
     J[:, 1, 2] = -(d10 * u + d11 * v) * inv_z
     return uv, J
-
-
-def project(model: str, points_in_cam: np.ndarray, params: np.ndarray,
-            jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-    """Any COLMAP model: points_in_cam (N,3), params (N,P) -> uv (N,2), J_point (N,2,3) or None.
-
-    Fused kernel for the pinhole family, the generic chain of ``camera.models`` otherwise.
-    """
-    if model in FUSED_MODELS:
-        return project_fused(model, points_in_cam, params, jacobian)
-    uv, J_point, _ = get_model(model).project(points_in_cam, params)
-    return uv, (J_point if jacobian else None)
