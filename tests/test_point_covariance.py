@@ -221,7 +221,7 @@ def test_degenerate_point_and_singular_system_are_nan(outcome):
     sol = outcome.solution
     V = sol.system.V.copy()
     V[5] = np.diag([1.0, 1.0, 0.0])
-    system = SimpleNamespace(V=V, structure=sol.system.structure, W_data=sol.system.W_data)
+    system = SimpleNamespace(V=V, structure=sol.system.structure, w_rows=sol.system.w_rows)
     fake = SimpleNamespace(problem=outcome.problem, report=outcome.report, scene=outcome.scene,
                            solution=SimpleNamespace(system=system, linearization=sol.linearization, state=sol.state,
                                                     reduced=sol.reduced, factorization=sol.factorization))

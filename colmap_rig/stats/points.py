@@ -72,16 +72,7 @@ class _Coupling:
         if held is not None:
             free = ~np.asarray(held, dtype=bool)[st.eliminated]                     # (Pe,3)
             v_inv = v_inv * (free[:, :, None] & free[:, None, :])
-        points, columns, rows = [], [], []
-        for t, data in zip(st.types, system.W_data):          # a loop over block types (a handful)
-            cols = t.columns[t.ent_inst]                                            # (E,k)
-            e, j = np.nonzero(cols >= 0)
-            points.append(t.ent_point[e])
-            columns.append(cols[e, j])
-            rows.append(data[e, j])                                                 # (·,3) of W_p
-        point = np.concatenate(points) if points else np.zeros(0, np.int64)
-        column = np.concatenate(columns) if columns else np.zeros(0, np.int64)
-        w = np.concatenate(rows) if rows else np.zeros((0, 3))
+        point, column, w = system.w_rows()
         order = np.lexsort((column, point))
         point, column, w = point[order], column[order], w[order]
         count = np.bincount(point, minlength=Pe)

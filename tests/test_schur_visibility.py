@@ -1,13 +1,11 @@
-"""The chunked frame–frame path of the Schur complement (points seen by runs of consecutive frames,
-a forward-moving rig) against the explicitly formed Schur complement, dense and sparse."""
+"""The Schur complement of points seen by runs of consecutive frames (a forward-moving rig) and by
+scattered frames, several observations per (point, frame), against the explicitly formed one."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-
-# ------------------------------------------------------------------ point chunks in the Schur complement
 
 def _banded_linearization(seed: int, num_frames: int, num_points: int, window: int, banded: bool = True):
     """Frames (6 dofs, frame 0 held) seen in runs of ``window`` consecutive frames per point (a
@@ -39,24 +37,12 @@ def _banded_linearization(seed: int, num_frames: int, num_points: int, window: i
         prior_residual=np.zeros(0), prior_jacobian=np.zeros((0, n)), num_columns=n)
 
 
-def test_point_chunks_chosen_for_runs_of_frames_only():
-    from colmap_rig.solve.schur import SchurStructure
-
-    runs = SchurStructure(_banded_linearization(0, num_frames=80, num_points=1600, window=20))
-    assert len(runs.types[0].chunks) > 0 and runs.types[1].chunks == ()
-    scattered = SchurStructure(_banded_linearization(0, num_frames=80, num_points=1600, window=6, banded=False))
-    assert scattered.types[0].chunks == ()
-
-
 @pytest.mark.parametrize("banded", [True, False])
-def test_point_chunks_give_the_explicit_schur_complement(monkeypatch, banded):
-    """Chunks over runs of frames (S written through slices) and over scattered frames (fancy indices)."""
+def test_reduced_system_is_the_explicit_schur_complement(banded):
     from colmap_rig.solve import schur
 
-    monkeypatch.setattr(schur, "_GEMM_ADVANTAGE", 1e9)      # chunks for this small block too
     lin = _banded_linearization(1, num_frames=14, num_points=150, window=5, banded=banded)
     structure = schur.SchurStructure(lin)
-    assert len(structure.types[0].chunks) > 1
     w = np.random.default_rng(2).uniform(0.2, 1.0, size=lin.residual.shape[0])
     system = schur.ReducedSystem(structure, lin, w, min_diagonal=1e-6)
     # explicit J: camera columns, then 3 per point
