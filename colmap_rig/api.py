@@ -49,5 +49,5 @@ def refine(reconstruction, *, rig_config: str | Path | list | None = None, frame
     options = dataclasses.replace(options, grouping=grouping)
     scene = colmap_model.scene_from_reconstruction(reconstruction)
     outcome = pipeline.refine_scene(scene, options, parsed_rig_config=parsed, progress=progress)
-    return RefineResult(reconstruction=colmap_model.reconstruction_from_scene(outcome.scene),
+    return RefineResult(reconstruction=colmap_model.updated_reconstruction(reconstruction, scene, outcome.scene),
                         summary=outcome.solution.summary, report=outcome.report, outcome=outcome)

@@ -366,6 +366,48 @@ def reconstruction_from_scene(scene: Scene) -> pycolmap.Reconstruction:
     return rec
 
 
+def _same_structure(a: Scene, b: Scene) -> bool:
+    """The two scenes have the same images, rigs, sensors, frames, points and tracks (values aside)."""
+    la, lb = a.layout, b.layout
+    pairs = [(a.image_id, b.image_id), (a.image_camera, b.image_camera), (a.cameras.camera_id, b.cameras.camera_id),
+             (la.rig_id, lb.rig_id), (la.rig_ref_sensor, lb.rig_ref_sensor), (la.sensor_rig, lb.sensor_rig),
+             (la.sensor_camera, lb.sensor_camera), (la.frame_id, lb.frame_id), (la.image_sensor, lb.image_sensor),
+             (la.image_frame, lb.image_frame), (a.frame_posed, b.frame_posed), (a.point_id, b.point_id),
+             (a.obs_image, b.obs_image), (a.obs_point, b.obs_point), (a.obs_keypoint, b.obs_keypoint)]
+    return all(x.shape == y.shape and np.array_equal(x, y) for x, y in pairs)
+
+
+def updated_reconstruction(rec: pycolmap.Reconstruction, before: Scene, after: Scene) -> pycolmap.Reconstruction:
+    """The Reconstruction of ``after``: a copy of ``rec`` (read as ``before``) with the cameras, sensor
+    poses, frame poses and points of ``after`` set in place when the two scenes have the same structure
+    (:func:`reconstruction_from_scene` otherwise); point errors updated. ``rec`` is not modified."""
+    if not _same_structure(before, after):
+        return reconstruction_from_scene(after)
+    out = pycolmap.Reconstruction(rec)
+    cams = after.cameras
+    for c in range(len(cams)):
+        camera = out.cameras[int(cams.camera_id[c])]
+        if camera.model_name != cams.model[c]:
+            camera.model = getattr(pycolmap.CameraModelId, cams.model[c])
+        camera.params = np.asarray(cams.params[c], dtype=np.float64)
+    lay = after.layout
+    for r, rid in enumerate(lay.rig_id.tolist()):
+        rig = out.rigs[rid]
+        for s in np.flatnonzero(lay.sensor_rig == r):
+            if s != lay.rig_ref_sensor[r]:
+                rig.set_sensor_from_rig(_camera_sensor(cams.camera_id[lay.sensor_camera[s]]),
+                                        _rigid3d(after.sensor_from_rig.rotation[s], after.sensor_from_rig.translation[s]))
+    rig_from_world = _shift_rig_from_world(after.rig_from_world, after.frame_posed, after.origin)
+    frames = out.frames
+    for f in np.flatnonzero(after.frame_posed):
+        frames[int(lay.frame_id[f])].rig_from_world = _rigid3d(rig_from_world.rotation[f], rig_from_world.translation[f])
+    points = out.points3D
+    for pid, xyz in zip(after.point_id.tolist(), after.points_in_world + after.origin):
+        points[pid].xyz = xyz
+    out.update_point_3d_errors()
+    return out
+
+
 def write_model_files(scene: Scene, folder: Path, *, text: bool = False) -> None:
     """Write cameras, images, points3D, rigs, frames (binary, or text) into an existing folder.
 
