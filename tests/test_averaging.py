@@ -415,3 +415,28 @@ def test_noise_free_rig_is_exact():
     assert all(e["exposures_rejected"] == [] for e in res.report["sensors"])
     rot, lev = sensor_errors(res.sensor_from_rig, truth)
     assert rot.max() < 1e-6 and lev.max() < 1e-12
+
+
+def test_medians_stop_when_the_points_agree_to_round_off(monkeypatch):
+    """Lever arms composed from one exact rig differ by round-off only: the step tolerance (relative
+    to that spread) is below the arithmetic's resolution and Weiszfeld cycles; the solver stops once
+    the sum of distances stops decreasing."""
+    from colmap_rig.geometry import averaging
+
+    calls = {"n": 0}
+    norm = np.linalg.norm
+
+    def counting_norm(*args, **kwargs):
+        calls["n"] += 1
+        return norm(*args, **kwargs)
+
+    rng = np.random.default_rng(4)
+    base = np.array([-0.0694931890005, 0.0573639766192, -0.0360751298664])
+    x = (base * (1.0 + rng.normal(0.0, 1e-14, size=(20, 3))))[None]
+    monkeypatch.setattr(averaging.np.linalg, "norm", counting_norm)
+    m = geometric_median(x, np.ones((1, 20), bool))
+    assert calls["n"] < 50 and np.abs(m[0] - base).max() < 1e-15
+    calls["n"] = 0
+    R = so3.exp((np.array([0.3, -0.2, 0.1]) * (1.0 + rng.normal(0.0, 1e-14, size=(20, 3))))[None])
+    Rm = geodesic_median(R, np.ones((1, 20), bool))
+    assert calls["n"] < 50 and so3.angle_between(Rm, R[:, 0]).max() < 1e-13

@@ -39,6 +39,7 @@ _MAD_TO_SIGMA = 1.4826          # σ of a normal from its median absolute deviat
 _MAD_EFFICIENCY = 0.37          # degrees of freedom of a MAD variance per sample (normal data)
 _WEISZFELD_ITERATIONS = 200
 _WEISZFELD_TOL = 1e-14
+_WEISZFELD_DECREASE = 1e-15   # relative decrease of the sum of distances below this (round-off): converged
 _FULL_SCATTER_MIN = 20          # fewer exposures: per-axis scales only (a 3×3 scatter needs more)
 _CHI2_3_MEDIAN = float(stats.chi2.ppf(0.5, 3))
 _TRIM_Q = float(stats.chi2.ppf(0.975, 3))
@@ -73,13 +74,20 @@ def chordal_mean(R: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def geodesic_median(R: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Geodesic L1 median on SO(3) by Weiszfeld / IRLS: R (B, K, 3, 3), mask (B, K) -> (B, 3, 3).
 
-    Starts from the chordal mean; steps in the tangent space at the current estimate.
+    Starts from the chordal mean; steps in the tangent space at the current estimate. Stops on a
+    small step or when the sum of distances stops decreasing (rotations that agree to round-off,
+    as the relative rotations of an exact rig do: the iteration then cycles).
     """
     Rm = chordal_mean(R, mask)
     w_mask = mask.astype(np.float64)
+    previous = np.inf
     for _ in range(_WEISZFELD_ITERATIONS):
         v = so3.log(np.swapaxes(Rm, -1, -2)[:, None] @ R)          # (B, K, 3)
         d = np.linalg.norm(v, axis=-1)
+        total = np.sum(w_mask * d, axis=1)
+        if np.all(total >= previous * (1.0 - _WEISZFELD_DECREASE)):
+            break
+        previous = total
         w = w_mask / np.maximum(d, 1e-12)
         step = np.einsum("bk,bki->bi", w, v) / np.sum(w, axis=1)[:, None]
         Rm = Rm @ so3.exp(step)
@@ -89,12 +97,21 @@ def geodesic_median(R: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def geometric_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Geometric (L1) median by Weiszfeld: x (B, K, 3), mask (B, K) -> (B, 3)."""
+    """Geometric (L1) median by Weiszfeld: x (B, K, 3), mask (B, K) -> (B, 3).
+
+    Stops on a small step or when the sum of distances stops decreasing (points that agree to
+    round-off, as the lever arms of an exact rig do: the iteration then cycles).
+    """
     w_mask = mask.astype(np.float64)
     m = np.einsum("bk,bki->bi", w_mask, x) / np.sum(w_mask, axis=1)[:, None]
     scale = max(float(np.max(np.abs(x - m[:, None]) * w_mask[..., None], initial=0.0)), 1e-300)
+    previous = np.inf
     for _ in range(_WEISZFELD_ITERATIONS):
         d = np.linalg.norm(x - m[:, None], axis=-1)
+        total = np.sum(w_mask * d, axis=1)
+        if np.all(total >= previous * (1.0 - _WEISZFELD_DECREASE)):
+            break
+        previous = total
         w = w_mask / np.maximum(d, 1e-12 * scale)
         new = np.einsum("bk,bki->bi", w, x) / np.sum(w, axis=1)[:, None]
         done = np.max(np.abs(new - m)) < _WEISZFELD_TOL * scale
