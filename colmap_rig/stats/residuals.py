@@ -33,24 +33,28 @@ def grouped_rms(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tuple[n
     return counts, np.where(counts > 0, rms, np.nan)
 
 
+def grouped_median(values: np.ndarray, group: np.ndarray, num_groups: int) -> np.ndarray:
+    """Median of ``values (N,)`` per group (G,), NaN where empty: one sort by (group, value)."""
+    order = np.lexsort((values, group))
+    counts = np.bincount(group, minlength=num_groups)
+    starts = np.cumsum(counts) - counts
+    sorted_values = values[order]
+    has = counts > 0
+    lo = sorted_values[np.where(has, starts + (counts - 1) // 2, 0)] if values.size else np.zeros(num_groups)
+    hi = sorted_values[np.where(has, starts + counts // 2, 0)] if values.size else np.zeros(num_groups)
+    return np.where(has, 0.5 * (lo + hi), np.nan)
+
+
 def grouped_robust(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tuple[np.ndarray, np.ndarray]:
     """Per-group median of the 2-D residual norm (G,) and MAD-based σ per coordinate (G,).
 
     The MAD scale is taken over both coordinates pooled: 1.4826 · median(|v − median(v)|).
     """
     group = np.asarray(group, dtype=np.int64)
-    order = np.argsort(group, kind="stable")
-    g_sorted = group[order]
-    starts = np.searchsorted(g_sorted, np.arange(num_groups), side="left")
-    ends = np.searchsorted(g_sorted, np.arange(num_groups), side="right")
-    norm = np.linalg.norm(v_px, axis=1)[order]
-    coords = v_px[order]
-    median_norm = np.full(num_groups, np.nan)
-    mad_sigma = np.full(num_groups, np.nan)
-    # segments are contiguous after sorting; a loop over groups (sensors, images), not observations
-    for g in np.flatnonzero(ends > starts):
-        seg = slice(starts[g], ends[g])
-        median_norm[g] = np.median(norm[seg])
-        c = coords[seg].ravel()
-        mad_sigma[g] = _MAD_TO_SIGMA * np.median(np.abs(c - np.median(c)))
-    return median_norm, mad_sigma
+    v_px = np.asarray(v_px, dtype=np.float64)
+    median_norm = grouped_median(np.linalg.norm(v_px, axis=1), group, num_groups)
+    pooled_group = np.repeat(group, 2)
+    coords = v_px.ravel()
+    centre = grouped_median(coords, pooled_group, num_groups)
+    mad = grouped_median(np.abs(coords - centre[pooled_group]), pooled_group, num_groups)
+    return median_norm, _MAD_TO_SIGMA * mad
