@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 _MAD_TO_SIGMA = 1.482602218505602  # 1 / Φ⁻¹(3/4)
+_FEW = 4                           # size classes of at most this many groups: np.median per group
 
 
 def rmsre(v_px: np.ndarray) -> float:
@@ -33,16 +34,47 @@ def grouped_rms(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tuple[n
     return counts, np.where(counts > 0, rms, np.nan)
 
 
-def grouped_median(values: np.ndarray, group: np.ndarray, num_groups: int) -> np.ndarray:
-    """Median of ``values (N,)`` per group (G,), NaN where empty: one sort by (group, value)."""
-    order = np.lexsort((values, group))
-    counts = np.bincount(group, minlength=num_groups)
-    starts = np.cumsum(counts) - counts
-    sorted_values = values[order]
-    has = counts > 0
-    lo = sorted_values[np.where(has, starts + (counts - 1) // 2, 0)] if values.size else np.zeros(num_groups)
-    hi = sorted_values[np.where(has, starts + counts // 2, 0)] if values.size else np.zeros(num_groups)
-    return np.where(has, 0.5 * (lo + hi), np.nan)
+class _Groups:
+    """Items (N,) in groups (G,), laid out for medians: groups of similar size (within a factor 2)
+    share one (groups × width) index table, padded and sorted along its rows; a class of a few
+    groups takes np.median per group (a selection, cheaper than sorting large groups). A loop over
+    at most log₂N size classes and ``_FEW`` groups per class, not over groups."""
+
+    def __init__(self, group: np.ndarray, num_groups: int):
+        group = np.asarray(group, dtype=np.int64)
+        self.num_groups = num_groups
+        self.counts = np.bincount(group, minlength=num_groups)
+        narrow = np.int16 if num_groups <= np.iinfo(np.int16).max else np.int64     # int16: a radix sort
+        order = np.argsort(group.astype(narrow), kind="stable")
+        starts = np.cumsum(self.counts) - self.counts
+        size_class = np.floor(np.log2(np.maximum(self.counts, 1))).astype(np.int64)
+        self.classes = []
+        for c in np.unique(size_class[self.counts > 0]):
+            members = np.flatnonzero((size_class == c) & (self.counts > 0))
+            slot = np.arange(int(self.counts[members].max()))
+            valid = slot[None, :] < self.counts[members, None]
+            index = order[np.minimum(starts[members, None] + slot[None, :], max(order.size - 1, 0))]
+            self.classes.append((members, index, valid))
+
+    def pooled(self, width: int) -> "_Groups":
+        """The groups of the items' ``width`` components (item i → components i·width … i·width + width − 1)."""
+        out = object.__new__(_Groups)
+        out.num_groups, out.counts = self.num_groups, self.counts * width
+        out.classes = [(members, (index[:, :, None] * width + np.arange(width)).reshape(len(members), -1),
+                        np.repeat(valid, width, axis=1)) for members, index, valid in self.classes]
+        return out
+
+    def median(self, values: np.ndarray) -> np.ndarray:
+        """Median of ``values`` (N,) per group (G,), NaN where empty."""
+        out = np.full(self.num_groups, np.nan)
+        for members, index, valid in self.classes:
+            if members.size <= _FEW:
+                out[members] = [np.median(values[row[ok]]) for row, ok in zip(index, valid)]
+                continue
+            table = np.sort(np.where(valid, values[index], np.inf), axis=1)
+            n, rows = self.counts[members], np.arange(members.size)
+            out[members] = 0.5 * (table[rows, (n - 1) // 2] + table[rows, n // 2])
+        return out
 
 
 def grouped_robust(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tuple[np.ndarray, np.ndarray]:
@@ -50,11 +82,9 @@ def grouped_robust(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tupl
 
     The MAD scale is taken over both coordinates pooled: 1.4826 · median(|v − median(v)|).
     """
-    group = np.asarray(group, dtype=np.int64)
     v_px = np.asarray(v_px, dtype=np.float64)
-    median_norm = grouped_median(np.linalg.norm(v_px, axis=1), group, num_groups)
-    pooled_group = np.repeat(group, 2)
-    coords = v_px.ravel()
-    centre = grouped_median(coords, pooled_group, num_groups)
-    mad = grouped_median(np.abs(coords - centre[pooled_group]), pooled_group, num_groups)
-    return median_norm, _MAD_TO_SIGMA * mad
+    groups = _Groups(group, num_groups)
+    coords, pooled = v_px.ravel(), groups.pooled(2)
+    centre = pooled.median(coords)
+    mad = pooled.median(np.abs(coords - np.repeat(centre[np.asarray(group, dtype=np.int64)], 2)))
+    return groups.median(np.linalg.norm(v_px, axis=1)), _MAD_TO_SIGMA * mad
