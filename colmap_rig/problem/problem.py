@@ -19,7 +19,7 @@ from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
 import scipy.sparse as sp
 
-from colmap_rig.problem.chain import compose_with_jacobians, points_in_cam
+from colmap_rig.problem.chain import chain_jacobians, points_in_cam
 from colmap_rig.problem.intrinsics import Intrinsics, build_intrinsics, write_back_cameras
 from colmap_rig.problem.linearization import CameraBlock, Linearization
 from colmap_rig.problem.priors import ExposurePriors, PointPriors, SensorPriors
@@ -226,15 +226,16 @@ class Problem:
     def linearize(self, state: State) -> Linearization:
         """Residuals and Jacobians (of the local increments) at ``state``."""
         state = self._complete(state)
-        p_cam, d_frame, d_sensor, d_point = compose_with_jacobians(
-            state, self.obs_sensor, self.obs_frame, self.obs_point)
+        p_cam = points_in_cam(state, self.obs_sensor, self.obs_frame, self.obs_point)
         res, J_cam, J_params = self._project(p_cam, state, jacobian=True)
+        J_frame, J_sensor, point_jacobian = chain_jacobians(state, self.obs_sensor, self.obs_frame,
+                                                            self.obs_point, J_cam)
         M = len(p_cam)
         blocks = [CameraBlock(name="rig_from_world", obs_block=self.obs_frame,
-                              jacobian=J_cam @ d_frame, column=self.frame_columns)]
+                              jacobian=J_frame, column=self.frame_columns)]
         if self._with_sensor_block:
             blocks.append(CameraBlock(name="sensor_from_rig", obs_block=self._obs_sensor_block,
-                                      jacobian=J_cam @ d_sensor, column=self.sensor_columns))
+                                      jacobian=J_sensor, column=self.sensor_columns))
         for g, (group, Jp) in enumerate(zip(self.intrinsics.groups, J_params)):
             if Jp is None:
                 continue
@@ -247,7 +248,6 @@ class Problem:
                 obs_block = np.full(M, -1, dtype=np.int64)
                 obs_block[group.obs] = rows
                 blocks.append(CameraBlock(name=name, obs_block=obs_block, jacobian=jac, column=columns))
-        point_jacobian = J_cam @ d_point
         if self._point_axis_held is not None:
             point_jacobian *= ~self._point_axis_held[self.obs_point][:, None, :]
         pp = self.point_priors
