@@ -225,3 +225,90 @@ def w_transpose_times(w_point_major: np.ndarray, entries, x: np.ndarray) -> np.n
     _w_transpose_times(w_point_major, entries.point_major_offset, entries.point_major_instance, entries.point_ptr,
                        entries.instance_columns, entries.instance_column_ptr, np.ascontiguousarray(x), out)
     return out
+
+
+@njit(parallel=True, cache=True)
+def _subtract_from_dense(blocks, target_ptr, target_col, target_offset, instance_k, instance_columns,
+                         instance_column_ptr, S, num_chunks):
+    num_instances = instance_k.size
+    for c in prange(num_chunks):
+        for g in range(c, num_instances, num_chunks):
+            ka, ca = instance_k[g], instance_column_ptr[g]
+            for t in range(target_ptr[g], target_ptr[g + 1]):
+                gb = target_col[t]
+                kb, cb, o = instance_k[gb], instance_column_ptr[gb], target_offset[t]
+                for i in range(ka):
+                    r = instance_columns[ca + i]
+                    if r < 0:
+                        continue
+                    for j in range(kb):
+                        col = instance_columns[cb + j]
+                        if col < 0:
+                            continue
+                        v = blocks[o + i * kb + j]
+                        S[r, col] -= v
+                        if gb != g:          # the mirror block, in a row band of g' > g: no other writer
+                            S[col, r] -= v
+
+
+def subtract_from_dense(S: np.ndarray, blocks: np.ndarray, entries, targets) -> None:
+    """S (n×n) −= the target blocks of :func:`coupling_blocks` and their mirror images (held dofs skipped)."""
+    _subtract_from_dense(blocks, targets.ptr, targets.col, targets.offset, entries.instance_k,
+                         entries.instance_columns, entries.instance_column_ptr, S, numba.get_num_threads())
+
+
+@njit(cache=True)
+def _triplets(blocks, target_ptr, target_col, target_offset, instance_k, instance_columns, instance_column_ptr,
+              rows, cols, values):
+    n = 0
+    for g in range(instance_k.size):
+        ka, ca = instance_k[g], instance_column_ptr[g]
+        for t in range(target_ptr[g], target_ptr[g + 1]):
+            gb = target_col[t]
+            kb, cb, o = instance_k[gb], instance_column_ptr[gb], target_offset[t]
+            for i in range(ka):
+                r = instance_columns[ca + i]
+                if r < 0:
+                    continue
+                for j in range(kb):
+                    col = instance_columns[cb + j]
+                    if col < 0:
+                        continue
+                    rows[n], cols[n], values[n] = r, col, -blocks[o + i * kb + j]
+                    n += 1
+                    if gb != g:
+                        rows[n], cols[n], values[n] = col, r, -blocks[o + i * kb + j]
+                        n += 1
+    return n
+
+
+def negated_triplets(blocks: np.ndarray, entries, targets) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, cols, −values) of the target blocks and their mirror images on free dofs, for a sparse S."""
+    rows = np.empty(targets.num_triplets, dtype=np.int64)
+    cols = np.empty(targets.num_triplets, dtype=np.int64)
+    values = np.empty(targets.num_triplets)
+    _triplets(blocks, targets.ptr, targets.col, targets.offset, entries.instance_k, entries.instance_columns,
+              entries.instance_column_ptr, rows, cols, values)
+    return rows, cols, values
+
+
+@njit(parallel=True, cache=True)
+def _gram_blocks(J1, J2, w, ptr, obs, out):
+    for t in prange(ptr.size - 1):
+        for s in range(ptr[t], ptr[t + 1]):
+            m = obs[s]
+            wm = w[m]
+            for i in range(J1.shape[2]):
+                u0, u1 = wm * J1[m, 0, i], wm * J1[m, 1, i]
+                for j in range(J2.shape[2]):
+                    out[t, i, j] += u0 * J2[m, 0, j] + u1 * J2[m, 1, j]
+
+
+def gram_blocks(J1: np.ndarray, J2: np.ndarray, w: np.ndarray, ptr: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """Σ w J1ᵀ J2 over the observations ``obs`` of each target (segments ``ptr`` (T+1,)) -> (T, k1, k2).
+
+    J1 (M,2,k1), J2 (M,2,k2), w (M,).
+    """
+    out = np.zeros((ptr.size - 1, J1.shape[2], J2.shape[2]))
+    _gram_blocks(J1, J2, w, ptr, obs, out)
+    return out

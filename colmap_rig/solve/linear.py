@@ -43,6 +43,18 @@ class Factorization:
             return scipy.linalg.cho_solve(self.factor, b, check_finite=False)
         return self.factor.solve(b)
 
+    def inverse_form(self, A: np.ndarray) -> np.ndarray:
+        """Aᵀ S⁻¹ A (m × m) for A (n × m): dense, one triangular solve, (U⁻ᵀA)ᵀ(U⁻ᵀA) with S = UᵀU."""
+        A = np.asarray(A, dtype=np.float64)
+        if A.ndim != 2 or A.shape[0] != self.size:
+            raise ValueError(f"{A.shape=} but expected ({self.size}, m)")
+        if self.kind is LinearSolver.DENSE and self.size:
+            U, lower = self.factor
+            Z = scipy.linalg.solve_triangular(U, A, trans="N" if lower else "T", lower=lower, check_finite=False)
+            return Z.T @ Z
+        out = A.T @ self.solve(A)
+        return 0.5 * (out + out.T)
+
 
 def choose_solver(num_columns: int, dense_max_unknowns: int) -> LinearSolver:
     """Dense Cholesky up to ``dense_max_unknowns`` reduced unknowns, sparse above."""
@@ -90,13 +102,15 @@ def rank_deficiency(S: np.ndarray, rtol: float) -> tuple[int, np.ndarray]:
         return 0, np.zeros(0)
     d = np.diagonal(S)
     scale = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
-    scaled = S * scale[:, None] * scale[None, :]
+    scaled = S * scale[:, None]
+    scaled *= scale[None, :]
     # fast path: a Cholesky factor and LAPACK's 1-norm condition estimate prove full rank in O(n³/3)
     # where the eigenvalues cost ~10× more; the estimate is within a small factor of the truth, so
     # only a clearly well-conditioned matrix (rcond ≥ 100·rtol) skips the eigenvalues
     try:
+        norm1 = np.abs(scaled).sum(axis=0).max()
         factor = scipy.linalg.cholesky(scaled, lower=False, check_finite=False)
-        rcond, info = scipy.linalg.lapack.dpocon(factor, np.abs(scaled).sum(axis=0).max())
+        rcond, info = scipy.linalg.lapack.dpocon(factor, norm1)
         if info == 0 and rcond >= 100.0 * rtol:
             return 0, np.zeros(0)
     except np.linalg.LinAlgError:

@@ -9,13 +9,13 @@ Assembled directly from per-observation blocks, with every index array built onc
 structure (:class:`SchurStructure`). Camera-side blocks come in types (frames, sensors,
 intrinsics, …) of B instances × k dofs; all instances of all types are numbered globally.
 
-- U: the observations of each target block (instance pair) are summed by padded batched GEMMs.
+- U: the observations of each target block (instance pair) summed by a compiled loop over targets.
 - W: one k×3 block per *entry*, an (instance, point) pair summing the observations of a point
   that share the instance (several sensors seeing a point in one frame share its frame block).
 - W V⁻¹ Wᵀ: the compiled loop of :mod:`colmap_rig.solve.kernels` over the entries of each
   instance and the later entries of the same point, into the upper-triangle target blocks
-  (g, g') found once per structure; a precomputed placement puts them (and their mirror images)
-  into a dense S or the triplets of a sparse one.
+  (g, g') found once per structure; a second compiled loop subtracts them (and their mirror
+  images) from a dense S, or lists them as the triplets of a sparse one.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from colmap_rig.problem.linearization import Linearization
-from colmap_rig.solve.kernels import (column_gradient, coupling_blocks, point_blocks, target_blocks, w_times,
-                                      w_transpose_times)
+from colmap_rig.solve.kernels import (column_gradient, coupling_blocks, gram_blocks, negated_triplets, point_blocks,
+                                      subtract_from_dense, target_blocks, w_times, w_transpose_times)
 
 _DEGENERATE_POINT_RCOND = 1e-12   # det of the diagonally normalised 3×3 point block below this: not eliminated
 
@@ -60,41 +60,6 @@ def symmetric_inverse_3x3(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     out[:, 2, 2] = F
     out *= inv_det[:, None, None]
     return out, ok
-
-
-class _Gram:
-    """Σ_i A_iᵀ B_i over the items of each group, for rows A (N, r, a), B (N, r, b) -> (G, a, b).
-
-    Group sizes are rounded up to one of four classes per octave (≤ 25 % padding) and each
-    class is one batched GEMM (a loop over at most 4·log₂N classes, not over items).
-    """
-
-    def __init__(self, group: np.ndarray, items: np.ndarray, num_groups: int):
-        order = np.argsort(group, kind="stable")
-        items = items[order]
-        counts = np.bincount(group, minlength=num_groups)
-        starts = np.cumsum(counts) - counts
-        quantum = 2 ** np.maximum(np.floor(np.log2(np.maximum(counts, 1))).astype(np.int64) - 2, 0)
-        size = np.where(counts > 0, -(-counts // quantum) * quantum, 0)
-        self.num_groups = num_groups
-        self.buckets = []
-        for L in np.unique(size[size > 0]):
-            groups = np.flatnonzero(size == L)
-            offset = np.arange(L)
-            valid = offset[None, :] < counts[groups, None]
-            src = np.where(valid, items[np.minimum(starts[groups, None] + offset[None, :], items.size - 1)], -1)
-            self.buckets.append((groups, src))
-
-    def __call__(self, A: np.ndarray, B_padded: np.ndarray) -> np.ndarray:
-        """A (N, r, a) and B_padded (N+1, r, b) whose last row is zero (padding reads row -1)."""
-        r, a, b = A.shape[1], A.shape[2], B_padded.shape[2]
-        out = np.zeros((self.num_groups, a, b))
-        for groups, src in self.buckets:
-            L = src.shape[1]
-            Ag = np.take(A, src, axis=0).reshape(groups.size, L * r, a)
-            Bg = np.take(B_padded, src, axis=0).reshape(groups.size, L * r, b)
-            out[groups] = np.matmul(np.swapaxes(Ag, 1, 2), Bg)
-        return out
 
 
 @dataclass(frozen=True)
@@ -160,12 +125,13 @@ class _Entries:
 @dataclass(frozen=True)
 class _Targets:
     """Upper-triangle blocks (g, g') of W V⁻¹ Wᵀ: row segments ``ptr`` (G+1,), columns ``col`` (T,),
-    flat value offsets ``offset`` (T+1,) of k_g × k_g' row-major blocks; ``placement`` into S."""
+    flat value offsets ``offset`` (T+1,) of k_g × k_g' row-major blocks; ``num_triplets``: their
+    entries on free dofs, mirror images included."""
 
     ptr: np.ndarray
     col: np.ndarray
     offset: np.ndarray
-    placement: _Placement
+    num_triplets: int
 
     @staticmethod
     def of(entries: _Entries) -> "_Targets":
@@ -173,24 +139,19 @@ class _Targets:
         ptr, col = target_blocks(entries.point_major_instance, entries.point_ptr, G)
         row = np.repeat(np.arange(G), np.diff(ptr))
         k_row, k_col = entries.instance_k[row], entries.instance_k[col]
-        offset = np.concatenate([[0], np.cumsum(k_row * k_col)]).astype(np.int64)
-        block = np.repeat(np.arange(row.size), k_row * k_col)             # (V,) block of each value
-        local = np.arange(block.size) - offset[block]
-        i, j = local // k_col[block], local % k_col[block]
-        R = entries.instance_columns[entries.instance_column_ptr[row[block]] + i]
-        C = entries.instance_columns[entries.instance_column_ptr[col[block]] + j]
-        sel = np.flatnonzero((R >= 0) & (C >= 0))
-        off_diagonal = sel[row[block[sel]] != col[block[sel]]]
-        placement = _Placement(np.concatenate([R[sel], C[off_diagonal]]), np.concatenate([C[sel], R[off_diagonal]]),
-                               np.concatenate([sel, off_diagonal]))
-        return _Targets(ptr=ptr, col=col, offset=offset, placement=placement)
+        free_sum = np.concatenate([[0], np.cumsum(entries.instance_columns >= 0)])
+        free = free_sum[entries.instance_column_ptr[1:]] - free_sum[entries.instance_column_ptr[:-1]]   # (G,)
+        num_triplets = int(np.sum(free[row] * free[col] * np.where(row == col, 1, 2)))
+        return _Targets(ptr=ptr, col=col, offset=np.concatenate([[0], np.cumsum(k_row * k_col)]).astype(np.int64),
+                        num_triplets=num_triplets)
 
 
 @dataclass(frozen=True)
 class _UTerm:
     b1: int
     b2: int
-    gram: _Gram
+    ptr: np.ndarray           # (T+1,) observation segments of the target blocks
+    obs: np.ndarray           # (N,) observations touching both blocks, by target
     placement: _Placement
     pos: np.ndarray           # (N,) flat index row·n + col
 
@@ -255,7 +216,9 @@ class SchurStructure:
                                          return_inverse=True)
                 placement = _Placement.of_blocks(t1.columns, t2.columns, keys // t2.num_instances,
                                                  keys % t2.num_instances, mirror=b1 != b2)
-                u_terms.append(_UTerm(b1, b2, _Gram(target.ravel(), both, keys.size), placement,
+                target = target.ravel()
+                u_terms.append(_UTerm(b1, b2, np.searchsorted(np.sort(target), np.arange(keys.size + 1)),
+                                      both[np.argsort(target, kind="stable")], placement,
                                       placement.rows * n + placement.cols))
         self.u_terms = tuple(u_terms)
         self.u_pos = np.concatenate([u.pos for u in u_terms]) if u_terms else np.zeros(0, np.int64)
@@ -333,15 +296,9 @@ class ReducedSystem:
         jac = tuple(np.ascontiguousarray(b.jacobian, dtype=np.float64) for b in lin.camera_blocks)
         self.V, self.g_points, self.w_point_major = point_blocks(w, r, Jp, jac, st.entries, st.point_obs_ptr,
                                                                  st.point_obs)
-        wjac = []                          # w J with a zero row appended (the Gram's padding)
-        for J in jac:
-            wJ = np.empty((M + 1,) + J.shape[1:])
-            np.multiply(w[:, None, None], J, out=wJ[:M])
-            wJ[M] = 0.0
-            wjac.append(wJ)
         U_vals = []
         for u in st.u_terms:
-            blocks = u.gram(jac[u.b1], wjac[u.b2])
+            blocks = gram_blocks(jac[u.b1], jac[u.b2], w, u.ptr, u.obs)
             U_vals.append(blocks.reshape(-1)[u.placement.sel])
         self.U_vals = np.concatenate(U_vals) if U_vals else np.zeros(0)
         self.g_columns = column_gradient(wr, jac, st.entries, n)
@@ -413,19 +370,18 @@ class ReducedSystem:
         v_inv, ok = symmetric_inverse_3x3(Vd)
         rhs = w_times(self.w_point_major, st.entries, np.einsum("pab,pb->pa", v_inv, self.g_points), n) - self.g_columns
         coupling = coupling_blocks(v_inv, self.w_point_major, st.entries, st.targets)
-        placement = st.targets.placement
         if sparse:
-            S = sp.csr_matrix((np.concatenate([self.U_vals, lam * self.D_columns, -coupling[placement.sel]]),
-                               (np.concatenate([st.u_rows, np.arange(n), placement.rows]),
-                                np.concatenate([st.u_cols, np.arange(n), placement.cols]))), shape=(n, n))
+            c_rows, c_cols, c_vals = negated_triplets(coupling, st.entries, st.targets)
+            S = sp.csr_matrix((np.concatenate([self.U_vals, lam * self.D_columns, c_vals]),
+                               (np.concatenate([st.u_rows, np.arange(n), c_rows]),
+                                np.concatenate([st.u_cols, np.arange(n), c_cols]))), shape=(n, n))
             if self.prior_columns.size:
                 S = (S + (self.prior_jacobian.T @ self.prior_jacobian)).tocsr()
         else:
-            # positions are unique within U and within W V⁻¹ Wᵀ, not across them
             S = np.zeros((n, n))
             S_flat = S.reshape(-1)
-            S_flat[st.u_pos] = self.U_vals
-            S_flat[placement.rows * n + placement.cols] -= coupling[placement.sel]
+            S_flat[st.u_pos] = self.U_vals                   # positions are unique within U
+            subtract_from_dense(S, coupling, st.entries, st.targets)
             S_flat[:: n + 1] += lam * self.D_columns
             if self.prior_columns.size:
                 S[np.ix_(self.prior_columns, self.prior_columns)] += (self._prior_block.T @ self._prior_block).toarray()

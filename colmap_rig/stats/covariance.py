@@ -139,9 +139,15 @@ def exposure_centres_inner_constraint(outcome: Adjusted, *, sigma0: float | None
     frames = np.unique(problem.obs_frame)
     pose = solution.state.rig_from_world[frames]
     K = len(frames)
-    cov = joint_covariance(problem, solution, problem.frame_columns[frames], s0).reshape(K, 6, K, 6)
+    if solution.factorization is None or not np.isfinite(s0):
+        return frames, np.full((K, 3, 3), np.nan)
     J = lever_arm_jacobian(pose)                                          # (K, 3, 6): ∂c/∂[δθ, δt], c = −Rᵀt
-    sigma_c = np.einsum("iab,ibjc,jdc->iajd", J, cov, J, optimize=True).reshape(3 * K, 3 * K)
+    columns = problem.frame_columns[frames]                               # (K, 6), −1 held
+    A = np.zeros((problem.num_columns, 3 * K))                            # Jᵀ on the reduced system's columns
+    k, j = np.nonzero(columns >= 0)
+    A[columns[k, j][:, None], 3 * k[:, None] + np.arange(3)] = J[k, :, j]
+    sigma_c = s0 ** 2 * solution.factorization.inverse_form(A)            # (3K, 3K): σ0² J S⁻¹ Jᵀ
+    del A
     for_rows = np.arange(K)
     d = int(problem.counts["datum_defect"])
     if d > 0:
