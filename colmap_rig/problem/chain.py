@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+import colmap_rig.compiled  # noqa: F401  (launches the worker threads before the first loop)
 from colmap_rig.problem.state import State
 
 

@@ -15,6 +15,8 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+import colmap_rig.compiled  # noqa: F401  (launches the worker threads before the first loop)
+
 
 @njit(cache=True)
 def _count_pairs(point_major_instance, point_ptr, num_instances):
