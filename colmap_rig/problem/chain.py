@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-import colmap_rig.compiled  # noqa: F401  (launches the worker threads before the first loop)
+from colmap_rig.compiled import threads_for
 from colmap_rig.problem.state import State
 
 
@@ -35,8 +35,9 @@ def points_in_cam(state: State, obs_sensor: np.ndarray, obs_frame: np.ndarray,
     """Camera-frame coordinates (M,3) of every observation's point (indices (M,) each)."""
     s, f = state.sensor_from_rig, state.rig_from_world
     out = np.empty((len(obs_point), 3))
-    _points_in_cam(*_contiguous(f.rotation, f.translation, s.rotation, s.translation, state.points),
-                   *_indices(obs_frame, obs_sensor, obs_point), out)
+    with threads_for(len(obs_point)):
+        _points_in_cam(*_contiguous(f.rotation, f.translation, s.rotation, s.translation, state.points),
+                       *_indices(obs_frame, obs_sensor, obs_point), out)
     return out
 
 
@@ -74,8 +75,9 @@ def chain_jacobians(state: State, obs_sensor: np.ndarray, obs_frame: np.ndarray,
     s, f = state.sensor_from_rig, state.rig_from_world
     M = len(obs_point)
     J_frame, J_sensor, J_point = np.empty((M, 2, 6)), np.empty((M, 2, 6)), np.empty((M, 2, 3))
-    _chain_jacobians(*_contiguous(f.rotation, f.translation, s.rotation, state.points),
-                     *_indices(obs_frame, obs_sensor, obs_point), *_contiguous(J), J_frame, J_sensor, J_point)
+    with threads_for(M):
+        _chain_jacobians(*_contiguous(f.rotation, f.translation, s.rotation, state.points),
+                         *_indices(obs_frame, obs_sensor, obs_point), *_contiguous(J), J_frame, J_sensor, J_point)
     return J_frame, J_sensor, J_point
 
 

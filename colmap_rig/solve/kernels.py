@@ -11,11 +11,10 @@ so the threads never write the same memory.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 from numba import njit, prange
 
-import colmap_rig.compiled  # noqa: F401  (launches the worker threads before the first loop)
+from colmap_rig.compiled import threads_for
 
 
 @njit(cache=True)
@@ -45,8 +44,9 @@ def _fill_pairs(point_major_instance, point_ptr, offsets):
 
 
 def target_blocks(point_major_instance: np.ndarray, point_ptr: np.ndarray,
-                  num_instances: int) -> tuple[np.ndarray, np.ndarray]:
-    """The block pattern of W V⁻¹ Wᵀ's upper triangle: (G+1,) row offsets and (T,) sorted columns g'.
+                  num_instances: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """The block pattern of W V⁻¹ Wᵀ's upper triangle: (G+1,) row offsets, (T,) sorted columns g'
+    and the number of entry pairs summed into it.
 
     point_major_instance (E,): the global instance of the entries sorted by point, then instance;
     point_ptr (Pe+1,) their point segments.
@@ -57,7 +57,7 @@ def target_blocks(point_major_instance: np.ndarray, point_ptr: np.ndarray,
     keys = np.unique(row * num_instances + partner)
     target_row, target_col = keys // num_instances, keys % num_instances
     target_ptr = np.searchsorted(target_row, np.arange(num_instances + 1)).astype(np.int64)
-    return target_ptr, target_col
+    return target_ptr, target_col, int(offsets[-1])
 
 
 @njit(parallel=True, cache=True, fastmath=True)
@@ -113,36 +113,35 @@ def coupling_blocks(v_inv: np.ndarray, w_point_major: np.ndarray, entries, targe
     ``targets`` the index arrays of :class:`colmap_rig.solve.schur.SchurStructure`.
     """
     out = np.zeros(int(targets.offset[-1]))
-    _coupling_blocks(v_inv, w_point_major, entries.point_major_offset, entries.point_major_instance, entries.point,
-                     entries.position, entries.instance_ptr, entries.point_ptr, entries.instance_k, targets.ptr,
-                     targets.col, targets.offset, entries.max_k, out, numba.get_num_threads())
+    with threads_for(targets.num_pairs) as threads:
+        _coupling_blocks(v_inv, w_point_major, entries.point_major_offset, entries.point_major_instance,
+                         entries.point, entries.position, entries.instance_ptr, entries.point_ptr, entries.instance_k,
+                         targets.ptr, targets.col, targets.offset, entries.max_k, out, threads)
     return out
 
 
 @njit(parallel=True, cache=True, fastmath=True)
 def _point_blocks(w, r, Jp, jacobians, obs_entry, point_obs_ptr, point_obs, point_major_offset, V, g_points,
-                  w_point_major, num_chunks):
-    num_points = V.shape[0]
-    for c in prange(num_chunks):
-        for p in range(c, num_points, num_chunks):
-            for s in range(point_obs_ptr[p], point_obs_ptr[p + 1]):
-                m = point_obs[s]
-                wm = w[m]
-                for a in range(3):
-                    u0, u1 = wm * Jp[m, 0, a], wm * Jp[m, 1, a]
-                    g_points[p, a] += u0 * r[m, 0] + u1 * r[m, 1]
+                  w_point_major):
+    for p in prange(V.shape[0]):                        # contiguous ranges of points per thread
+        for s in range(point_obs_ptr[p], point_obs_ptr[p + 1]):
+            m = point_obs[s]
+            wm = w[m]
+            for a in range(3):
+                u0, u1 = wm * Jp[m, 0, a], wm * Jp[m, 1, a]
+                g_points[p, a] += u0 * r[m, 0] + u1 * r[m, 1]
+                for b in range(3):
+                    V[p, a, b] += u0 * Jp[m, 0, b] + u1 * Jp[m, 1, b]
+            for t in range(len(jacobians)):
+                q = obs_entry[t, m]
+                if q < 0:
+                    continue
+                J = jacobians[t]
+                o = point_major_offset[q]
+                for i in range(J.shape[2]):
+                    u0, u1 = wm * J[m, 0, i], wm * J[m, 1, i]
                     for b in range(3):
-                        V[p, a, b] += u0 * Jp[m, 0, b] + u1 * Jp[m, 1, b]
-                for t in range(len(jacobians)):
-                    q = obs_entry[t, m]
-                    if q < 0:
-                        continue
-                    J = jacobians[t]
-                    o = point_major_offset[q]
-                    for i in range(J.shape[2]):
-                        u0, u1 = wm * J[m, 0, i], wm * J[m, 1, i]
-                        for b in range(3):
-                            w_point_major[o + 3 * i + b] += u0 * Jp[m, 0, b] + u1 * Jp[m, 1, b]
+                        w_point_major[o + 3 * i + b] += u0 * Jp[m, 0, b] + u1 * Jp[m, 1, b]
 
 
 def point_blocks(w: np.ndarray, r: np.ndarray, Jp: np.ndarray, jacobians: tuple, entries, point_obs_ptr: np.ndarray,
@@ -155,8 +154,9 @@ def point_blocks(w: np.ndarray, r: np.ndarray, Jp: np.ndarray, jacobians: tuple,
     Pe = point_obs_ptr.size - 1
     V, g = np.zeros((Pe, 3, 3)), np.zeros((Pe, 3))
     W = np.zeros(entries.size)
-    _point_blocks(w, r, Jp, jacobians, entries.obs_entry, point_obs_ptr, point_obs, entries.point_major_offset,
-                  V, g, W, numba.get_num_threads())
+    with threads_for(w.size):
+        _point_blocks(w, r, Jp, jacobians, entries.obs_entry, point_obs_ptr, point_obs, entries.point_major_offset,
+                      V, g, W)
     return V, g, W
 
 
@@ -224,8 +224,9 @@ def _w_transpose_times(w_point_major, point_major_offset, point_major_instance, 
 def w_transpose_times(w_point_major: np.ndarray, entries, x: np.ndarray) -> np.ndarray:
     """Wᵀ x for x (n,) -> (Pe,3)."""
     out = np.zeros((entries.point_ptr.size - 1, 3))
-    _w_transpose_times(w_point_major, entries.point_major_offset, entries.point_major_instance, entries.point_ptr,
-                       entries.instance_columns, entries.instance_column_ptr, np.ascontiguousarray(x), out)
+    with threads_for(entries.point_major_instance.size):
+        _w_transpose_times(w_point_major, entries.point_major_offset, entries.point_major_instance, entries.point_ptr,
+                           entries.instance_columns, entries.instance_column_ptr, np.ascontiguousarray(x), out)
     return out
 
 
@@ -255,8 +256,9 @@ def _subtract_from_dense(blocks, target_ptr, target_col, target_offset, instance
 
 def subtract_from_dense(S: np.ndarray, blocks: np.ndarray, entries, targets) -> None:
     """S (n×n) −= the target blocks of :func:`coupling_blocks` and their mirror images (held dofs skipped)."""
-    _subtract_from_dense(blocks, targets.ptr, targets.col, targets.offset, entries.instance_k,
-                         entries.instance_columns, entries.instance_column_ptr, S, numba.get_num_threads())
+    with threads_for(blocks.size) as threads:
+        _subtract_from_dense(blocks, targets.ptr, targets.col, targets.offset, entries.instance_k,
+                             entries.instance_columns, entries.instance_column_ptr, S, threads)
 
 
 @njit(cache=True)
@@ -312,5 +314,6 @@ def gram_blocks(J1: np.ndarray, J2: np.ndarray, w: np.ndarray, ptr: np.ndarray, 
     J1 (M,2,k1), J2 (M,2,k2), w (M,).
     """
     out = np.zeros((ptr.size - 1, J1.shape[2], J2.shape[2]))
-    _gram_blocks(J1, J2, w, ptr, obs, out)
+    with threads_for(obs.size):
+        _gram_blocks(J1, J2, w, ptr, obs, out)
     return out

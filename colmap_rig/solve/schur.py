@@ -126,24 +126,25 @@ class _Entries:
 class _Targets:
     """Upper-triangle blocks (g, g') of W V⁻¹ Wᵀ: row segments ``ptr`` (G+1,), columns ``col`` (T,),
     flat value offsets ``offset`` (T+1,) of k_g × k_g' row-major blocks; ``num_triplets``: their
-    entries on free dofs, mirror images included."""
+    entries on free dofs, mirror images included; ``num_pairs``: the entry pairs summed into them."""
 
     ptr: np.ndarray
     col: np.ndarray
     offset: np.ndarray
     num_triplets: int
+    num_pairs: int
 
     @staticmethod
     def of(entries: _Entries) -> "_Targets":
         G = entries.instance_k.size
-        ptr, col = target_blocks(entries.point_major_instance, entries.point_ptr, G)
+        ptr, col, num_pairs = target_blocks(entries.point_major_instance, entries.point_ptr, G)
         row = np.repeat(np.arange(G), np.diff(ptr))
         k_row, k_col = entries.instance_k[row], entries.instance_k[col]
         free_sum = np.concatenate([[0], np.cumsum(entries.instance_columns >= 0)])
         free = free_sum[entries.instance_column_ptr[1:]] - free_sum[entries.instance_column_ptr[:-1]]   # (G,)
         num_triplets = int(np.sum(free[row] * free[col] * np.where(row == col, 1, 2)))
         return _Targets(ptr=ptr, col=col, offset=np.concatenate([[0], np.cumsum(k_row * k_col)]).astype(np.int64),
-                        num_triplets=num_triplets)
+                        num_triplets=num_triplets, num_pairs=num_pairs)
 
 
 @dataclass(frozen=True)
