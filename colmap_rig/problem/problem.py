@@ -23,7 +23,7 @@ from colmap_rig.problem.chain import chain_jacobians, points_in_cam
 from colmap_rig.problem.intrinsics import Intrinsics, build_intrinsics, write_back_cameras
 from colmap_rig.problem.linearization import CameraBlock, Linearization
 from colmap_rig.problem.priors import ExposurePriors, PointPriors, SensorPriors
-from colmap_rig.problem.projection import project_fused
+from colmap_rig.problem.projection import fused_residuals, project_fused
 from colmap_rig.problem.state import State, gather_increments, perturb_rigid
 from colmap_rig.scene.types import CameraTable, RigLayout, Scene
 
@@ -171,13 +171,20 @@ class Problem:
         res = np.empty((M, 2))
         J = np.empty((M, 2, 3)) if jacobian else None
         J_params: list[np.ndarray | None] = []
+        whiten = np.ones(M, dtype=bool)             # rows not whitened by the fused kernel
         for g, group in enumerate(self.intrinsics.groups):
+            observed = self.obs_xy[group.obs]
+            if group.fused and not group.delta_columns.size:     # whitened in the kernel
+                fused_residuals(group.calibration.name, p_cam, state.intrinsics[g], group.obs_camera, group.obs,
+                                observed, self._inv_sigma, res, J)
+                whiten[group.obs] = False
+                J_params.append(None)
+                continue
             params = state.intrinsics[g][group.obs_camera]
             if group.delta_columns.size:
                 has = group.obs_delta >= 0
                 params = params.copy()
                 params[has] += state.intrinsics_delta[g][group.obs_delta[has]]
-            observed = self.obs_xy[group.obs]
             if group.fused:
                 uv, Jg = project_fused(group.calibration.name, p_cam[group.obs], params, jacobian)
                 res[group.obs] = uv - observed
@@ -189,9 +196,11 @@ class Problem:
             if jacobian:
                 J[group.obs] = Jg
             J_params.append(Jp)
-        res *= self._inv_sigma[:, None]
-        if jacobian:
-            J *= self._inv_sigma[:, None, None]
+        if whiten.any():
+            rows = np.flatnonzero(whiten)
+            res[rows] *= self._inv_sigma[rows, None]
+            if jacobian:
+                J[rows] *= self._inv_sigma[rows, None, None]
         return res, J, J_params
 
     def _prior_residual(self, state: State) -> np.ndarray:
