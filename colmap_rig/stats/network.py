@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 
+from colmap_rig.compiled import threads_for
 from colmap_rig.geometry.se3 import Rigid
 
 
@@ -12,31 +14,35 @@ def rays_per_point(obs_point: np.ndarray, num_points: int) -> np.ndarray:
     return np.bincount(np.asarray(obs_point, dtype=np.int64), minlength=num_points)
 
 
+@njit(parallel=True, cache=True)
+def _min_cosine(rays, starts, counts, out):
+    for p in prange(counts.size):
+        s, k = starts[p], counts[p]
+        best = 1.0
+        for a in range(s, s + k):
+            for b in range(a + 1, s + k):
+                c = rays[a, 0] * rays[b, 0] + rays[a, 1] * rays[b, 1] + rays[a, 2] * rays[b, 2]
+                best = min(best, c)
+        out[p] = best
+
+
 def max_intersection_angle_deg(points_in_world: np.ndarray, centres: np.ndarray, obs_image: np.ndarray,
                                obs_point: np.ndarray) -> np.ndarray:
     """(P,) the largest angle (degrees) between two rays of each point (NaN below two rays).
 
-    points_in_world (P, 3); centres (I, 3) projection centres; obs_image, obs_point (M,). All pairs
-    of a point's rays are formed at once (Σ k² pairs for tracks of length k).
+    points_in_world (P, 3); centres (I, 3) projection centres; obs_image, obs_point (M,). Every pair
+    of a point's rays is compared (Σ k²/2 pairs for tracks of length k), in a compiled loop.
     """
     P = len(points_in_world)
     order = np.argsort(obs_point, kind="stable")
     pts, imgs = obs_point[order], obs_image[order]
     rays = centres[imgs] - points_in_world[pts]
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    counts = np.bincount(pts, minlength=P)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    k = counts[pts]
-    pos = np.arange(len(pts)) - starts[pts]
-    later = k - pos - 1                                   # pairs (a, b) with b after a in the same point
-    a = np.repeat(np.arange(len(pts)), later)
-    b = a + 1 + (np.arange(len(a)) - np.repeat(np.cumsum(later) - later, later))
-    cosine = np.clip(np.einsum("ij,ij->i", rays[a], rays[b]), -1.0, 1.0)
-    angle = np.full(P, np.nan)
-    if len(a):                                            # pairs are grouped by point: one reduceat
-        with_pairs, first = np.unique(pts[a], return_index=True)
-        angle[with_pairs] = np.degrees(np.arccos(np.minimum.reduceat(cosine, first)))
-    return angle
+    counts = np.bincount(pts, minlength=P).astype(np.int64)
+    cosine = np.empty(P)
+    with threads_for(len(pts)):
+        _min_cosine(np.ascontiguousarray(rays), np.cumsum(counts) - counts, counts, cosine)
+    return np.where(counts >= 2, np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))), np.nan)
 
 
 def coverage(obs_xy: np.ndarray, obs_image: np.ndarray, width: np.ndarray, height: np.ndarray,
