@@ -128,7 +128,7 @@ def test_control_defines_the_datum_whatever_the_start():
     pts = scene.points_in_world
     idx = np.arange(8)
     control = PointControl(point=idx, value=pts[idx], sigma=np.full((8, 3), 0.01))
-    solver = SolverOptions(max_iterations=50)
+    solver = SolverOptions(max_iterations=50, function_tolerance=1e-15)    # the optimum, not the stopping point
     pa = build_problem(scene, RefineOptions(), control=control)
     a = solve(pa, pa.initial_state, solver)
     from colmap_rig.geometry import so3

@@ -78,6 +78,10 @@ def _model_format(path: Path) -> str:
         file = path / f"{name}{ext}"
         if ext == ".bin" and file.is_file() and file.stat().st_size == 0:
             raise InputError(file, "is empty (0 bytes)")
+        if ext == ".bin" and file.is_file() and file.stat().st_size < 8:
+            # pycolmap reads the count past the end and may go on with whatever it got
+            raise InputError(file, f"is truncated: {file.stat().st_size} bytes, shorter than the 8-byte count "
+                                   f"every COLMAP binary file starts with")
     rigs, frames = (path / f"rigs{ext}").is_file(), (path / f"frames{ext}").is_file()
     if rigs != frames:
         missing = "frames" if rigs else "rigs"

@@ -1,7 +1,9 @@
 """Levenberg–Marquardt on the reduced camera system (points eliminated by the Schur complement).
 
 Marquardt scaling λ·diag(JᵀJ) (floored), gain ratio ρ = actual / predicted decrease, Nielsen's
-λ update (×max(1/3, 1 − (2ρ − 1)³) on success, ×ν with ν doubling on failure). Termination:
+λ update (×max(1/10, 1 − (2ρ − 1)³) on success, ×ν with ν doubling on failure; Nielsen's floor is
+1/3, but with ρ ≈ 1 from the first step on, as in bundle adjustment from SfM values, λ then shrinks
+too slowly: the street and Maltese benchmarks took 8 iterations with 1/3, 5 with 1/10). Termination:
 
 - gradient: max_j |J_jᵀ r| / (‖J_j‖ ‖r‖) ≤ gradient_tolerance (MINPACK's cosine, scale free);
 - function: the *Gauss–Newton* predicted relative decrease ≤ function_tolerance. When the damped
@@ -37,6 +39,7 @@ logger = logging.getLogger(__name__)
 
 _GAUSS_NEWTON_LAMBDA = 1e-9   # damping at which a step counts as Gauss–Newton
 _MIN_LAMBDA = 1e-12
+_LAMBDA_DECREASE_FLOOR = 0.1   # λ shrinks at most 10× per accepted step
 
 
 class Problem(Protocol):
@@ -239,7 +242,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         rho = change / step.predicted if (np.isfinite(new_cost) and step.predicted > 0) else -np.inf
         if rho > 0:
             state, front, cost = new_state, new_front, new_cost
-            lam = max(step.lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), _MIN_LAMBDA)
+            lam = max(step.lam * max(_LAMBDA_DECREASE_FLOOR, 1.0 - (2.0 * rho - 1.0) ** 3), _MIN_LAMBDA)
             nu = 2.0
             gauss_newton_rejected = False
             history.append(cost)
