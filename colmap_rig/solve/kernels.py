@@ -183,56 +183,43 @@ def column_gradient(wr: np.ndarray, jacobians: tuple, entries, num_columns: int)
 
 
 @njit(cache=True)
-def _w_times(w_point_major, point_major_offset, point_major_instance, point_ptr, instance_columns,
-             instance_column_ptr, z, out):
+def _w_product(w_point_major, point_major_offset, point_major_instance, point_ptr, instance_columns,
+               instance_column_ptr, transpose, by_point, by_column):
     for p in range(point_ptr.size - 1):
-        z0, z1, z2 = z[p, 0], z[p, 1], z[p, 2]
         for q in range(point_ptr[p], point_ptr[p + 1]):
             g = point_major_instance[q]
             o = point_major_offset[q]
             c0 = instance_column_ptr[g]
             for i in range(instance_column_ptr[g + 1] - c0):
                 col = instance_columns[c0 + i]
-                if col >= 0:
-                    out[col] += w_point_major[o + 3 * i] * z0 + w_point_major[o + 3 * i + 1] * z1 \
-                        + w_point_major[o + 3 * i + 2] * z2
+                if col < 0:
+                    continue
+                for b in range(3):
+                    if transpose:                 # (Wᵀ x)_p += W_row · x_col
+                        by_point[p, b] += w_point_major[o + 3 * i + b] * by_column[col]
+                    else:                         # (W z)_col += W_row · z_p
+                        by_column[col] += w_point_major[o + 3 * i + b] * by_point[p, b]
 
 
 def w_times(w_point_major: np.ndarray, entries, z: np.ndarray, num_columns: int) -> np.ndarray:
     """W z for z (Pe,3) -> (n,)."""
     out = np.zeros(num_columns)
-    _w_times(w_point_major, entries.point_major_offset, entries.point_major_instance, entries.point_ptr,
-             entries.instance_columns, entries.instance_column_ptr, np.ascontiguousarray(z), out)
+    _w_product(w_point_major, entries.point_major_offset, entries.point_major_instance, entries.point_ptr,
+               entries.instance_columns, entries.instance_column_ptr, False, np.ascontiguousarray(z), out)
     return out
-
-
-@njit(parallel=True, cache=True)
-def _w_transpose_times(w_point_major, point_major_offset, point_major_instance, point_ptr, instance_columns,
-                       instance_column_ptr, x, out):
-    for p in prange(point_ptr.size - 1):
-        for q in range(point_ptr[p], point_ptr[p + 1]):
-            g = point_major_instance[q]
-            o = point_major_offset[q]
-            c0 = instance_column_ptr[g]
-            for i in range(instance_column_ptr[g + 1] - c0):
-                col = instance_columns[c0 + i]
-                if col >= 0:
-                    for b in range(3):
-                        out[p, b] += w_point_major[o + 3 * i + b] * x[col]
 
 
 def w_transpose_times(w_point_major: np.ndarray, entries, x: np.ndarray) -> np.ndarray:
     """Wᵀ x for x (n,) -> (Pe,3)."""
     out = np.zeros((entries.point_ptr.size - 1, 3))
-    with threads_for(entries.point_major_instance.size):
-        _w_transpose_times(w_point_major, entries.point_major_offset, entries.point_major_instance, entries.point_ptr,
-                           entries.instance_columns, entries.instance_column_ptr, np.ascontiguousarray(x), out)
+    _w_product(w_point_major, entries.point_major_offset, entries.point_major_instance, entries.point_ptr,
+               entries.instance_columns, entries.instance_column_ptr, True, out, np.ascontiguousarray(x))
     return out
 
 
 @njit(parallel=True, cache=True)
-def _subtract_from_dense(blocks, target_ptr, target_col, target_offset, instance_k, instance_columns,
-                         instance_column_ptr, S, num_chunks):
+def _place_blocks(blocks, target_ptr, target_col, target_offset, target_triplet_offset, instance_k,
+                  instance_columns, instance_column_ptr, dense, S, rows, cols, values, num_chunks):
     num_instances = instance_k.size
     for c in prange(num_chunks):
         for g in range(c, num_instances, num_chunks):
@@ -240,6 +227,7 @@ def _subtract_from_dense(blocks, target_ptr, target_col, target_offset, instance
             for t in range(target_ptr[g], target_ptr[g + 1]):
                 gb = target_col[t]
                 kb, cb, o = instance_k[gb], instance_column_ptr[gb], target_offset[t]
+                n = target_triplet_offset[t]
                 for i in range(ka):
                     r = instance_columns[ca + i]
                     if r < 0:
@@ -249,50 +237,34 @@ def _subtract_from_dense(blocks, target_ptr, target_col, target_offset, instance
                         if col < 0:
                             continue
                         v = blocks[o + i * kb + j]
-                        S[r, col] -= v
-                        if gb != g:          # the mirror block, in a row band of g' > g: no other writer
-                            S[col, r] -= v
+                        if dense:
+                            S[r, col] -= v
+                            if gb != g:      # the mirror block, in a row band of g' > g: no other writer
+                                S[col, r] -= v
+                            continue
+                        rows[n], cols[n], values[n] = r, col, -v
+                        n += 1
+                        if gb != g:
+                            rows[n], cols[n], values[n] = col, r, -v
+                            n += 1
 
 
 def subtract_from_dense(S: np.ndarray, blocks: np.ndarray, entries, targets) -> None:
     """S (n×n) −= the target blocks of :func:`coupling_blocks` and their mirror images (held dofs skipped)."""
+    none_i, none_f = np.zeros(0, np.int64), np.zeros(0)
     with threads_for(blocks.size) as threads:
-        _subtract_from_dense(blocks, targets.ptr, targets.col, targets.offset, entries.instance_k,
-                             entries.instance_columns, entries.instance_column_ptr, S, threads)
-
-
-@njit(cache=True)
-def _triplets(blocks, target_ptr, target_col, target_offset, instance_k, instance_columns, instance_column_ptr,
-              rows, cols, values):
-    n = 0
-    for g in range(instance_k.size):
-        ka, ca = instance_k[g], instance_column_ptr[g]
-        for t in range(target_ptr[g], target_ptr[g + 1]):
-            gb = target_col[t]
-            kb, cb, o = instance_k[gb], instance_column_ptr[gb], target_offset[t]
-            for i in range(ka):
-                r = instance_columns[ca + i]
-                if r < 0:
-                    continue
-                for j in range(kb):
-                    col = instance_columns[cb + j]
-                    if col < 0:
-                        continue
-                    rows[n], cols[n], values[n] = r, col, -blocks[o + i * kb + j]
-                    n += 1
-                    if gb != g:
-                        rows[n], cols[n], values[n] = col, r, -blocks[o + i * kb + j]
-                        n += 1
-    return n
+        _place_blocks(blocks, targets.ptr, targets.col, targets.offset, targets.triplet_offset, entries.instance_k,
+                      entries.instance_columns, entries.instance_column_ptr, True, S, none_i, none_i, none_f, threads)
 
 
 def negated_triplets(blocks: np.ndarray, entries, targets) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(rows, cols, −values) of the target blocks and their mirror images on free dofs, for a sparse S."""
-    rows = np.empty(targets.num_triplets, dtype=np.int64)
-    cols = np.empty(targets.num_triplets, dtype=np.int64)
-    values = np.empty(targets.num_triplets)
-    _triplets(blocks, targets.ptr, targets.col, targets.offset, entries.instance_k, entries.instance_columns,
-              entries.instance_column_ptr, rows, cols, values)
+    size = int(targets.triplet_offset[-1])
+    rows, cols, values = np.empty(size, dtype=np.int64), np.empty(size, dtype=np.int64), np.empty(size)
+    with threads_for(blocks.size) as threads:
+        _place_blocks(blocks, targets.ptr, targets.col, targets.offset, targets.triplet_offset, entries.instance_k,
+                      entries.instance_columns, entries.instance_column_ptr, False, np.zeros((0, 0)), rows, cols,
+                      values, threads)
     return rows, cols, values
 
 

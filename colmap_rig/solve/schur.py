@@ -125,13 +125,14 @@ class _Entries:
 @dataclass(frozen=True)
 class _Targets:
     """Upper-triangle blocks (g, g') of W V⁻¹ Wᵀ: row segments ``ptr`` (G+1,), columns ``col`` (T,),
-    flat value offsets ``offset`` (T+1,) of k_g × k_g' row-major blocks; ``num_triplets``: their
-    entries on free dofs, mirror images included; ``num_pairs``: the entry pairs summed into them."""
+    flat value offsets ``offset`` (T+1,) of k_g × k_g' row-major blocks, ``triplet_offset`` (T+1,)
+    of their entries on free dofs, mirror images included, in a sparse S's triplets;
+    ``num_pairs``: the entry pairs summed into them."""
 
     ptr: np.ndarray
     col: np.ndarray
     offset: np.ndarray
-    num_triplets: int
+    triplet_offset: np.ndarray
     num_pairs: int
 
     @staticmethod
@@ -142,9 +143,10 @@ class _Targets:
         k_row, k_col = entries.instance_k[row], entries.instance_k[col]
         free_sum = np.concatenate([[0], np.cumsum(entries.instance_columns >= 0)])
         free = free_sum[entries.instance_column_ptr[1:]] - free_sum[entries.instance_column_ptr[:-1]]   # (G,)
-        num_triplets = int(np.sum(free[row] * free[col] * np.where(row == col, 1, 2)))
+        triplets = free[row] * free[col] * np.where(row == col, 1, 2)
         return _Targets(ptr=ptr, col=col, offset=np.concatenate([[0], np.cumsum(k_row * k_col)]).astype(np.int64),
-                        num_triplets=num_triplets, num_pairs=num_pairs)
+                        triplet_offset=np.concatenate([[0], np.cumsum(triplets)]).astype(np.int64),
+                        num_pairs=num_pairs)
 
 
 @dataclass(frozen=True)
