@@ -37,10 +37,15 @@ def _banded_linearization(seed: int, num_frames: int, num_points: int, window: i
         prior_residual=np.zeros(0), prior_jacobian=np.zeros((0, n)), num_columns=n)
 
 
+@pytest.mark.parametrize("parallel", [False, True])
 @pytest.mark.parametrize("banded", [True, False])
-def test_reduced_system_is_the_explicit_schur_complement(banded):
+def test_reduced_system_is_the_explicit_schur_complement(monkeypatch, banded, parallel):
+    """On one thread and with every compiled loop on all threads."""
+    from colmap_rig import compiled
     from colmap_rig.solve import schur
 
+    if parallel:
+        monkeypatch.setattr(compiled, "PARALLEL_MIN_WORK", 0)
     lin = _banded_linearization(1, num_frames=14, num_points=150, window=5, banded=banded)
     structure = schur.SchurStructure(lin)
     w = np.random.default_rng(2).uniform(0.2, 1.0, size=lin.residual.shape[0])

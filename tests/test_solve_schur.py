@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from colmap_rig.problem.linearization import CameraBlock, Linearization
+from colmap_rig import compiled
 from colmap_rig.solve import linear
 from colmap_rig.solve.schur import ReducedSystem, SchurStructure, symmetric_inverse_3x3
 
@@ -90,11 +91,15 @@ def dense_jacobian(lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return J, r, free
 
 
+@pytest.mark.parametrize("parallel", [False, True])
 @pytest.mark.parametrize("lam", [0.0, 1e-3, 0.7])
 @pytest.mark.parametrize("num_frames,num_sensors", [(7, 3), (15, 3), (15, 13)])
-def test_schur_matches_dense_normal_equations(lam, num_frames, num_sensors):
-    """Few-instance types stacked densely (7 frames × 6 ≤ 64 columns) and block-sparse products
-    (15 frames; 13 sensors) all give the explicit Schur complement."""
+def test_schur_matches_dense_normal_equations(monkeypatch, lam, num_frames, num_sensors, parallel):
+    """Frames, sensors (partly held) and 2-dof intrinsics — the 6×6 and the general loops — give the
+    explicit Schur complement, on one thread and with every compiled loop on all threads (these
+    blocks are below the size from which loops run in parallel)."""
+    if parallel:
+        monkeypatch.setattr(compiled, "PARALLEL_MIN_WORK", 0)
     lin = random_linearization(1, num_frames=num_frames, num_sensors=num_sensors)
     rng = np.random.default_rng(5)
     w = rng.uniform(0.2, 1.0, size=lin.residual.shape[0])
