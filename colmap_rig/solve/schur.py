@@ -107,7 +107,6 @@ class _Entries:
     point-major order (by point, then g), a flat array of ``size`` elements."""
 
     point: np.ndarray         # (E,) eliminated-point index
-    instance: np.ndarray      # (E,) global instance g
     position: np.ndarray      # (E,) place of each entry in the point-major order
     instance_ptr: np.ndarray  # (G+1,) entry segments of the instances
     point_ptr: np.ndarray     # (Pe+1,) point segments of the point-major order
@@ -250,7 +249,7 @@ class SchurStructure:
             obs_entry[b, obs] = position[first_entry[b] + ent]
         G = int(B.sum())
         return _Entries(
-            point=point, instance=instance, position=position,
+            point=point, position=position,
             instance_ptr=np.searchsorted(instance, np.arange(G + 1)).astype(np.int64),
             point_ptr=np.searchsorted(point[point_order], np.arange(num_eliminated + 1)).astype(np.int64),
             point_major_instance=instance[point_order], point_major_offset=(np.cumsum(pm_size) - pm_size),
