@@ -309,10 +309,11 @@ class ReducedSystem:
         self.prior_residual = np.asarray(lin.prior_residual, dtype=np.float64)
         self.prior_columns = np.unique(self.prior_jacobian.indices)
         self._prior_block = self.prior_jacobian[:, self.prior_columns]                        # (Q, |prior cols|)
-        self.g_columns[self.prior_columns] += self._prior_block.T @ self.prior_residual
         on_diag = st.u_rows == st.u_cols
         jtj_diag = np.bincount(st.u_rows[on_diag], weights=self.U_vals[on_diag], minlength=n).astype(np.float64)
-        jtj_diag[self.prior_columns] += np.asarray(self._prior_block.multiply(self._prior_block).sum(axis=0)).ravel()
+        if self.prior_columns.size:            # (scipy's sparse calls cost ~0.7 ms even for no rows)
+            self.g_columns[self.prior_columns] += self._prior_block.T @ self.prior_residual
+            jtj_diag[self.prior_columns] += np.asarray(self._prior_block.multiply(self._prior_block).sum(axis=0)).ravel()
         point_prior_norm = self._add_point_priors(lin)
         v_diag = np.einsum("paa->pa", self.V)
         self.column_norm = np.sqrt(jtj_diag)                           # (n,) ‖J_j‖ (weighted)
