@@ -1,8 +1,8 @@
 """Projection of camera-frame points through COLMAP camera models, with ∂uv/∂p_cam.
 
 The pinhole family (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL) with held intrinsics has a
-fused kernel here, a compiled loop over the observations that also whitens; ``tests/test_problem_projection.py`` holds it equal to the generic chain of
-``colmap_rig.camera.models``. Every other camera goes through its calibration's chain
+fused kernel here, a compiled loop over the observations that also whitens;
+``tests/test_problem_projection.py`` holds it equal to the generic chain of ``colmap_rig.camera.models``. Every other camera goes through its calibration's chain
 (``problem.intrinsics``).
 """
 

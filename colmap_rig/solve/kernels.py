@@ -1,9 +1,9 @@
 """Compiled loops of the Schur complement (numba): the per-point products W_p V_p⁻¹ W_pᵀ.
 
 Entries are (camera block instance, point) pairs, each a k×3 block of W, stored flat (row-major)
-in point-major order (the entries of a point side by side). Global instances g (all block types, numbered consecutively) own the rows
-of S: instance g's row band holds, for every point it sees, the products with that point's
-entries at instances g' ≥ g — so the upper block triangle; :func:`target_blocks` lists these
+in point-major order (the entries of a point side by side). Global instances g (all block types,
+numbered consecutively) own the rows of S: instance g's row band holds, for every point it sees,
+the products with that point's entries at instances g' ≥ g — so the upper block triangle; :func:`target_blocks` lists these
 target blocks (g, g') once per structure and :func:`coupling_blocks` sums into them. The
 instances are dealt to threads round-robin; a target block is written by its row owner only,
 so the threads never write the same memory.
@@ -91,7 +91,8 @@ def _coupling_blocks(v_inv, w_point_major, point_major_offset, point_major_insta
                     o = target_offset[t]
                     if ka == 6 and kb == 6:
                         for j in range(6):
-                            a0, a1, a2 = w_point_major[wb + 3 * j], w_point_major[wb + 3 * j + 1], w_point_major[wb + 3 * j + 2]
+                            a0 = w_point_major[wb + 3 * j]
+                            a1, a2 = w_point_major[wb + 3 * j + 1], w_point_major[wb + 3 * j + 2]
                             out[o + j] += y00 * a0 + y01 * a1 + y02 * a2
                             out[o + 6 + j] += y10 * a0 + y11 * a1 + y12 * a2
                             out[o + 12 + j] += y20 * a0 + y21 * a1 + y22 * a2

@@ -5,6 +5,8 @@ v = measured − projected, in pixels, (M, 2). Whitened residuals r = −v / σ.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 _MAD_TO_SIGMA = 1.482602218505602  # 1 / Φ⁻¹(3/4)
@@ -34,39 +36,44 @@ def grouped_rms(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tuple[n
     return counts, np.where(counts > 0, rms, np.nan)
 
 
+@dataclass(frozen=True)
 class _Groups:
     """Items (N,) in groups (G,), laid out for medians: groups of similar size (within a factor 2)
     share one (groups × width) index table, padded and sorted along its rows; a class of a few
     groups takes np.median per group (a selection, cheaper than sorting large groups). A loop over
-    at most log₂N size classes and ``_FEW`` groups per class, not over groups."""
+    at most log₂N size classes and ``_FEW`` groups per class, not over groups.
 
-    def __init__(self, group: np.ndarray, num_groups: int):
+    ``classes``: per size class (member groups (g,), item index table (g, width), valid (g, width))."""
+
+    counts: np.ndarray
+    classes: tuple
+
+    @staticmethod
+    def of(group: np.ndarray, num_groups: int) -> "_Groups":
         group = np.asarray(group, dtype=np.int64)
-        self.num_groups = num_groups
-        self.counts = np.bincount(group, minlength=num_groups)
+        counts = np.bincount(group, minlength=num_groups)
         narrow = np.int16 if num_groups <= np.iinfo(np.int16).max else np.int64     # int16: a radix sort
         order = np.argsort(group.astype(narrow), kind="stable")
-        starts = np.cumsum(self.counts) - self.counts
-        size_class = np.floor(np.log2(np.maximum(self.counts, 1))).astype(np.int64)
-        self.classes = []
-        for c in np.unique(size_class[self.counts > 0]):
-            members = np.flatnonzero((size_class == c) & (self.counts > 0))
-            slot = np.arange(int(self.counts[members].max()))
-            valid = slot[None, :] < self.counts[members, None]
+        starts = np.cumsum(counts) - counts
+        size_class = np.floor(np.log2(np.maximum(counts, 1))).astype(np.int64)
+        classes = []
+        for c in np.unique(size_class[counts > 0]):
+            members = np.flatnonzero((size_class == c) & (counts > 0))
+            slot = np.arange(int(counts[members].max()))
+            valid = slot[None, :] < counts[members, None]
             index = order[np.minimum(starts[members, None] + slot[None, :], max(order.size - 1, 0))]
-            self.classes.append((members, index, valid))
+            classes.append((members, index, valid))
+        return _Groups(counts, tuple(classes))
 
     def pooled(self, width: int) -> "_Groups":
         """The groups of the items' ``width`` components (item i → components i·width … i·width + width − 1)."""
-        out = object.__new__(_Groups)
-        out.num_groups, out.counts = self.num_groups, self.counts * width
-        out.classes = [(members, (index[:, :, None] * width + np.arange(width)).reshape(len(members), -1),
-                        np.repeat(valid, width, axis=1)) for members, index, valid in self.classes]
-        return out
+        return _Groups(self.counts * width, tuple(
+            (members, (index[:, :, None] * width + np.arange(width)).reshape(len(members), -1),
+             np.repeat(valid, width, axis=1)) for members, index, valid in self.classes))
 
     def median(self, values: np.ndarray) -> np.ndarray:
         """Median of ``values`` (N,) per group (G,), NaN where empty."""
-        out = np.full(self.num_groups, np.nan)
+        out = np.full(self.counts.size, np.nan)
         for members, index, valid in self.classes:
             if members.size <= _FEW:
                 out[members] = [np.median(values[row[ok]]) for row, ok in zip(index, valid)]
@@ -83,7 +90,7 @@ def grouped_robust(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tupl
     The MAD scale is taken over both coordinates pooled: 1.4826 · median(|v − median(v)|).
     """
     v_px = np.asarray(v_px, dtype=np.float64)
-    groups = _Groups(group, num_groups)
+    groups = _Groups.of(group, num_groups)
     coords, pooled = v_px.ravel(), groups.pooled(2)
     centre = pooled.median(coords)
     mad = pooled.median(np.abs(coords - np.repeat(centre[np.asarray(group, dtype=np.int64)], 2)))
