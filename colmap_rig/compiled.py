@@ -1,4 +1,11 @@
-"""numba's worker threads for the compiled loops (``problem.chain``, ``solve.kernels``).
+"""numba for the compiled loops (``problem.chain``, ``problem.projection``, ``solve.kernels``,
+``stats.network``): where their machine code is cached, and the worker threads.
+
+:func:`jit` is ``numba.njit`` with the on-disk cache in a per-user folder (:func:`cache_folder`),
+never beside the installed sources: a cache written into ``site-packages/colmap_rig`` outlived the
+package when it was reinstalled (``pip install .`` then ``pip install -e .`` left a
+``colmap_rig/`` of ``__pycache__`` folders that shadowed the editable install), and a read-only
+install has nowhere to write. Without a writable folder the loops compile in every process.
 
 A loop of fewer than ``PARALLEL_MIN_WORK`` inner iterations runs on one thread (:func:`threads_for`):
 waking the sleeping workers costs more than it saves (the S benchmark's Gram blocks, 20 targets:
@@ -16,13 +23,55 @@ other OpenMP runtimes (pycolmap's) are not affected.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+import tempfile
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import numba
 
 _POLICY = "OMP_WAIT_POLICY"
 PARALLEL_MIN_WORK = 20_000
+CACHE_ENV = "COLMAP_RIG_CACHE_DIR"
+
+
+def cache_folder() -> Path | None:
+    """The folder of the compiled loops' cache, created; None when it cannot be written.
+
+    ``$COLMAP_RIG_CACHE_DIR``, else numba's own ``$NUMBA_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/colmap-rig/numba`` (``~/.cache/colmap-rig/numba`` without XDG_CACHE_HOME).
+    numba keeps one subfolder per source folder in it and recompiles when a source file changes.
+    """
+    folder = os.environ.get(CACHE_ENV) or os.environ.get("NUMBA_CACHE_DIR")
+    if not folder:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        folder = os.path.join(base, "colmap-rig", "numba")
+    path = Path(folder)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError:
+        return None
+    return path
+
+
+_CACHE_FOLDER = cache_folder()
+
+
+def jit(**options) -> Callable:
+    """``numba.njit(**options)`` cached in :func:`cache_folder` (not cached when there is none)."""
+    def decorate(function: Callable) -> Callable:
+        if _CACHE_FOLDER is None:
+            return numba.njit(**options)(function)
+        previous = numba.config.CACHE_DIR
+        numba.config.CACHE_DIR = str(_CACHE_FOLDER)     # numba fixes a function's cache path here, once
+        try:
+            return numba.njit(cache=True, **options)(function)
+        finally:
+            numba.config.CACHE_DIR = previous
+
+    return decorate
 
 
 @contextmanager

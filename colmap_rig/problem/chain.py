@@ -13,13 +13,13 @@ loops over the observations (numba).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
-from colmap_rig.compiled import threads_for
+from colmap_rig.compiled import jit, threads_for
 from colmap_rig.problem.state import State
 
 
-@njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _points_in_cam(R_f, t_f, R_s, t_s, X, obs_frame, obs_sensor, obs_point, out):
     for m in prange(obs_point.size):
         f, s, p = obs_frame[m], obs_sensor[m], obs_point[m]
@@ -41,7 +41,7 @@ def points_in_cam(state: State, obs_sensor: np.ndarray, obs_frame: np.ndarray,
     return out
 
 
-@njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _chain_jacobians(R_f, t_f, R_s, X, obs_frame, obs_sensor, obs_point, J, J_frame, J_sensor, J_point):
     for m in prange(obs_point.size):
         f, s, p = obs_frame[m], obs_sensor[m], obs_point[m]

@@ -9,9 +9,9 @@ fused kernel here, a compiled loop over the observations that also whitens;
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
-from colmap_rig.compiled import threads_for
+from colmap_rig.compiled import jit, threads_for
 
 
 FUSED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL")
@@ -31,7 +31,7 @@ def _pinhole_family_params(model: str, params: np.ndarray) -> tuple[np.ndarray, 
     raise ValueError(f"{model=} is not in the fused pinhole family {FUSED_MODELS}")
 
 
-@njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _pinhole_family(points_in_cam, table, camera, rows, observed, inv_sigma, residual, J, with_jacobian):
     for i in prange(camera.size):
         c, m = camera[i], rows[i]

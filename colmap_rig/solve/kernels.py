@@ -12,12 +12,12 @@ so the threads never write the same memory.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
-from colmap_rig.compiled import threads_for
+from colmap_rig.compiled import jit, threads_for
 
 
-@njit(cache=True)
+@jit()
 def _count_pairs(point_major_instance, point_ptr, num_instances):
     """(G+1,) offsets of the pair lists of each instance: Σ over its entries of the entries at or after it."""
     counts = np.zeros(num_instances + 1, dtype=np.int64)
@@ -28,7 +28,7 @@ def _count_pairs(point_major_instance, point_ptr, num_instances):
     return np.cumsum(counts)
 
 
-@njit(cache=True)
+@jit()
 def _fill_pairs(point_major_instance, point_ptr, offsets):
     """The instance g' of every pair (row instance g, later entry of the same point), grouped by g."""
     fill = offsets[:-1].copy()
@@ -60,7 +60,7 @@ def target_blocks(point_major_instance: np.ndarray, point_ptr: np.ndarray,
     return target_ptr, target_col, int(offsets[-1])
 
 
-@njit(parallel=True, cache=True, fastmath=True)
+@jit(parallel=True, fastmath=True)
 def _coupling_blocks(v_inv, w_point_major, point_major_offset, point_major_instance, entry_point, entry_position,
                      instance_entry_ptr, point_ptr, instance_k, target_ptr, target_col, target_offset, max_k,
                      out, num_chunks):
@@ -121,7 +121,7 @@ def coupling_blocks(v_inv: np.ndarray, w_point_major: np.ndarray, entries, targe
     return out
 
 
-@njit(parallel=True, cache=True, fastmath=True)
+@jit(parallel=True, fastmath=True)
 def _point_blocks(w, r, Jp, jacobians, obs_entry, point_obs_ptr, point_obs, point_major_offset, V, g_points,
                   w_point_major):
     for p in prange(V.shape[0]):                        # contiguous ranges of points per thread
@@ -161,7 +161,7 @@ def point_blocks(w: np.ndarray, r: np.ndarray, Jp: np.ndarray, jacobians: tuple,
     return V, g, W
 
 
-@njit(cache=True)
+@jit()
 def _column_gradient(wr, jacobians, obs_instance, instance_columns, instance_column_ptr, out):
     for t in range(len(jacobians)):
         J = jacobians[t]
@@ -183,7 +183,7 @@ def column_gradient(wr: np.ndarray, jacobians: tuple, entries, num_columns: int)
     return out
 
 
-@njit(cache=True)
+@jit()
 def _w_product(w_point_major, point_major_offset, point_major_instance, point_ptr, instance_columns,
                instance_column_ptr, transpose, by_point, by_column):
     for p in range(point_ptr.size - 1):
@@ -218,7 +218,7 @@ def w_transpose_times(w_point_major: np.ndarray, entries, x: np.ndarray) -> np.n
     return out
 
 
-@njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _place_blocks(blocks, target_ptr, target_col, target_offset, target_triplet_offset, instance_k,
                   instance_columns, instance_column_ptr, dense, S, rows, cols, values, num_chunks):
     num_instances = instance_k.size
@@ -269,7 +269,7 @@ def negated_triplets(blocks: np.ndarray, entries, targets) -> tuple[np.ndarray, 
     return rows, cols, values
 
 
-@njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _gram_blocks(J1, J2, w, ptr, obs, out):
     for t in prange(ptr.size - 1):
         for s in range(ptr[t], ptr[t + 1]):

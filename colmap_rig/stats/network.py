@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
-from colmap_rig.compiled import threads_for
+from colmap_rig.compiled import jit, threads_for
 from colmap_rig.geometry.se3 import Rigid
 
 
@@ -14,7 +14,7 @@ def rays_per_point(obs_point: np.ndarray, num_points: int) -> np.ndarray:
     return np.bincount(np.asarray(obs_point, dtype=np.int64), minlength=num_points)
 
 
-@njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _min_cosine(rays, starts, counts, out):
     for p in prange(counts.size):
         s, k = starts[p], counts[p]
