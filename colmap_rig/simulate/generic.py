@@ -18,7 +18,9 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import pycolmap
+
+import colmap_rig.io  # noqa: F401  (pycolmap's version checked, zlib loaded before it)
+import pycolmap  # noqa: E402
 
 from colmap_rig.geometry.se3 import Rigid
 from colmap_rig.io.colmap_model import scene_from_reconstruction
