@@ -1,51 +1,72 @@
-"""numba for the compiled loops (``problem.chain``, ``problem.projection``, ``solve.kernels``,
-``stats.network``): where their machine code is cached, and the worker threads.
+"""The compiled loops (``_kernels.c``: C and OpenMP, called through ctypes) and their threads.
 
-:func:`jit` is ``numba.njit`` with the on-disk cache in a per-user folder (:func:`cache_folder`),
-never beside the installed sources: a cache written into ``site-packages/colmap_rig`` outlived the
-package when it was reinstalled (``pip install .`` then ``pip install -e .`` left a
-``colmap_rig/`` of ``__pycache__`` folders that shadowed the editable install), and a read-only
-install has nowhere to write. Without a writable folder the loops compile in every process.
+``pip install`` builds ``_kernels.c`` into the package (``setup.py``), so nothing compiles when a
+command runs. numba, which these loops were written in before, compiled them at the first run
+after every install: 18 s of a 34 s first ``colmap-rig demo``, 18 s of a 27 s first ``refine``.
+In a source checkout without a built library (tests and scripts run with ``PYTHONPATH``) the
+loops are compiled once with the C compiler into the per-user cache folder
+(:func:`cache_folder`), never beside the sources, keyed by the source's hash.
 
-A loop of fewer than ``PARALLEL_MIN_WORK`` inner iterations runs on one thread (:func:`threads_for`):
-waking the sleeping workers costs more than it saves (the S benchmark's Gram blocks, 20 targets:
-0.3 ms per call on 2 threads, 0.06 ms on one).
-
-Imported by both before their first loop runs, this module launches numba's thread pool with OpenMP's
-passive wait policy (workers sleep when a loop ends) unless the environment sets a policy. The
-default, active spinning between loops, kept the second core busy while the main thread ran the
-numpy code between them: the S benchmark (10k observations) took 123 ms on 2 threads against
-98 ms on 1; passive, 98 ms on 2 threads (M: 374 ms against 412 ms spinning). The setting is
-read by numba's own libgomp when it loads and is removed from the environment afterwards, so
-other OpenMP runtimes (pycolmap's) are not affected.
+A loop of fewer than ``PARALLEL_MIN_WORK`` inner iterations runs on one thread
+(:func:`threads_for`): waking the sleeping workers costs more than it saves (the S benchmark's
+Gram blocks, 20 targets: 0.3 ms per call on 2 threads, 0.06 ms on one). The OpenMP runtime is
+loaded with the passive wait policy (workers sleep when a loop ends) unless the environment sets
+a policy: active spinning kept the second core busy while the main thread ran the numpy code
+between loops (S benchmark: 123 ms on 2 threads against 98 ms on 1; passive, 98 ms). The setting
+is removed from the environment once the runtime has read it, so other OpenMP runtimes
+(pycolmap's) are not affected.
 """
 
 from __future__ import annotations
 
+import ctypes
+import hashlib
+import importlib.util
 import os
+import subprocess
+import sysconfig
 import tempfile
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
-import numba
+import numpy as np
 
 _POLICY = "OMP_WAIT_POLICY"
 PARALLEL_MIN_WORK = 20_000
 CACHE_ENV = "COLMAP_RIG_CACHE_DIR"
+THREADS_ENV = "COLMAP_RIG_NUM_THREADS"
+SOURCE = Path(__file__).with_name("_kernels.c")
+# flags of setup.py's build and of the source-checkout build; -O3 without -ffast-math (the loops
+# keep IEEE evaluation order, so the results do not depend on the build)
+CFLAGS = ("-O3", "-fopenmp", "-fPIC", "-std=c99")
+
+# argument kinds of each loop: p pointer (an ndarray or a pointer array), q int64, i int
+_SIGNATURES = {
+    "points_in_cam": "ppppppppqpi",
+    "chain_jacobians": "pppppppqppppi",
+    "pinhole_family": "ppppqppppii",
+    "count_pairs": "ppqp",
+    "fill_pairs": "ppqpp",
+    "coupling_blocks": "pppppppppqpppqpi",
+    "point_blocks": "pppqpppqppqppppi",
+    "column_gradient": "pqqpppppp",
+    "w_product": "ppppqppipp",
+    "place_blocks": "ppppppqppipqpppi",
+    "gram_blocks": "pqpqppqppi",
+    "min_cosine": "pppqpi",
+}
+_CTYPES = {"p": ctypes.c_void_p, "q": ctypes.c_int64, "i": ctypes.c_int}
 
 
 def cache_folder() -> Path | None:
-    """The folder of the compiled loops' cache, created; None when it cannot be written.
+    """The per-user folder of compiled code, created; None when it cannot be written.
 
-    ``$COLMAP_RIG_CACHE_DIR``, else numba's own ``$NUMBA_CACHE_DIR``, else
-    ``$XDG_CACHE_HOME/colmap-rig/numba`` (``~/.cache/colmap-rig/numba`` without XDG_CACHE_HOME).
-    numba keeps one subfolder per source folder in it and recompiles when a source file changes.
+    ``$COLMAP_RIG_CACHE_DIR``, else ``$XDG_CACHE_HOME/colmap-rig`` (``~/.cache/colmap-rig``
+    without XDG_CACHE_HOME).
     """
-    folder = os.environ.get(CACHE_ENV) or os.environ.get("NUMBA_CACHE_DIR")
+    folder = os.environ.get(CACHE_ENV)
     if not folder:
         base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        folder = os.path.join(base, "colmap-rig", "numba")
+        folder = os.path.join(base, "colmap-rig")
     path = Path(folder)
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -56,47 +77,79 @@ def cache_folder() -> Path | None:
     return path
 
 
-_CACHE_FOLDER = cache_folder()
+def _installed_library() -> Path | None:
+    """The library ``pip install`` built into the package, if it is not older than its source."""
+    spec = importlib.util.find_spec("colmap_rig._kernels")
+    if spec is None or spec.origin is None:
+        return None
+    built = Path(spec.origin)
+    if SOURCE.exists() and built.stat().st_mtime < SOURCE.stat().st_mtime:
+        return None
+    return built
 
 
-def jit(**options) -> Callable:
-    """``numba.njit(**options)`` cached in :func:`cache_folder` (not cached when there is none)."""
-    def decorate(function: Callable) -> Callable:
-        if _CACHE_FOLDER is None:
-            return numba.njit(**options)(function)
-        previous = numba.config.CACHE_DIR
-        numba.config.CACHE_DIR = str(_CACHE_FOLDER)     # numba fixes a function's cache path here, once
-        try:
-            return numba.njit(cache=True, **options)(function)
-        finally:
-            numba.config.CACHE_DIR = previous
-
-    return decorate
-
-
-@contextmanager
-def threads_for(work: int) -> Iterator[int]:
-    """The number of threads for a loop of ``work`` inner iterations, set for the loops run inside."""
-    threads = numba.get_num_threads()
-    if work >= PARALLEL_MIN_WORK or threads == 1:
-        yield threads
-        return
-    numba.set_num_threads(1)
+def _compile_library() -> Path:
+    """Compile ``_kernels.c`` into the cache folder (once per source and flags); the library's path."""
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(source + " ".join(CFLAGS).encode()).hexdigest()[:16]
+    folder = cache_folder() or Path(tempfile.gettempdir())
+    library = folder / f"kernels-{key}{sysconfig.get_config_var('SHLIB_SUFFIX') or '.so'}"
+    if library.exists():
+        return library
+    compiler = os.environ.get("CC") or (sysconfig.get_config_var("CC") or "cc").split()[0]
+    partial = Path(tempfile.mkstemp(dir=folder, suffix=".so")[1])
     try:
-        yield 1
-    finally:
-        numba.set_num_threads(threads)
+        subprocess.run([compiler, *CFLAGS, "-shared", str(SOURCE), "-o", str(partial)], check=True,
+                       capture_output=True, text=True)
+        os.replace(partial, library)
+    except (OSError, subprocess.CalledProcessError) as exc:
+        partial.unlink(missing_ok=True)
+        detail = getattr(exc, "stderr", "") or str(exc)
+        raise ImportError(f"colmap-rig's compiled loops are not built and {compiler} could not build them "
+                          f"({detail.strip()[:300]}): reinstall with 'pip install .', which builds them") from exc
+    return library
 
 
-def _launch_threads() -> None:
-    if _POLICY in os.environ:
-        numba.get_num_threads()
-        return
-    os.environ[_POLICY] = "PASSIVE"
+def _load() -> ctypes.CDLL:
+    path = _installed_library() or _compile_library()
+    set_policy = _POLICY not in os.environ
+    if set_policy:
+        os.environ[_POLICY] = "PASSIVE"        # read by the OpenMP runtime when it loads, now
     try:
-        numba.get_num_threads()            # loads the threading layer (and its libgomp) now
+        library = ctypes.CDLL(str(path))
     finally:
-        del os.environ[_POLICY]
+        if set_policy:
+            del os.environ[_POLICY]
+    for name, kinds in _SIGNATURES.items():
+        function = getattr(library, name)
+        function.argtypes = [_CTYPES[k] for k in kinds]
+        function.restype = None
+    return library
 
 
-_launch_threads()
+def _num_threads() -> int:
+    configured = os.environ.get(THREADS_ENV)
+    if configured:
+        return max(1, int(configured))
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+LIBRARY = _load()
+NUM_THREADS = _num_threads()
+
+
+def threads_for(work: int) -> int:
+    """The number of threads for a loop of ``work`` inner iterations (all cores, or one for small loops)."""
+    return NUM_THREADS if work >= PARALLEL_MIN_WORK else 1
+
+
+def pointer(array: np.ndarray, dtype=np.float64) -> int:
+    """The address of ``array``'s data, which must be C-contiguous of ``dtype`` (the loops do not copy)."""
+    if array.dtype != dtype or not array.flags.c_contiguous:
+        raise ValueError(f"{array.dtype=}, contiguous={array.flags.c_contiguous} but expected C-contiguous {dtype}")
+    return array.ctypes.data
+
+
+def pointers(arrays: tuple[np.ndarray, ...]) -> ctypes.Array:
+    """A C array of the data addresses of C-contiguous float64 ``arrays`` (keep ``arrays`` alive)."""
+    return (ctypes.c_void_p * max(len(arrays), 1))(*(pointer(a) for a in arrays))

@@ -26,7 +26,7 @@ sees C++ allocations (tracemalloc does not). The resident set just before the ru
 input) is printed as "base" so that the method's own share is peak − base.
 
 Threads: COLMAP uses all cores (Ceres num_threads −1). Ours runs with its defaults: the compiled
-loops use numba's threads (all cores, NUMBA_NUM_THREADS to change), the solver limits BLAS to
+loops (C, OpenMP) use all cores (COLMAP_RIG_NUM_THREADS to change), the solver limits BLAS to
 ``SolverOptions.blas_threads`` (1) itself; the rest of numpy uses its default unless
 OPENBLAS_NUM_THREADS / OMP_NUM_THREADS are set in the environment (inherited by the children; these
 also reach pycolmap's statically linked BLAS/OpenMP). The header line prints what was in effect and
@@ -48,7 +48,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numba
 import numpy as np
 import pycolmap
 
@@ -197,8 +196,10 @@ def main(argv: list[str] | None = None) -> None:
     if unknown:
         parser.error(f"unknown problem(s) {', '.join(unknown)} (choose from {', '.join(PROBLEMS)})")
     blas = {k: os.environ[k] for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS") if k in os.environ}
-    print(f"pycolmap {pycolmap.__version__}, numpy {np.__version__}, numba {numba.__version__} "
-          f"({numba.get_num_threads()} threads), {os.cpu_count()} cores, BLAS env "
+    from colmap_rig.compiled import NUM_THREADS
+
+    print(f"pycolmap {pycolmap.__version__}, numpy {np.__version__}, compiled loops on {NUM_THREADS} threads, "
+          f"{os.cpu_count()} cores, BLAS env "
           f"{blas or 'default'}, "
           f"load {os.getloadavg()[0]:.1f}, repeats {args.repeats}, seed {args.seed}")
     rows = []

@@ -1,63 +1,81 @@
-"""numba's worker threads: launched on import with the passive wait policy, environment restored."""
+"""The compiled loops' library: built beside no source, found when installed, OpenMP's passive
+wait policy set for its runtime only (the environment left as it was)."""
 
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
+import sysconfig
+from pathlib import Path
+
+import colmap_rig
+
+_LOAD = "import colmap_rig.compiled as c; print(c.LIBRARY._name)"
 
 
 def _run(code: str, env: dict) -> str:
-    return subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True,
-                          text=True).stdout.strip()
+    """``code``'s output in a new interpreter, started outside the source folder (so PYTHONPATH decides)."""
+    return subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True,
+                          cwd=os.sep).stdout.strip()
 
 
-def test_threads_launched_on_import_and_the_environment_left_as_it_was():
-    code = ("import os, numba, colmap_rig.compiled; "
-            "print(os.environ.get('OMP_WAIT_POLICY'), numba.threading_layer() in ('omp', 'tbb', 'workqueue'))")
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    assert _run(code, env) == "None True"
-    assert _run(code, {**env, "OMP_WAIT_POLICY": "ACTIVE"}) == "ACTIVE True"     # a user's setting is kept
+def _environment(**settings: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("COLMAP_RIG_CACHE_DIR", "OMP_WAIT_POLICY")}
+    env.update(PYTHONDONTWRITEBYTECODE="1", **settings)
+    return env
 
 
-_COMPILE_ONE_LOOP = ("import numpy as np; from colmap_rig.solve.kernels import target_blocks; "
-                     "print(target_blocks(np.array([0, 1, 1]), np.array([0, 2, 3]), 2)[2])")
-
-
-def _package_copy(tmp_path):
-    """A copy of the package's sources in its own folder (as an installed package would be)."""
-    import shutil
-    from pathlib import Path
-
-    import colmap_rig
-
+def _package_copy(tmp_path: Path) -> Path:
+    """The package's sources, without a built library, in their own folder (a source checkout)."""
     root = tmp_path / "site"
     shutil.copytree(Path(colmap_rig.__file__).parent, root / "colmap_rig",
-                    ignore=shutil.ignore_patterns("__pycache__"))
+                    ignore=shutil.ignore_patterns("__pycache__", "*.so"))
     return root
 
 
-def _cache_files(folder):
-    return sorted(p.name for p in folder.rglob("*") if p.suffix in (".nbi", ".nbc"))
+def _files(folder: Path) -> set[str]:
+    return {str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()}
 
 
-def test_the_compiled_loops_are_cached_in_the_user_folder_not_in_the_package(tmp_path):
+def test_the_wait_policy_is_set_for_the_runtime_and_the_environment_left_as_it_was():
+    code = "import os, colmap_rig.compiled; print(os.environ.get('OMP_WAIT_POLICY'))"
+    here = str(Path(colmap_rig.__file__).parents[1])
+    assert _run(code, _environment(PYTHONPATH=here)) == "None"
+    assert _run(code, _environment(PYTHONPATH=here, OMP_WAIT_POLICY="ACTIVE")) == "ACTIVE"     # a user's setting is kept
+
+
+def test_a_source_checkout_builds_into_the_user_cache_folder_not_beside_the_sources(tmp_path):
     site = _package_copy(tmp_path)
-    env = {k: v for k, v in os.environ.items() if k not in ("COLMAP_RIG_CACHE_DIR", "NUMBA_CACHE_DIR")}
-    env.update(PYTHONPATH=str(site), XDG_CACHE_HOME=str(tmp_path / "xdg"), PYTHONDONTWRITEBYTECODE="1")
-    assert _run(_COMPILE_ONE_LOOP, env) == "4"
-    assert _cache_files(site) == []
-    assert any(name.startswith("kernels._count_pairs") for name in _cache_files(tmp_path / "xdg" / "colmap-rig"))
-    env["COLMAP_RIG_CACHE_DIR"] = str(tmp_path / "mine")                 # the override wins
-    assert _run(_COMPILE_ONE_LOOP, env) == "4"
-    assert _cache_files(tmp_path / "mine") != [] and _cache_files(site) == []
+    sources = _files(site)
+    env = _environment(PYTHONPATH=str(site), XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    library = Path(_run(_LOAD, env))
+    assert library.parent == tmp_path / "xdg" / "colmap-rig" and library.name.startswith("kernels-")
+    assert _files(site) == sources
+    assert Path(_run(_LOAD, env)) == library                                   # built once, then reused
+    env["COLMAP_RIG_CACHE_DIR"] = str(tmp_path / "mine")                       # the override wins
+    assert Path(_run(_LOAD, env)).parent == tmp_path / "mine"
 
 
-def test_without_a_writable_cache_folder_the_loops_compile_and_nothing_is_written(tmp_path):
+def test_without_a_writable_cache_folder_it_builds_in_the_temporary_folder(tmp_path):
     site = _package_copy(tmp_path)
+    sources = _files(site)
     blocker = tmp_path / "a-file"
     blocker.write_text("")
-    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR",)}
-    env.update(PYTHONPATH=str(site), COLMAP_RIG_CACHE_DIR=str(blocker / "cache"), PYTHONDONTWRITEBYTECODE="1")
-    assert _run(_COMPILE_ONE_LOOP, env) == "4"
-    assert _cache_files(tmp_path) == []
+    env = _environment(PYTHONPATH=str(site), COLMAP_RIG_CACHE_DIR=str(blocker / "cache"),
+                       TMPDIR=str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    assert Path(_run(_LOAD, env)).parent == tmp_path / "tmp"
+    assert _files(site) == sources
+
+
+def test_the_library_built_at_install_time_is_used(tmp_path):
+    site = _package_copy(tmp_path)
+    from colmap_rig.compiled import CFLAGS, SOURCE
+
+    built = site / "colmap_rig" / f"_kernels{sysconfig.get_config_var('EXT_SUFFIX')}"
+    subprocess.run(["cc", *CFLAGS, "-shared", str(SOURCE), "-o", str(built)], check=True)
+    env = _environment(PYTHONPATH=str(site), XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    assert Path(_run(_LOAD, env)) == built
+    assert not (tmp_path / "xdg").exists() or not any((tmp_path / "xdg").rglob("kernels-*"))

@@ -1,7 +1,7 @@
 """Projection of camera-frame points through COLMAP camera models, with ∂uv/∂p_cam.
 
 The pinhole family (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL) with held intrinsics has a
-fused kernel here, a compiled loop over the observations that also whitens;
+fused kernel here, a compiled loop over the observations (``colmap_rig/_kernels.c``) that also whitens;
 ``tests/test_problem_projection.py`` holds it equal to the generic chain of ``colmap_rig.camera.models``. Every other camera goes through its calibration's chain
 (``problem.intrinsics``).
 """
@@ -9,9 +9,7 @@ fused kernel here, a compiled loop over the observations that also whitens;
 from __future__ import annotations
 
 import numpy as np
-from numba import prange
-
-from colmap_rig.compiled import jit, threads_for
+from colmap_rig.compiled import LIBRARY, pointer, threads_for
 
 
 FUSED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL")
@@ -31,28 +29,6 @@ def _pinhole_family_params(model: str, params: np.ndarray) -> tuple[np.ndarray, 
     raise ValueError(f"{model=} is not in the fused pinhole family {FUSED_MODELS}")
 
 
-@jit(parallel=True)
-def _pinhole_family(points_in_cam, table, camera, rows, observed, inv_sigma, residual, J, with_jacobian):
-    for i in prange(camera.size):
-        c, m = camera[i], rows[i]
-        fx, fy, cx, cy, k1, k2 = table[c, 0], table[c, 1], table[c, 2], table[c, 3], table[c, 4], table[c, 5]
-        inv_z = 1.0 / points_in_cam[m, 2]
-        u, v = points_in_cam[m, 0] * inv_z, points_in_cam[m, 1] * inv_z
-        r2 = u * u + v * v
-        scale = 1.0 + r2 * (k1 + k2 * r2)
-        w = inv_sigma[m]
-        residual[m, 0] = (fx * scale * u + cx - observed[i, 0]) * w
-        residual[m, 1] = (fy * scale * v + cy - observed[i, 1]) * w
-        if with_jacobian:
-            g2 = 2.0 * (k1 + 2.0 * k2 * r2)            # 2·∂radial/∂r²
-            # D = ∂(distorted normalised)/∂(u, v) = scale·I + g2·(u,v)(u,v)ᵀ, rows scaled by f
-            d00, d01 = fx * (scale + g2 * u * u) * w, fx * (g2 * u * v) * w
-            d10, d11 = fy * (g2 * u * v) * w, fy * (scale + g2 * v * v) * w
-            # ∂(u, v)/∂p = [[1/z, 0, −u/z], [0, 1/z, −v/z]]
-            J[m, 0, 0], J[m, 0, 1], J[m, 0, 2] = d00 * inv_z, d01 * inv_z, -(d00 * u + d01 * v) * inv_z
-            J[m, 1, 0], J[m, 1, 1], J[m, 1, 2] = d10 * inv_z, d11 * inv_z, -(d10 * u + d11 * v) * inv_z
-
-
 def fused_residuals(model: str, points_in_cam: np.ndarray, params: np.ndarray, camera: np.ndarray,
                     rows: np.ndarray, observed: np.ndarray, inv_sigma: np.ndarray, residual: np.ndarray,
                     J: np.ndarray | None) -> None:
@@ -65,11 +41,16 @@ def fused_residuals(model: str, points_in_cam: np.ndarray, params: np.ndarray, c
     """
     fx, fy, cx, cy, k1, k2 = _pinhole_family_params(model, np.atleast_2d(params))
     table = np.ascontiguousarray(np.column_stack([fx, fy, cx, cy, k1, k2]))
-    with threads_for(len(rows)):
-        _pinhole_family(np.ascontiguousarray(points_in_cam), table, np.ascontiguousarray(camera, dtype=np.int64),
-                        np.ascontiguousarray(rows, dtype=np.int64), np.ascontiguousarray(observed),
-                        np.ascontiguousarray(inv_sigma, dtype=np.float64), residual,
-                        J if J is not None else np.empty((0, 2, 3)), J is not None)
+    points_in_cam, observed = np.ascontiguousarray(points_in_cam, dtype=np.float64), np.ascontiguousarray(observed, dtype=np.float64)
+    camera, rows = np.ascontiguousarray(camera, dtype=np.int64), np.ascontiguousarray(rows, dtype=np.int64)
+    inv_sigma = np.ascontiguousarray(inv_sigma, dtype=np.float64)
+    if len(rows) and (len(camera) != len(rows) or len(observed) != len(rows)
+                      or residual.shape[0] <= rows.max() or (J is not None and J.shape[0] <= rows.max())):
+        raise ValueError(f"{camera.shape=}, {observed.shape=}, {residual.shape=} do not fit {rows.shape=}")
+    jacobian = J if J is not None else np.empty((0, 2, 3))
+    LIBRARY.pinhole_family(pointer(points_in_cam), pointer(table), pointer(camera, np.int64), pointer(rows, np.int64),
+                           len(rows), pointer(observed), pointer(inv_sigma), pointer(residual), pointer(jacobian),
+                           int(J is not None), threads_for(len(rows)))
 
 
 def project_fused(model: str, points_in_cam: np.ndarray, params: np.ndarray,

@@ -3,27 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
-from numba import prange
-
-from colmap_rig.compiled import jit, threads_for
+from colmap_rig.compiled import LIBRARY, pointer, threads_for
 from colmap_rig.geometry.se3 import Rigid
 
 
 def rays_per_point(obs_point: np.ndarray, num_points: int) -> np.ndarray:
     """(P,) number of image observations of each point."""
     return np.bincount(np.asarray(obs_point, dtype=np.int64), minlength=num_points)
-
-
-@jit(parallel=True)
-def _min_cosine(rays, starts, counts, out):
-    for p in prange(counts.size):
-        s, k = starts[p], counts[p]
-        best = 1.0
-        for a in range(s, s + k):
-            for b in range(a + 1, s + k):
-                c = rays[a, 0] * rays[b, 0] + rays[a, 1] * rays[b, 1] + rays[a, 2] * rays[b, 2]
-                best = min(best, c)
-        out[p] = best
 
 
 def max_intersection_angle_deg(points_in_world: np.ndarray, centres: np.ndarray, obs_image: np.ndarray,
@@ -40,8 +26,9 @@ def max_intersection_angle_deg(points_in_world: np.ndarray, centres: np.ndarray,
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
     counts = np.bincount(pts, minlength=P).astype(np.int64)
     cosine = np.empty(P)
-    with threads_for(len(pts)):
-        _min_cosine(np.ascontiguousarray(rays), np.cumsum(counts) - counts, counts, cosine)
+    rays, starts = np.ascontiguousarray(rays, dtype=np.float64), np.cumsum(counts) - counts
+    LIBRARY.min_cosine(pointer(rays), pointer(starts, np.int64), pointer(counts, np.int64), P, pointer(cosine),
+                       threads_for(len(pts)))
     return np.where(counts >= 2, np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))), np.nan)
 
 

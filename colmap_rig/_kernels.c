@@ -1,0 +1,323 @@
+/* The compiled loops of colmap-rig (C99 + OpenMP), called through ctypes by colmap_rig/compiled.py.
+ *
+ * Built by `pip install` (setup.py) or, in a source checkout, on first use by compiled.py. Every
+ * array is C-contiguous float64 (double) or int64; shapes are in the Python wrappers' docstrings
+ * (problem/chain.py, problem/projection.py, solve/kernels.py, stats/network.py), whose numpy
+ * references the tests hold these loops equal to. `threads` is the number of OpenMP threads of a
+ * loop; a loop on one thread opens no parallel region.
+ */
+
+#include <stdint.h>
+#include <stdlib.h>
+
+typedef int64_t i64;
+
+/* ---- pose composition (problem/chain.py) ------------------------------------------------------ */
+
+void points_in_cam(const double *R_f, const double *t_f, const double *R_s, const double *t_s, const double *X,
+                   const i64 *obs_frame, const i64 *obs_sensor, const i64 *obs_point, i64 M, double *out, int threads)
+{
+    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+    for (i64 m = 0; m < M; ++m) {
+        const double *R = R_f + 9 * obs_frame[m], *t = t_f + 3 * obs_frame[m];
+        const double *S = R_s + 9 * obs_sensor[m], *u = t_s + 3 * obs_sensor[m];
+        const double *x = X + 3 * obs_point[m];
+        double q[3];
+        for (int i = 0; i < 3; ++i)
+            q[i] = R[3 * i] * x[0] + R[3 * i + 1] * x[1] + R[3 * i + 2] * x[2] + t[i];
+        for (int i = 0; i < 3; ++i)
+            out[3 * m + i] = S[3 * i] * q[0] + S[3 * i + 1] * q[1] + S[3 * i + 2] * q[2] + u[i];
+    }
+}
+
+void chain_jacobians(const double *R_f, const double *t_f, const double *R_s, const double *X, const i64 *obs_frame,
+                     const i64 *obs_sensor, const i64 *obs_point, i64 M, const double *J, double *J_frame,
+                     double *J_sensor, double *J_point, int threads)
+{
+    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+    for (i64 m = 0; m < M; ++m) {
+        const double *R = R_f + 9 * obs_frame[m], *t = t_f + 3 * obs_frame[m];
+        const double *S = R_s + 9 * obs_sensor[m];
+        const double *x = X + 3 * obs_point[m];
+        double a[3], q[3], c[3];
+        for (int i = 0; i < 3; ++i) {
+            a[i] = R[3 * i] * x[0] + R[3 * i + 1] * x[1] + R[3 * i + 2] * x[2];      /* a = R_f X */
+            q[i] = a[i] + t[i];
+        }
+        for (int i = 0; i < 3; ++i)
+            c[i] = S[3 * i] * q[0] + S[3 * i + 1] * q[1] + S[3 * i + 2] * q[2];      /* R_s q */
+        for (int b = 0; b < 2; ++b) {
+            const double *j = J + 6 * m + 3 * b;
+            double *jf = J_frame + 12 * m + 6 * b, *js = J_sensor + 12 * m + 6 * b, *jp = J_point + 6 * m + 3 * b;
+            double B[3];                                                              /* B_b = J_b R_s */
+            for (int k = 0; k < 3; ++k)
+                B[k] = j[0] * S[k] + j[1] * S[3 + k] + j[2] * S[6 + k];
+            jf[0] = a[1] * B[2] - a[2] * B[1];
+            jf[1] = a[2] * B[0] - a[0] * B[2];
+            jf[2] = a[0] * B[1] - a[1] * B[0];
+            jf[3] = B[0]; jf[4] = B[1]; jf[5] = B[2];
+            js[0] = c[1] * j[2] - c[2] * j[1];
+            js[1] = c[2] * j[0] - c[0] * j[2];
+            js[2] = c[0] * j[1] - c[1] * j[0];
+            js[3] = j[0]; js[4] = j[1]; js[5] = j[2];
+            for (int k = 0; k < 3; ++k)
+                jp[k] = B[0] * R[k] + B[1] * R[3 + k] + B[2] * R[6 + k];
+        }
+    }
+}
+
+/* ---- fused pinhole-family projection (problem/projection.py) ---------------------------------- */
+
+void pinhole_family(const double *points_in_cam, const double *table, const i64 *camera, const i64 *rows, i64 N,
+                    const double *observed, const double *inv_sigma, double *residual, double *J, int with_jacobian,
+                    int threads)
+{
+    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+    for (i64 i = 0; i < N; ++i) {
+        const double *c = table + 6 * camera[i];
+        const i64 m = rows[i];
+        const double fx = c[0], fy = c[1], cx = c[2], cy = c[3], k1 = c[4], k2 = c[5];
+        const double inv_z = 1.0 / points_in_cam[3 * m + 2];
+        const double u = points_in_cam[3 * m] * inv_z, v = points_in_cam[3 * m + 1] * inv_z;
+        const double r2 = u * u + v * v;
+        const double scale = 1.0 + r2 * (k1 + k2 * r2);
+        const double w = inv_sigma[m];
+        residual[2 * m] = (fx * scale * u + cx - observed[2 * i]) * w;
+        residual[2 * m + 1] = (fy * scale * v + cy - observed[2 * i + 1]) * w;
+        if (with_jacobian) {
+            const double g2 = 2.0 * (k1 + 2.0 * k2 * r2);        /* 2·∂radial/∂r² */
+            const double d00 = fx * (scale + g2 * u * u) * w, d01 = fx * (g2 * u * v) * w;
+            const double d10 = fy * (g2 * u * v) * w, d11 = fy * (scale + g2 * v * v) * w;
+            double *Jm = J + 6 * m;
+            Jm[0] = d00 * inv_z; Jm[1] = d01 * inv_z; Jm[2] = -(d00 * u + d01 * v) * inv_z;
+            Jm[3] = d10 * inv_z; Jm[4] = d11 * inv_z; Jm[5] = -(d10 * u + d11 * v) * inv_z;
+        }
+    }
+}
+
+/* ---- Schur complement (solve/kernels.py) ------------------------------------------------------ */
+
+void count_pairs(const i64 *point_major_instance, const i64 *point_ptr, i64 num_points, i64 *counts)
+{
+    for (i64 p = 0; p < num_points; ++p) {
+        const i64 start = point_ptr[p], end = point_ptr[p + 1];
+        for (i64 q = start; q < end; ++q)
+            counts[point_major_instance[q] + 1] += end - q;
+    }
+}
+
+void fill_pairs(const i64 *point_major_instance, const i64 *point_ptr, i64 num_points, i64 *fill, i64 *out)
+{
+    for (i64 p = 0; p < num_points; ++p) {
+        const i64 start = point_ptr[p], end = point_ptr[p + 1];
+        for (i64 q = start; q < end; ++q) {
+            const i64 g = point_major_instance[q];
+            for (i64 r = q; r < end; ++r)
+                out[fill[g]++] = point_major_instance[r];
+        }
+    }
+}
+
+void coupling_blocks(const double *v_inv, const double *w_point_major, const i64 *point_major_offset,
+                     const i64 *point_major_instance, const i64 *entry_point, const i64 *entry_position,
+                     const i64 *instance_entry_ptr, const i64 *point_ptr, const i64 *instance_k, i64 num_instances,
+                     const i64 *target_ptr, const i64 *target_col, const i64 *target_offset, i64 max_k,
+                     double *out, int threads)
+{
+    /* instances dealt round-robin; a target block is written by its row instance's thread only */
+    #pragma omp parallel num_threads(threads) if (threads > 1)
+    {
+        double *y = malloc(sizeof(double) * 3 * (size_t)(max_k > 0 ? max_k : 1));
+        #pragma omp for schedule(static, 1)
+        for (i64 g = 0; g < num_instances; ++g) {
+            const i64 ka = instance_k[g];
+            for (i64 e = instance_entry_ptr[g]; e < instance_entry_ptr[g + 1]; ++e) {
+                const i64 p = entry_point[e], qa = entry_position[e];
+                const double *wa = w_point_major + point_major_offset[qa];
+                const double *vi = v_inv + 9 * p;
+                for (i64 i = 0; i < ka; ++i)                   /* y = W_e V_p⁻¹ (ka × 3) */
+                    for (int b = 0; b < 3; ++b)
+                        y[3 * i + b] = wa[3 * i] * vi[b] + wa[3 * i + 1] * vi[3 + b] + wa[3 * i + 2] * vi[6 + b];
+                i64 t = target_ptr[g];
+                for (i64 q = qa; q < point_ptr[p + 1]; ++q) {
+                    const i64 gb = point_major_instance[q];
+                    while (target_col[t] != gb)                 /* both ascending in g': a merge, not a search */
+                        ++t;
+                    const i64 kb = instance_k[gb];
+                    const double *wb = w_point_major + point_major_offset[q];
+                    double *o = out + target_offset[t];
+                    if (ka == 6 && kb == 6) {                   /* poses: the hot case, unrolled */
+                        for (int i = 0; i < 6; ++i) {
+                            const double y0 = y[3 * i], y1 = y[3 * i + 1], y2 = y[3 * i + 2];
+                            for (int j = 0; j < 6; ++j)
+                                o[6 * i + j] += y0 * wb[3 * j] + y1 * wb[3 * j + 1] + y2 * wb[3 * j + 2];
+                        }
+                        continue;
+                    }
+                    for (i64 i = 0; i < ka; ++i) {
+                        const double y0 = y[3 * i], y1 = y[3 * i + 1], y2 = y[3 * i + 2];
+                        for (i64 j = 0; j < kb; ++j)
+                            o[i * kb + j] += y0 * wb[3 * j] + y1 * wb[3 * j + 1] + y2 * wb[3 * j + 2];
+                    }
+                }
+            }
+        }
+        free(y);
+    }
+}
+
+void point_blocks(const double *w, const double *r, const double *Jp, i64 num_types, const double *const *jacobians,
+                  const i64 *jacobian_k, const i64 *obs_entry, i64 M, const i64 *point_obs_ptr, const i64 *point_obs,
+                  i64 num_points, const i64 *point_major_offset, double *V, double *g_points, double *w_point_major,
+                  int threads)
+{
+    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+    for (i64 p = 0; p < num_points; ++p) {
+        double *Vp = V + 9 * p, *gp = g_points + 3 * p;
+        for (i64 s = point_obs_ptr[p]; s < point_obs_ptr[p + 1]; ++s) {
+            const i64 m = point_obs[s];
+            const double wm = w[m];
+            const double *jp = Jp + 6 * m;
+            for (int a = 0; a < 3; ++a) {
+                const double u0 = wm * jp[a], u1 = wm * jp[3 + a];
+                gp[a] += u0 * r[2 * m] + u1 * r[2 * m + 1];
+                for (int b = 0; b < 3; ++b)
+                    Vp[3 * a + b] += u0 * jp[b] + u1 * jp[3 + b];
+            }
+            for (i64 t = 0; t < num_types; ++t) {
+                const i64 q = obs_entry[t * M + m];
+                if (q < 0)
+                    continue;
+                const i64 k = jacobian_k[t];
+                const double *J = jacobians[t] + 2 * k * m;
+                double *o = w_point_major + point_major_offset[q];
+                for (i64 i = 0; i < k; ++i) {
+                    const double u0 = wm * J[i], u1 = wm * J[k + i];
+                    for (int b = 0; b < 3; ++b)
+                        o[3 * i + b] += u0 * jp[b] + u1 * jp[3 + b];
+                }
+            }
+        }
+    }
+}
+
+void column_gradient(const double *wr, i64 M, i64 num_types, const double *const *jacobians, const i64 *jacobian_k,
+                     const i64 *obs_instance, const i64 *instance_columns, const i64 *instance_column_ptr,
+                     double *out)
+{
+    for (i64 t = 0; t < num_types; ++t) {
+        const i64 k = jacobian_k[t];
+        for (i64 m = 0; m < M; ++m) {
+            const i64 g = obs_instance[t * M + m];
+            if (g < 0)
+                continue;
+            const i64 *columns = instance_columns + instance_column_ptr[g];
+            const double *J = jacobians[t] + 2 * k * m;
+            for (i64 i = 0; i < k; ++i)
+                if (columns[i] >= 0)
+                    out[columns[i]] += J[i] * wr[2 * m] + J[k + i] * wr[2 * m + 1];
+        }
+    }
+}
+
+void w_product(const double *w_point_major, const i64 *point_major_offset, const i64 *point_major_instance,
+               const i64 *point_ptr, i64 num_points, const i64 *instance_columns, const i64 *instance_column_ptr,
+               int transpose, double *by_point, double *by_column)
+{
+    for (i64 p = 0; p < num_points; ++p) {
+        for (i64 q = point_ptr[p]; q < point_ptr[p + 1]; ++q) {
+            const i64 g = point_major_instance[q];
+            const double *W = w_point_major + point_major_offset[q];
+            const i64 c0 = instance_column_ptr[g], k = instance_column_ptr[g + 1] - c0;
+            for (i64 i = 0; i < k; ++i) {
+                const i64 col = instance_columns[c0 + i];
+                if (col < 0)
+                    continue;
+                for (int b = 0; b < 3; ++b) {
+                    if (transpose)                               /* (Wᵀ x)_p += W_row · x_col */
+                        by_point[3 * p + b] += W[3 * i + b] * by_column[col];
+                    else                                         /* (W z)_col += W_row · z_p */
+                        by_column[col] += W[3 * i + b] * by_point[3 * p + b];
+                }
+            }
+        }
+    }
+}
+
+void place_blocks(const double *blocks, const i64 *target_ptr, const i64 *target_col, const i64 *target_offset,
+                  const i64 *target_triplet_offset, const i64 *instance_k, i64 num_instances,
+                  const i64 *instance_columns, const i64 *instance_column_ptr, int dense, double *S, i64 n,
+                  i64 *rows, i64 *cols, double *values, int threads)
+{
+    #pragma omp parallel for schedule(static, 1) num_threads(threads) if (threads > 1)
+    for (i64 g = 0; g < num_instances; ++g) {
+        const i64 ka = instance_k[g], ca = instance_column_ptr[g];
+        for (i64 t = target_ptr[g]; t < target_ptr[g + 1]; ++t) {
+            const i64 gb = target_col[t];
+            const i64 kb = instance_k[gb], cb = instance_column_ptr[gb];
+            const double *B = blocks + target_offset[t];
+            i64 k = target_triplet_offset[t];
+            for (i64 i = 0; i < ka; ++i) {
+                const i64 r = instance_columns[ca + i];
+                if (r < 0)
+                    continue;
+                for (i64 j = 0; j < kb; ++j) {
+                    const i64 col = instance_columns[cb + j];
+                    if (col < 0)
+                        continue;
+                    const double v = B[i * kb + j];
+                    if (dense) {
+                        S[r * n + col] -= v;
+                        if (gb != g)          /* the mirror block, in a row band of g' > g: no other writer */
+                            S[col * n + r] -= v;
+                        continue;
+                    }
+                    rows[k] = r; cols[k] = col; values[k] = -v;
+                    ++k;
+                    if (gb != g) {
+                        rows[k] = col; cols[k] = r; values[k] = -v;
+                        ++k;
+                    }
+                }
+            }
+        }
+    }
+}
+
+void gram_blocks(const double *J1, i64 k1, const double *J2, i64 k2, const double *w, const i64 *ptr,
+                 i64 num_targets, const i64 *obs, double *out, int threads)
+{
+    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+    for (i64 t = 0; t < num_targets; ++t) {
+        double *o = out + k1 * k2 * t;
+        for (i64 s = ptr[t]; s < ptr[t + 1]; ++s) {
+            const i64 m = obs[s];
+            const double wm = w[m];
+            const double *a = J1 + 2 * k1 * m, *b = J2 + 2 * k2 * m;
+            for (i64 i = 0; i < k1; ++i) {
+                const double u0 = wm * a[i], u1 = wm * a[k1 + i];
+                for (i64 j = 0; j < k2; ++j)
+                    o[i * k2 + j] += u0 * b[j] + u1 * b[k2 + j];
+            }
+        }
+    }
+}
+
+/* ---- network figures (stats/network.py) ------------------------------------------------------- */
+
+void min_cosine(const double *rays, const i64 *starts, const i64 *counts, i64 num_points, double *out, int threads)
+{
+    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+    for (i64 p = 0; p < num_points; ++p) {
+        const i64 s = starts[p], k = counts[p];
+        double best = 1.0;
+        for (i64 a = s; a < s + k; ++a)
+            for (i64 b = a + 1; b < s + k; ++b) {
+                const double c = rays[3 * a] * rays[3 * b] + rays[3 * a + 1] * rays[3 * b + 1]
+                                 + rays[3 * a + 2] * rays[3 * b + 2];
+                if (c < best)
+                    best = c;
+            }
+        out[p] = best;
+    }
+}
