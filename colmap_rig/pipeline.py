@@ -29,6 +29,7 @@ from colmap_rig.report.html import write_report_html
 from colmap_rig.report.refine_report import refine_report
 from colmap_rig.scene.grouping import Grouping, group_images
 from colmap_rig.scene.types import Scene
+from colmap_rig.stages import stage
 from colmap_rig.solve.lm import SolveResult, solve
 from colmap_rig.problem.intrinsics import calibration_entries, write_back_cameras
 from colmap_rig.stats.covariance import covariance_report
@@ -148,10 +149,12 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
         scene = scene.with_changes(obs_image=scene.obs_image[keep], obs_point=scene.obs_point[keep],
                                    obs_keypoint=scene.obs_keypoint[keep], obs_xy=scene.obs_xy[keep])
     if stats.outlier_tests or stats.reject_outliers is not None:
-        outcome.report["outliers"] = outlier_report(outcome, alpha=stats.alpha, threshold=stats.reject_outliers)
+        with stage("outlier tests (redundancy numbers)"):
+            outcome.report["outliers"] = outlier_report(outcome, alpha=stats.alpha, threshold=stats.reject_outliers)
         outcome.report["outliers"]["removed"] = removed
     if stats.point_covariances:
-        outcome.report["points"], _ = point_precision_report(outcome)
+        with stage("point covariances"):
+            outcome.report["points"], _ = point_precision_report(outcome)
     return outcome
 
 
@@ -159,7 +162,8 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
             progress) -> RefineOutcome:
     """One adjustment of ``scene`` with its report (no outlier rejection)."""
     t0 = time.perf_counter()
-    grouped = group_scene(scene, options, source=source, parsed_rig_config=parsed_rig_config)
+    with stage("grouping and averaging"):
+        grouped = group_scene(scene, options, source=source, parsed_rig_config=parsed_rig_config)
     geo = georeference(grouped.scene, options)
     grouped = dataclasses.replace(grouped, scene=geo.scene)
     t1 = time.perf_counter()
@@ -230,23 +234,26 @@ def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: b
     """``colmap-rig refine``: read, refine, write the COLMAP model, ``rig_config.json``, ``report.json``
     and (``html``) the self-contained ``report.html`` with its figures; ``compare_colmap`` adds the
     side-by-side comparison with COLMAP's rig bundle adjustment to the report."""
-    scene = colmap_model.read_model(model)
+    with stage(f"reading {model}"):
+        scene = colmap_model.read_model(model)
     outcome = refine_scene(scene, options, source=model, progress=progress)
     outcome.report.update({"input": str(model), "output": str(out)})
     if compare_colmap:
         outcome.report["compare_colmap"] = compare_with_colmap(outcome, options)
     with output_folder(out, overwrite=overwrite, inputs=[model]) as tmp:
-        colmap_model.write_model_files(outcome.scene, tmp, text=text)
-        rs = outcome.rig_scene
-        rig_config.write_rig_config(tmp / "rig_config.json", rs.layout, rs.cameras, rs.sensor_from_rig)
-        write_json(tmp / "report.json", outcome.report)
-        if "cameras" in outcome.report:
-            write_cameras_yaml(tmp / "cameras.yaml", calibration_entries(
-                outcome.problem.intrinsics, outcome.solution.state, outcome.grouped.scene.cameras))
-        data = figure_data(outcome)
-        save_figure_data(tmp / REPORT_DATA, data)
+        with stage(f"writing {out}"):
+            colmap_model.write_model_files(outcome.scene, tmp, text=text)
+            rs = outcome.rig_scene
+            rig_config.write_rig_config(tmp / "rig_config.json", rs.layout, rs.cameras, rs.sensor_from_rig)
+            write_json(tmp / "report.json", outcome.report)
+            if "cameras" in outcome.report:
+                write_cameras_yaml(tmp / "cameras.yaml", calibration_entries(
+                    outcome.problem.intrinsics, outcome.solution.state, outcome.grouped.scene.cameras))
+            data = figure_data(outcome)
+            save_figure_data(tmp / REPORT_DATA, data)
         if html:
-            write_report_html(tmp / "report.html", outcome.report, data)
+            with stage("drawing report.html"):
+                write_report_html(tmp / "report.html", outcome.report, data)
     return outcome
 
 

@@ -58,10 +58,11 @@ def figure_data(outcome) -> FigureData:
 
 
 def save_figure_data(path: Path, data: FigureData) -> None:
-    """Write ``data`` as a numpy archive (no pickles)."""
+    """Write ``data`` as a numpy archive (no pickles), uncompressed: deflating it took 5.3 s of a
+    real 740k-observation ``refine`` for about half its size."""
     arrays = {f.name: np.asarray(getattr(data, f.name)) for f in fields(FigureData)}
     arrays["sensor_name"] = np.array(data.sensor_name, dtype=str)
-    np.savez_compressed(path, **arrays)
+    np.savez(path, **arrays)
 
 
 def load_figure_data(path: Path) -> FigureData:

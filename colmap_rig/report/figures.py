@@ -28,10 +28,17 @@ _DPI = 100
 _MAX_POINT_LABELS = 60            # control / check points labelled by name in the plan view
 
 
-def _figure(width_in: float, height_in: float):
+def _figure(width_in: float, height_in: float, *, top_in: float = 0.45, bottom_in: float = 0.6,
+            left_in: float = 0.8, right_in: float = 0.25, wspace: float = 0.35, hspace: float = 0.6):
+    """A figure whose axes leave fixed margins (inches; ``wspace``/``hspace`` between axes, as
+    fractions of an axes). matplotlib's constrained layout, which measured every label instead,
+    took a third of the report's drawing time."""
     from matplotlib.figure import Figure
 
-    return Figure(figsize=(width_in, height_in), dpi=_DPI, layout="constrained")
+    fig = Figure(figsize=(width_in, height_in), dpi=_DPI)
+    fig.subplots_adjust(left=left_in / width_in, right=1.0 - right_in / width_in, bottom=bottom_in / height_in,
+                        top=1.0 - top_in / height_in, wspace=wspace, hspace=hspace)
+    return fig
 
 
 def _png(fig) -> bytes:
@@ -40,12 +47,12 @@ def _png(fig) -> bytes:
     return buf.getvalue()
 
 
-def _panels(num: int, max_cols: int = 3):
+def _panels(num: int, max_cols: int = 3, *, top_in: float = 0.45):
     """A figure with one axes per sensor (at least one panel): (fig, axes list of length max(num, 1))."""
     n = max(num, 1)
     cols = min(n, max_cols)
     rows = math.ceil(n / cols)
-    fig = _figure(_PANEL_W * cols, _PANEL_H * rows)
+    fig = _figure(_PANEL_W * cols, _PANEL_H * rows + top_in - 0.45, top_in=top_in)
     grid = fig.subplots(rows, cols, squeeze=False).ravel()
     for ax in grid[n:]:
         ax.set_axis_off()
@@ -155,7 +162,7 @@ def residual_vectors(xy_px: np.ndarray, v_px: np.ndarray, obs_sensor: np.ndarray
     long_side = float(size.max()) if size.size else 1.0
     gain = _nice(0.05 * long_side / p95) if p95 > 0 else 1.0
 
-    fig, axes = _panels(S)
+    fig, axes = _panels(S, top_in=0.75)
     fig.suptitle(f"residual vectors × {gain:g} (a 1 px residual is drawn {gain:g} px long)", fontsize=10)
     if not S:
         _empty(axes[0], "no sensors")
@@ -215,7 +222,7 @@ def orientation_offsets(sensor: np.ndarray, rotation_arcsec: np.ndarray, centre_
     from matplotlib.patches import Patch
 
     others = np.flatnonzero(~np.asarray(sensor_is_ref, dtype=bool))
-    fig = _figure(max(7.0, 1.6 * len(others) + 2.0), 6.8)
+    fig = _figure(max(7.0, 1.6 * len(others) + 2.0), 6.8, top_in=0.95, bottom_in=0.7, hspace=0.45)
     axes = fig.subplots(2, 1)
     parts = (("norm", "k"), ("x", "tab:red"), ("y", "tab:green"), ("z", "tab:blue"))
     for ax, values, label in ((axes[0], rot, "rotation offset [arcsec]"),
@@ -242,7 +249,7 @@ def orientation_offsets(sensor: np.ndarray, rotation_arcsec: np.ndarray, centre_
                       [f"{sensor_names[s]}\n({counts[s]} exp.)" for s in others], fontsize=8)
         ax.set_xlim(-1.0, len(others) * 5.0 - 1.0)
     handles = [Patch(facecolor=colour, alpha=0.35, edgecolor=colour, label=name) for name, colour in parts]
-    fig.legend(handles=handles, loc="outside upper center", ncol=4, fontsize=8,
+    fig.legend(handles=handles, loc="upper center", ncol=4, fontsize=8,
                title="per-exposure relative orientation (initial images) − adjusted", title_fontsize=10)
     return _png(fig)
 
@@ -271,7 +278,7 @@ def matches_matrix(obs_image: np.ndarray, obs_point: np.ndarray, image_sensor: n
     from matplotlib.colors import LogNorm
 
     I = len(image_sensor)
-    fig = _figure(7.6, 6.4)
+    fig = _figure(7.6, 6.4, bottom_in=0.9, left_in=1.0)
     ax = fig.subplots()
     if I == 0 or len(obs_image) == 0:
         _empty(ax)
@@ -324,7 +331,7 @@ def cost_history(costs) -> bytes:
 def network_geometry(network: dict) -> bytes:
     """Three panels from report.json's ``network``: rays per point, largest intersection angle per
     point, and the image coverage per sensor (mean and minimum)."""
-    fig = _figure(11.0, 3.4)
+    fig = _figure(11.0, 3.6, bottom_in=0.85)
     ax_rays, ax_angle, ax_cover = fig.subplots(1, 3)
     hist = network.get("rays_per_point", {}).get("histogram", {})
     if hist:
@@ -483,7 +490,7 @@ def distortion(entry: dict, *, cells: int = 16) -> bytes:
     mag = np.linalg.norm(fine, axis=2)
     peak = float(np.nanmax(mag)) if np.isfinite(mag).any() else 0.0
 
-    fig = _figure(11.5, 4.3)
+    fig = _figure(11.5, 4.3, top_in=0.7, wspace=0.3)
     ax_field, ax_prof = fig.subplots(1, 2, width_ratios=[1.35, 1.0])
     fig.suptitle(f"camera {entry['camera_id']} against its ideal pinhole "
                  f"(max |d| {peak:.3g} px over the image)", fontsize=10)
