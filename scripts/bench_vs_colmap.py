@@ -1,7 +1,7 @@
 """Benchmark: colmap-rig's refinement against COLMAP's rig bundle adjustment on the same inputs.
 
     python scripts/bench_vs_colmap.py [--problems S,M,L,street,maltese] [--repeats 3] [--seed 0]
-                                      [--json out.json] [--profile L]
+                                      [--json out.json] [--profile L] [--cli]
 
 Problems (seeded synthetic blocks, every input a rig model: rigs, sensors, frames):
   S, M, L   generic 5-head rigs from ``pycolmap.synthesize_dataset`` (20/80/300 exposures), pruned
@@ -24,6 +24,13 @@ Peak memory: a fresh child process per method and problem reads the model from d
 the method once; its peak resident set ``VmHWM`` from /proc/self/status is reported (MiB), which
 sees C++ allocations (tracemalloc does not). The resident set just before the run (imports +
 input) is printed as "base" so that the method's own share is peak − base.
+
+``--cli``: the whole command as a user runs it instead, each in a fresh process, alternating,
+``--repeats`` times: ``colmap-rig refine MODEL OUT`` (default options and report: report.json,
+report.html with its figures, outlier tests, point covariances; imports included) against a plain
+pycolmap script (``_PYCOLMAP_SCRIPT``: read the model, ``pycolmap.bundle_adjustment`` with its
+defaults and the intrinsics fixed, write the model). Median wall time and peak resident set
+(``ru_maxrss`` of the child) of each, and our solve time from report.json.
 
 Threads: COLMAP uses all cores (Ceres num_threads −1). Ours runs with its defaults: the compiled
 loops (C, OpenMP) use all cores (COLMAP_RIG_NUM_THREADS to change), the solver limits BLAS to
@@ -148,6 +155,71 @@ def bench_problem(name: str, seed: int, repeats: int, workdir: Path) -> dict:
     }
 
 
+_PYCOLMAP_SCRIPT = """
+import os, sys
+import pycolmap
+rec = pycolmap.Reconstruction(sys.argv[1])
+options = pycolmap.BundleAdjustmentOptions()
+options.print_summary = False
+options.refine_focal_length = options.refine_extra_params = options.refine_principal_point = False
+pycolmap.bundle_adjustment(rec, options)
+os.makedirs(sys.argv[2], exist_ok=True)
+rec.write(sys.argv[2])
+"""
+
+
+_PEAK_AT_EXIT = ("import atexit, sys\n"
+                 "def _peak():\n"
+                 "    hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM:')][0]\n"
+                 "    sys.stderr.write('\\npeak_kib ' + hwm.split()[1] + '\\n')\n"
+                 "atexit.register(_peak)\n")
+_REFINE = "import runpy, sys\nsys.argv[0] = 'colmap-rig'\nrunpy.run_module('colmap_rig', run_name='__main__')\n"
+
+
+def _run_child(code: str, args: list[str]) -> tuple[float, float]:
+    """Wall time (s) and peak resident set (MiB: VmHWM at exit, which a fork's ru_maxrss is not — it
+    starts at the parent's) of ``python -c code args`` in a child process."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[1]),
+                                                       os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", _PEAK_AT_EXIT + code, *args], env=env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True)
+    wall = time.perf_counter() - t0
+    if out.returncode != 0:
+        raise RuntimeError(f"{args} failed ({out.returncode}): {out.stderr[-2000:]}")
+    return wall, int(out.stderr.split("peak_kib ")[-1].split()[0]) / 1024.0
+
+
+def bench_cli(name: str, seed: int, repeats: int, workdir: Path) -> dict:
+    """``colmap-rig refine`` against the plain pycolmap script, each as a fresh process."""
+    model = workdir / name
+    write_model(make_problem(name, seed), model, overwrite=True)
+    refine = (_REFINE, ["-q", "refine", str(model), str(workdir / f"{name}_ours"), "--overwrite"])
+    script = (_PYCOLMAP_SCRIPT, [str(model), str(workdir / f"{name}_colmap")])
+    _run_child(*refine)               # a warm-up of each (the page cache; nothing is compiled at a first run)
+    _run_child(*script)
+    ours, colmap = [], []
+    for _ in range(repeats):
+        ours.append(_run_child(*refine))
+        colmap.append(_run_child(*script))
+    timing = json.loads((workdir / f"{name}_ours" / "report.json").read_text())["timing_s"]
+    return {"problem": name, "ours_s": statistics.median(t for t, _ in ours),
+            "colmap_s": statistics.median(t for t, _ in colmap), "ours_solve_s": timing["solve"],
+            "ours_peak_mib": max(m for _, m in ours), "colmap_peak_mib": max(m for _, m in colmap),
+            "ours_times_s": [t for t, _ in ours], "colmap_times_s": [t for t, _ in colmap]}
+
+
+def print_cli_table(rows: list[dict]) -> None:
+    head = (f"{'problem':8s} {'refine s':>9s} {'(solve s)':>9s} {'pycolmap s':>10s} {'ratio':>6s} "
+            f"{'refine MiB':>10s} {'pycolmap MiB':>12s} {'ratio':>6s}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        print(f"{r['problem']:8s} {r['ours_s']:9.2f} {r['ours_solve_s']:9.2f} {r['colmap_s']:10.2f} "
+              f"{r['ours_s'] / r['colmap_s']:6.2f} {r['ours_peak_mib']:10.0f} {r['colmap_peak_mib']:12.0f} "
+              f"{r['ours_peak_mib'] / r['colmap_peak_mib']:6.2f}")
+
+
 def print_table(rows: list[dict]) -> None:
     head = (f"{'problem':8s} {'#obs':>8s} {'ours s':>8s} {'colmap s':>9s} {'ratio':>6s} {'our cost':>13s} "
             f"{'colmap cost':>13s} {'rel diff':>10s} {'our MiB':>8s} {'colmap MiB':>10s} {'ratio':>6s} "
@@ -183,6 +255,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
     parser.add_argument("--profile", default=None, help="profile ours on this problem (cProfile, top 15)")
+    parser.add_argument("--cli", action="store_true",
+                        help="the whole command: colmap-rig refine against a plain pycolmap script (fresh processes)")
     parser.add_argument("--child", choices=("ours", "colmap"), help=argparse.SUPPRESS)
     parser.add_argument("--model", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -205,9 +279,9 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_vs_colmap_") as tmp:
         for name in names:
-            rows.append(bench_problem(name, args.seed, args.repeats, Path(tmp)))
+            rows.append((bench_cli if args.cli else bench_problem)(name, args.seed, args.repeats, Path(tmp)))
             print(f"  {name}: done", file=sys.stderr)
-        print_table(rows)
+        (print_cli_table if args.cli else print_table)(rows)
         if args.json is not None:
             args.json.write_text(json.dumps(rows, indent=1))
         if args.profile:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-import scipy.stats
+from scipy import special   # Student's t; scipy.stats took 1.4 s to import
 
 from colmap_rig.camera.calibration import PhotogrammetricCalibration
 from colmap_rig.stats.covariance import Adjusted, report_sigma0, columns_covariance
@@ -56,7 +56,7 @@ def intrinsics_report(outcome: Adjusted, *, correlation_threshold: float = 0.95,
                 if _groups_of(cal, j) in _NOT_TESTED or not std[j] > 0:
                     continue
                 t = float(values[row, j] / std[j])
-                p = float(2.0 * scipy.stats.t.sf(abs(t), max(r, 1)))
+                p = float(2.0 * special.stdtr(max(r, 1), -abs(t)))      # two-sided, Student's t
                 tests.append({"parameter": names[j], "estimate": float(values[row, j]), "std": float(std[j]),
                               "t": t, "p_value": p, "significant": bool(p < alpha)})
             entry = {

@@ -34,7 +34,6 @@ from typing import Protocol
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.stats
 
 from colmap_rig.problem.problem import Problem
 from colmap_rig.scene.types import Scene
@@ -301,7 +300,7 @@ def point_tests(outcome: Adjusted, *, alpha: float = 0.001, min_redundancy: floa
     quad = np.where(testable, quad, np.nan)
     s0 = outcome.report.get("sigma0")
     sigma0 = float("nan") if s0 is None else float(s0)
-    threshold = float(scipy.stats.chi2.ppf(1.0 - alpha, 2))
+    threshold = float(-2.0 * np.log(alpha))          # the χ²₂ quantile (χ²₂: sf(x) = exp(−x/2))
     stat = quad / sigma0 ** 2
     with np.errstate(invalid="ignore"):
         flagged = testable & (stat > threshold)
@@ -312,8 +311,8 @@ def point_tests(outcome: Adjusted, *, alpha: float = 0.001, min_redundancy: floa
     return {
         "redundancy": R, "redundancy_numbers": np.diagonal(R, axis1=1, axis2=2).copy(),
         "min_eigenvalue": min_eig, "testable": testable,
-        "statistic": stat, "p_value": scipy.stats.chi2.sf(stat, 2),
-        "statistic_apriori": quad, "p_value_apriori": scipy.stats.chi2.sf(quad, 2),
+        "statistic": stat, "p_value": np.exp(-0.5 * stat),
+        "statistic_apriori": quad, "p_value_apriori": np.exp(-0.5 * quad),
         "flagged": flagged, "flagged_apriori": flagged_apriori,
         "alpha": float(alpha), "threshold": threshold, "sigma0": sigma0, "min_redundancy": float(min_redundancy),
     }
