@@ -45,7 +45,7 @@ logger = logging.getLogger(__name__)
 
 DENSE_INVERSE_MAX = 4000        # reduced systems up to this many columns: a dense S⁻¹
 MIN_REDUNDANCY = 1e-6           # min eigenvalue of R_m below this: the observation is untestable
-CHUNK_FLOATS = 4_000_000       # floats per point chunk (padded S⁻¹ gathers and G stacks)
+CHUNK_FLOATS = 1_000_000       # floats per point chunk (padded S⁻¹ gathers and G stacks; 4M: +65 MB peak)
 _COLUMN_BATCH = 256             # right-hand sides per solve on the selected-inverse path
 
 
