@@ -128,3 +128,41 @@ def test_shape_errors():
         triangulate_rays(cams, np.zeros((2, 3)), np.zeros(3, dtype=int), 1)
     with pytest.raises(ValueError, match="track values"):
         triangulate_rays(cams, np.ones((2, 3)), np.array([0, 1]), 1)
+
+
+def test_robust_triangulation_ignores_outlier_rays():
+    """A third of each track's rays point elsewhere (outliers) and a few points are seen by outliers only
+    beside two good rays: the robust triangulation recovers the points exactly and flags the outliers."""
+    from colmap_rig.geometry.triangulation import triangulate_robust
+
+    rng = np.random.default_rng(3)
+    cams = _cameras_looking_at_origin(rng, 9)
+    points = rng.uniform(-2, 2, (40, 3))
+    image = np.tile(np.arange(9), 40)
+    track = np.repeat(np.arange(40), 9)
+    rays = _rays(cams, image, points, track)
+    outlier = (np.arange(len(track)) % 9) < 3
+    rays[outlier, :2] += rng.uniform(0.05, 0.2, (int(outlier.sum()), 2)) * rng.choice([-1, 1], (int(outlier.sum()), 2))
+    linear, _ = triangulate_rays(cams[image], rays, track, 40)
+    assert np.abs(linear - points).max() > 1e-2                      # the linear solution is pulled off
+    xyz, ok, inlier = triangulate_robust(cams[image], rays, track, 40, np.full(len(track), 1e-4))
+    assert ok.all()
+    np.testing.assert_allclose(xyz, points, atol=1e-9)
+    np.testing.assert_array_equal(inlier, ~outlier)
+
+
+def test_robust_triangulation_flags_points_without_consistent_pair():
+    """Two rays that disagree (no pair within the bound) or all in one direction: not ok, NaN."""
+    from colmap_rig.geometry.triangulation import triangulate_robust
+
+    rng = np.random.default_rng(4)
+    cams = _cameras_looking_at_origin(rng, 2)
+    points = np.array([[0.1, 0.2, 0.3], [-0.2, 0.1, 0.0]])
+    image = np.array([0, 1, 0, 1])
+    track = np.array([0, 0, 1, 1])
+    rays = _rays(cams, image, points, track)
+    rays[3, :2] += 0.3                      # point 1: its second ray misses by far more than the bound
+    xyz, ok, inlier = triangulate_robust(cams[image], rays, track, 2, np.full(4, 1e-3))
+    np.testing.assert_array_equal(ok, [True, False])
+    assert np.isnan(xyz[1]).all() and not inlier[2:].any()
+    np.testing.assert_allclose(xyz[0], points[0], atol=1e-9)
