@@ -232,6 +232,7 @@ class RefineOptions:
     exposure_priors: Path | None = None    # CSV image_name,x,y,z,sx,sy,sz (GNSS antenna positions)
     database: Path | None = None           # COLMAP database whose pose priors are exposure priors
     antenna_lever_arm: tuple[float, float, float] = (0.0, 0.0, 0.0)   # antenna in the rig frame, control units
+    retriangulate: bool = False            # triangulate every point robustly from the model's poses first
     source: Path | None = field(default=None, compare=False, metadata={"yaml": False})  # the YAML read, for messages
 
     def __post_init__(self) -> None:

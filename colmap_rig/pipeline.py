@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from colmap_rig.config import Mode, RefineOptions
+from colmap_rig.convergence import converge
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.averaging import AveragingResult, average_rig
 from colmap_rig.georeference import control_report, georeference
@@ -125,13 +126,18 @@ class RefineOutcome:
 
 def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = None,
                  parsed_rig_config: list | None = None, progress=None) -> RefineOutcome:
-    """group → average → build → solve → figures; with ``statistics.reject_outliers`` K, image points
+    """group → average → build → solve → figures, under the set-aside / re-admission policy of
+    :mod:`colmap_rig.convergence` (points behind cameras, runaway points); with ``statistics.reject_outliers`` K, image points
     whose test statistic exceeds K are removed and the block re-adjusted (at most
     ``max_rejection_rounds`` times); ``statistics.outlier_tests`` adds the tests to the report."""
     stats = options.statistics
     removed: list[dict] = []
     for round_ in range(stats.max_rejection_rounds + 1):
-        outcome = _adjust(scene, options, source=source, parsed_rig_config=parsed_rig_config, progress=progress)
+        outcome = converge(
+            scene, options,
+            build=lambda s: build_scene_problem(s, options, source=source, parsed_rig_config=parsed_rig_config),
+            adjust=lambda s, start, built: _adjust(s, options, source=source, parsed_rig_config=parsed_rig_config,
+                                                   progress=progress, start=start, built=built))
         if stats.reject_outliers is None or round_ == stats.max_rejection_rounds:
             break
         tests = point_tests(outcome, alpha=stats.alpha)
@@ -155,10 +161,19 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
     return outcome
 
 
-def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed_rig_config: list | None,
-            progress) -> RefineOutcome:
-    """One adjustment of ``scene`` with its report (no outlier rejection)."""
-    t0 = time.perf_counter()
+@dataclass(frozen=True, kw_only=True)
+class BuiltProblem:
+    """A scene grouped, georeferenced and made into a Problem (``build_s``: seconds for the problem)."""
+
+    grouped: GroupedScene
+    geo: object
+    problem: Problem
+    build_s: float
+
+
+def build_scene_problem(scene: Scene, options: RefineOptions, *, source: Path | None = None,
+                        parsed_rig_config: list | None = None) -> BuiltProblem:
+    """group → average → georeference → build_problem of ``scene`` (nothing solved)."""
     grouped = group_scene(scene, options, source=source, parsed_rig_config=parsed_rig_config)
     geo = georeference(grouped.scene, options)
     grouped = dataclasses.replace(grouped, scene=geo.scene)
@@ -170,14 +185,26 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
         if exc.path is None and options.source is not None:
             raise InputError(options.source, exc.problem) from None
         raise
-    initial_image, initial_prior = problem.residuals(problem.initial_state)
+    return BuiltProblem(grouped=grouped, geo=geo, problem=problem, build_s=time.perf_counter() - t1)
+
+
+def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed_rig_config: list | None,
+            progress, start=None, built: BuiltProblem | None = None) -> RefineOutcome:
+    """One adjustment of ``scene`` with its report (no outlier rejection), from ``start`` (a State of
+    this scene's problems, e.g. an earlier solution) or the scene's own values; ``built``: the problem
+    of ``scene`` when the caller has built it already."""
+    t0 = time.perf_counter()
+    built = built or build_scene_problem(scene, options, source=source, parsed_rig_config=parsed_rig_config)
+    grouped, geo, problem = built.grouped, built.geo, built.problem
+    start = problem.initial_state if start is None else start
+    initial_image, initial_prior = problem.residuals(start)
     bad = ~np.isfinite(initial_image).all(axis=1)
     if bad.any() or not np.isfinite(initial_prior).all():
         raise InputError(source, f"{int(bad.sum())} image residuals and {int((~np.isfinite(initial_prior)).sum())} "
                                  f"prior rows are not finite at the start (NaN or infinite coordinates, points at "
                                  f"infinity?): nothing adjusted")
     t2 = time.perf_counter()
-    solution = solve(problem, problem.initial_state, options.solver, progress=progress)
+    solution = solve(problem, start, options.solver, progress=progress)
     t3 = time.perf_counter()
     calibrated = problem.intrinsics.adjusted or problem.intrinsics.converted
     cameras, camera_fits = write_back_cameras(problem.intrinsics, solution.state, grouped.scene.cameras) \
@@ -204,7 +231,7 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
     t4 = time.perf_counter()
     timings = solution.summary.timings
     report["timing_s"] = {
-        "total": t4 - t0, **grouped.report["timing_s"], "build": t2 - t1, "solve": t3 - t2, "statistics": t4 - t3,
+        "total": t4 - t0, **grouped.report["timing_s"], "build": built.build_s, "solve": t3 - t2, "statistics": t4 - t3,
         "solve_stages": {"linearize": timings.linearize, "schur": timings.schur, "factorize": timings.factorize,
                          "evaluate": timings.evaluate},
     }

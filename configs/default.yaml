@@ -72,3 +72,5 @@ marks: null                  # CSV image_name,point_name,u,v[,sigma_px]: image m
 exposure_priors: null        # CSV image_name,x,y,z,sx,sy,sz: GNSS antenna positions per image / exposure
 database: null               # COLMAP database: its pose priors as exposure priors (instead of exposure_priors)
 antenna_lever_arm: [0.0, 0.0, 0.0]   # GNSS antenna in the rig frame, control units
+retriangulate: false         # triangulate every point robustly (outlier rays ignored) from the model's poses and
+                             # intrinsics before adjusting: for stale points or points made with other intrinsics

@@ -180,11 +180,7 @@ class Problem:
                 whiten[group.obs] = False
                 J_params.append(None)
                 continue
-            params = state.intrinsics[g][group.obs_camera]
-            if group.delta_columns.size:
-                has = group.obs_delta >= 0
-                params = params.copy()
-                params[has] += state.intrinsics_delta[g][group.obs_delta[has]]
+            params = _observation_params(group, state.intrinsics[g], state.intrinsics_delta[g])
             if group.fused:
                 uv, Jg = project_fused(group.calibration.name, p_cam[group.obs], params, jacobian)
                 res[group.obs] = uv - observed
@@ -296,6 +292,22 @@ class Problem:
         """(M,) bool: the observation's point is in front of its camera (z_cam > 0)."""
         return points_in_cam(state, self.obs_sensor, self.obs_frame, self.obs_point)[:, 2] > 0
 
+    def observation_rays(self, state: State) -> tuple[np.ndarray, np.ndarray]:
+        """Per observation the unit ray (M, 3) through its measured pixel in its camera's frame, under the
+        intrinsics of ``state``, and the angle (M,) one pixel subtends there (radians per px)."""
+        state = self._complete(state)
+        M = self.num_observations
+        rays, ray_dx = np.empty((M, 3)), np.empty((M, 3))
+        for g, group in enumerate(self.intrinsics.groups):
+            params = _observation_params(group, state.intrinsics[g], state.intrinsics_delta[g])
+            xy = self.obs_xy[group.obs]
+            rays[group.obs] = group.calibration.unproject(xy, params)
+            ray_dx[group.obs] = group.calibration.unproject(xy + [1.0, 0.0], params)
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        ray_dx /= np.linalg.norm(ray_dx, axis=1, keepdims=True)
+        per_px = np.arctan2(np.linalg.norm(np.cross(rays, ray_dx), axis=1), np.einsum("mi,mi->m", rays, ray_dx))
+        return rays, per_px
+
     def cam_from_world(self, state: State) -> Rigid:
         """Pose of every scene image (I,) (meaningless where unposed)."""
         return state.sensor_from_rig[self.image_sensor].compose(state.rig_from_world[self.image_frame])
@@ -342,6 +354,17 @@ class Problem:
         return scene.with_changes(layout=trivial, sensor_from_rig=Rigid.identity(C),
                                   rig_from_world=state.rig_from_world, frame_posed=scene.image_posed.copy(),
                                   points_in_world=state.points)
+
+
+def _observation_params(group, values: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+    """(M_g, P) the intrinsics of each observation of ``group``: its camera's ``values`` (C_g, P) plus its
+    image-variant delta (``deltas`` (G_g, P)) where it has one."""
+    params = values[group.obs_camera]
+    if group.delta_columns.size:
+        has = group.obs_delta >= 0
+        params = params.copy()
+        params[has] += deltas[group.obs_delta[has]]
+    return params
 
 
 def _select_observations(scene: Scene, controlled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

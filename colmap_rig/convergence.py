@@ -1,0 +1,317 @@
+"""Convergence from real starts: observations whose point is behind its camera or runs away are set
+aside, the block converges without them, their points are re-triangulated robustly from the adjusted
+poses and the observations that are then plausible come back (docs/convergence.md).
+
+Why: an observation whose point is already behind its camera is projected through the clamped depth
+of the pinhole module (a mirrored residual); LM's step test only stops observations from *newly*
+going behind, so such observations stay in the cost, their cost rises without bound where the
+point's depth would cross 0, and moving the point away lowers it: the solver walks those points to
+10⁸ m and they bend the rest of the block. Out of the cost, they cannot.
+
+The rounds, at most ``_MAX_ROUNDS`` adjustments:
+
+1. set aside every image observation whose point is behind its camera at the start of the round,
+   and the other observations of those points (a point behind one of its cameras is misplaced: its
+   other residuals are gross too);
+2. adjust the block on the observations left (ℓ, p and the redundancy are those of that problem);
+3. set aside the observations of points that ran away (farther from the block centre than
+   ``_RUNAWAY_RADII`` block radii, or with a largest intersection angle below
+   ``_RUNAWAY_ANGLE_DEG``) and adjust again;
+4. re-triangulate the points with set-aside observations from all their rays under the adjusted
+   poses and intrinsics (``triangulate_robust``, inlier bound = the plausibility bound below), keeping
+   for each point the position (adjusted or re-triangulated) under which more of its observations
+   are plausible;
+5. re-admit the set-aside observations that are then plausible: point in front of the camera and
+   whitened residual ‖v‖/σ ≤ √χ²₂(1 − α) · max(σ̂0, 1) (σ̂0 of the last adjustment, α
+   ``statistics.alpha``); next round.
+
+What cannot come back is finally excluded with its reason. When everything comes back, the last
+adjustment is the problem of the whole scene, started from a converged state: ℓ, the redundancy and
+the optimum are those of an adjustment that had set nothing aside.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from typing import Callable
+
+import numpy as np
+import scipy.stats
+
+from colmap_rig.config import RefineOptions
+from colmap_rig.geometry.triangulation import max_intersection_angle, triangulate_robust
+from colmap_rig.problem import Problem
+from colmap_rig.problem.state import State
+from colmap_rig.scene.types import Scene
+
+log = logging.getLogger(__name__)
+
+_MAX_ROUNDS = 5             # adjustments (set-aside / re-admission rounds), the runaway re-adjustments included
+_RUNAWAY_RADII = 100.0      # a point this many block radii from the block centre has run away
+_RUNAWAY_ANGLE_DEG = 1e-3   # ... or one whose rays meet at less than this
+_START_BOUND_MEDIANS = 3.0  # --retriangulate: inlier bound = this × the median residual of the linear points
+
+# why an observation is set aside or finally excluded
+BEHIND_AT_START = "behind_camera_at_start"
+POINT_BEHIND = "point_behind_another_camera_at_start"
+RUNAWAY = "point_ran_away"
+STILL_BEHIND = "behind_camera_after_retriangulation"
+IMPLAUSIBLE = "residual_above_bound"
+NOT_TRIANGULABLE = "point_not_triangulable"
+RAN_AWAY_AGAIN = "point_ran_away_after_readmission"
+ROUNDS_EXHAUSTED = "rounds_exhausted"
+
+
+def plausibility_factor(alpha: float) -> float:
+    """√χ²₂(1 − α): the bound on ‖v‖/σ of an observation that may come back (times max(σ̂0, 1))."""
+    return float(np.sqrt(scipy.stats.chi2.ppf(1.0 - alpha, 2)))
+
+
+def _state_with_points(state: State, points: np.ndarray) -> State:
+    return State(sensor_from_rig=state.sensor_from_rig, rig_from_world=state.rig_from_world, points=points,
+                 intrinsics=state.intrinsics, intrinsics_delta=state.intrinsics_delta)
+
+
+def retriangulate(problem: Problem, state: State, point_index: np.ndarray, bound_px: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Robust triangulation of the points ``point_index`` (K,) from all their observations in
+    ``problem`` under the poses and intrinsics of ``state``; ``bound_px`` (M,) inlier bound per
+    observation in pixels -> points (K, 3) (NaN where not ok) and ok (K,)."""
+    local = np.full(len(state.points), -1)
+    local[point_index] = np.arange(len(point_index))
+    rows = np.flatnonzero(local[problem.obs_point] >= 0)
+    rays, per_px = problem.observation_rays(state)
+    cam = problem.cam_from_world(state)[problem.obs_image[rows]]
+    points, ok, _ = triangulate_robust(cam, rays[rows], local[problem.obs_point[rows]], len(point_index),
+                                       bound_px[rows] * per_px[rows])
+    return points, ok
+
+
+def retriangulate_all(problem: Problem, state: State, alpha: float) -> tuple[State, dict]:
+    """``--retriangulate``: every free point robustly re-triangulated from the poses and intrinsics of
+    ``state``; the inlier bound is max(√χ²₂(1 − α)·σ, 3 × the median residual of the linearly
+    triangulated points) per observation, so that it follows how far the start is from the optimum."""
+    from colmap_rig.geometry.triangulation import triangulate_rays
+
+    free = np.flatnonzero(problem.point_free)
+    rays, _ = problem.observation_rays(state)
+    cam = problem.cam_from_world(state)[problem.obs_image]
+    local = np.full(len(state.points), -1)
+    local[free] = np.arange(len(free))
+    rows = np.flatnonzero(local[problem.obs_point] >= 0)
+    linear, ok_linear = triangulate_rays(cam[rows], rays[rows], local[problem.obs_point[rows]], len(free),
+                                         min_angle_deg=0.0)
+    trial = state.points.copy()
+    trial[free[ok_linear]] = linear[ok_linear]
+    image, _, front = problem.evaluate(_state_with_points(state, trial))
+    norm_px = np.linalg.norm(image, axis=1) * problem.obs_sigma_px
+    usable = front & np.isfinite(norm_px)
+    median = float(np.median(norm_px[usable])) if usable.any() else 0.0
+    bound_px = np.maximum(plausibility_factor(alpha) * problem.obs_sigma_px, _START_BOUND_MEDIANS * median)
+    points, ok = retriangulate(problem, state, free, bound_px)
+    new = state.points.copy()
+    new[free[ok]] = points[ok]
+    info = {"points": int(len(free)), "triangulated": int(np.count_nonzero(ok)),
+            "kept_as_given": int(np.count_nonzero(~ok)), "inlier_bound_px": float(np.median(bound_px)),
+            "linear_median_residual_px": median}
+    log.info("re-triangulated %d of %d points robustly (inlier bound %.3g px); %d kept as given",
+             info["triangulated"], info["points"], info["inlier_bound_px"], info["kept_as_given"])
+    return _state_with_points(state, new), info
+
+
+def runaway_points(problem: Problem, state: State, in_cost: np.ndarray) -> np.ndarray:
+    """(P,) bool: free points farther than ``_RUNAWAY_RADII`` block radii from the block centre, or
+    whose in-cost rays (``in_cost`` (M,) bool) meet at less than ``_RUNAWAY_ANGLE_DEG``.
+
+    Block centre: the median projection centre; radius: the larger of the 90th percentile of the
+    centres' distances from it and the median distance of the points."""
+    centres = problem.cam_from_world(state).target_origin_in_source()[np.unique(problem.obs_image)]
+    centre = np.median(centres, axis=0)
+    seen = np.zeros(len(state.points), dtype=bool)
+    seen[problem.obs_point[in_cost]] = True
+    seen &= problem.point_free
+    if not seen.any():
+        return seen
+    distance = np.linalg.norm(state.points - centre, axis=1)
+    radius = max(float(np.percentile(np.linalg.norm(centres - centre, axis=1), 90)),
+                 float(np.median(distance[seen])), np.finfo(float).tiny)
+    rows = np.flatnonzero(in_cost)
+    all_centres = problem.cam_from_world(state).target_origin_in_source()
+    direction = state.points[problem.obs_point[rows]] - all_centres[problem.obs_image[rows]]
+    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-300)
+    angle = max_intersection_angle(direction, problem.obs_point[rows], len(state.points))
+    far = ~(distance <= _RUNAWAY_RADII * radius)
+    flat = angle < np.deg2rad(_RUNAWAY_ANGLE_DEG)
+    return seen & (far | flat)
+
+
+def _subset(scene: Scene, rows: np.ndarray) -> Scene:
+    """``scene`` with only the observation rows ``rows``."""
+    return scene.with_changes(obs_image=scene.obs_image[rows], obs_point=scene.obs_point[rows],
+                              obs_keypoint=scene.obs_keypoint[rows], obs_xy=scene.obs_xy[rows])
+
+
+def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: Callable):
+    """Adjust ``scene`` under the set-aside / re-admission policy (module docstring).
+
+    build(scene) -> BuiltProblem; adjust(scene, start, built) -> RefineOutcome (``built`` may be None).
+    Returns the last adjustment's RefineOutcome with ``report["convergence"]`` (docs/report.md).
+    """
+    full = build(scene)
+    problem = full.problem
+    state = problem.initial_state
+    report: dict = {"stages": [], "retriangulated_at_start": None}
+    stages = report["stages"]
+    if options.retriangulate:
+        state, report["retriangulated_at_start"] = retriangulate_all(problem, state, options.statistics.alpha)
+        stages.append({"stage": "retriangulate_all", **report["retriangulated_at_start"]})
+    M = problem.num_observations
+    own = problem.obs_index < len(scene.obs_image)      # the input's image points (marks are never set aside)
+    aside = np.zeros(M, dtype=bool)
+    reason = np.full(M, "", dtype=object)
+    ever_readmitted = np.zeros(len(state.points), dtype=bool)
+    factor = plausibility_factor(options.statistics.alpha)
+    rounds = iterations = 0
+    outcome = None
+
+    def set_aside(rows: np.ndarray, why: str, round_: int) -> None:
+        aside[rows] = True
+        reason[rows] = why
+        stages.append({"stage": "set_aside", "round": round_, "reason": why, "observations": int(rows.size),
+                       "points": int(np.unique(problem.obs_point[rows]).size)})
+        log.info("round %d: %d observations of %d points set aside (%s)", round_, rows.size,
+                 stages[-1]["points"], why)
+
+    def run(round_: int):
+        nonlocal outcome, state, iterations, rounds
+        rounds += 1
+        keep = np.setdiff1d(np.arange(len(scene.obs_image)), problem.obs_index[aside])
+        outcome = adjust(scene, state, full) if not aside.any() else adjust(_subset(scene, keep), state, None)
+        state = outcome.solution.state
+        summary = outcome.solution.summary
+        iterations += summary.iterations
+        stages.append({"stage": "adjust", "round": round_, "observations_in_cost": int(M - aside.sum()),
+                       "iterations": int(summary.iterations), "status": summary.status.value,
+                       "final_cost": float(summary.final_cost), "sigma0": float(outcome.report["sigma0"])})
+
+    round_ = 1
+    while True:
+        behind = own & ~aside & ~problem.cheirality(state)
+        if behind.any():       # the point is inconsistent: all its observations go, the behind ones first
+            set_aside(np.flatnonzero(behind), BEHIND_AT_START, round_)
+            others = np.flatnonzero(own & ~aside & np.isin(problem.obs_point, problem.obs_point[behind]))
+            if others.size:
+                set_aside(others, POINT_BEHIND, round_)
+        run(round_)
+        ran = runaway_points(problem, state, ~aside)
+        rows = np.flatnonzero(own & ~aside & ran[problem.obs_point])
+        if rows.size:
+            again = ever_readmitted[problem.obs_point[rows]]
+            set_aside(rows[~again], RUNAWAY, round_)
+            if again.any():
+                set_aside(rows[again], RAN_AWAY_AGAIN, round_)
+            if rounds < _MAX_ROUNDS:
+                run(round_)
+        if not aside.any() or rounds >= _MAX_ROUNDS:
+            break
+        readmit = _readmission(problem, outcome, aside, reason, factor, ever_readmitted, round_, stages)
+        state = _state_with_points(state, readmit.points)
+        if readmit.rows.size == 0:
+            break
+        aside[readmit.rows] = False
+        reason[readmit.rows] = ""
+        ever_readmitted[problem.obs_point[readmit.rows]] = True
+        round_ += 1
+    _final_reasons(problem, state, outcome, aside, reason, factor)
+    report.update(_summary(problem, scene, full, outcome, aside, reason, stages, iterations, factor))
+    outcome.report["convergence"] = report
+    return outcome
+
+
+class _Readmission:
+    def __init__(self, rows: np.ndarray, points: np.ndarray):
+        self.rows, self.points = rows, points
+
+
+def _plausible(problem: Problem, state: State, factor: float, sigma0: float) -> tuple[np.ndarray, np.ndarray]:
+    """(M,) bool plausible (in front, ‖v‖/σ within the bound) and (M,) ‖v‖ in px."""
+    image, _, front = problem.evaluate(state)
+    norm = np.linalg.norm(image, axis=1)
+    ok = front & (norm <= factor * max(sigma0, 1.0))
+    return ok, norm * problem.obs_sigma_px
+
+
+def _readmission(problem: Problem, outcome, aside: np.ndarray, reason: np.ndarray, factor: float,
+                 ever_readmitted: np.ndarray, round_: int, stages: list) -> _Readmission:
+    """Re-triangulate the points with set-aside observations; the rows that may come back and the points."""
+    state = outcome.solution.state
+    sigma0 = float(outcome.report["sigma0"])
+    candidates = aside & (reason != RAN_AWAY_AGAIN)
+    points_aside = np.unique(problem.obs_point[candidates])
+    bound_px = factor * max(sigma0, 1.0) * problem.obs_sigma_px
+    new, ok = retriangulate(problem, state, points_aside, bound_px) if points_aside.size else \
+        (np.zeros((0, 3)), np.zeros(0, dtype=bool))
+    trial = state.points.copy()
+    trial[points_aside[ok]] = new[ok]
+    now, _ = _plausible(problem, state, factor, sigma0)
+    then, _ = _plausible(problem, _state_with_points(state, trial), factor, sigma0)
+    P = len(state.points)
+    better = np.bincount(problem.obs_point[then], minlength=P) > np.bincount(problem.obs_point[now], minlength=P)
+    moved = points_aside[ok & better[points_aside]]
+    points = state.points.copy()
+    points[moved] = trial[moved]
+    plausible = np.where(np.isin(problem.obs_point, moved), then, now)
+    rows = np.flatnonzero(candidates & plausible)
+    stages.append({"stage": "retriangulate", "round": round_, "points": int(points_aside.size),
+                   "triangulated": int(np.count_nonzero(ok)), "moved": int(moved.size),
+                   "inlier_bound_px": float(np.median(bound_px))})
+    stages.append({"stage": "readmit", "round": round_, "observations": int(rows.size),
+                   "points": int(np.unique(problem.obs_point[rows]).size),
+                   "still_aside": int(np.count_nonzero(aside) - rows.size)})
+    log.info("round %d: %d points re-triangulated (%d moved), %d of %d set-aside observations re-admitted",
+             round_, int(np.count_nonzero(ok)), moved.size, rows.size, int(np.count_nonzero(aside)))
+    return _Readmission(rows, points)
+
+
+def _final_reasons(problem: Problem, state: State, outcome, aside: np.ndarray, reason: np.ndarray,
+                   factor: float) -> None:
+    """Why each observation still set aside is excluded, at the final state."""
+    if not aside.any():
+        return
+    image, _, front = problem.evaluate(state)
+    norm = np.linalg.norm(image, axis=1)
+    rows = np.flatnonzero(aside & (reason != RAN_AWAY_AGAIN))
+    finite = np.all(np.isfinite(state.points), axis=1)[problem.obs_point[rows]]
+    bound = factor * max(float(outcome.report["sigma0"]), 1.0)
+    reason[rows] = np.where(~finite | ~np.isfinite(norm[rows]), NOT_TRIANGULABLE,
+                            np.where(~front[rows], STILL_BEHIND,
+                                     np.where(norm[rows] > bound, IMPLAUSIBLE, ROUNDS_EXHAUSTED)))
+
+
+def _summary(problem: Problem, scene: Scene, full, outcome, aside: np.ndarray, reason: np.ndarray, stages: list,
+             iterations: int, factor: float) -> dict:
+    """The convergence section of report.json (docs/report.md)."""
+    image, _, _ = problem.evaluate(outcome.solution.state)
+    norm_px = np.linalg.norm(image, axis=1) * problem.obs_sigma_px
+    rows = np.flatnonzero(aside)
+    grouped = full.grouped.scene
+    excluded = [{"observation": int(problem.obs_index[m]), "image": grouped.image_name[problem.obs_image[m]],
+                 "point3D_id": int(grouped.point_id[problem.obs_point[m]]), "reason": str(reason[m]),
+                 "residual_px": float(norm_px[m]) if np.isfinite(norm_px[m]) else None} for m in rows]
+    set_aside = sum(s["observations"] for s in stages if s["stage"] == "set_aside")
+    readmitted = sum(s["observations"] for s in stages if s["stage"] == "readmit")
+    return {
+        "policy": "observations whose point is behind its camera at the start of an adjustment, or whose point "
+                  f"ran away (> {_RUNAWAY_RADII:g} block radii, intersection angle < {_RUNAWAY_ANGLE_DEG:g}°), "
+                  "are set aside; their points re-triangulated robustly from the adjusted poses; observations "
+                  f"in front with ‖v‖/σ ≤ {factor:.3f}·max(σ0, 1) re-admitted (docs/convergence.md)",
+        "plausibility_factor": factor,
+        "adjustments": sum(1 for s in stages if s["stage"] == "adjust"),
+        "iterations_total": int(iterations),
+        "observations": {"image_points_total": int(problem.num_observations),
+                         "image_points_adjusted": int(outcome.problem.num_observations),
+                         "set_aside": int(set_aside), "readmitted": int(readmitted), "excluded": int(rows.size)},
+        "excluded_by_reason": dict(Counter(str(reason[m]) for m in rows)),
+        "excluded": excluded,
+    }
