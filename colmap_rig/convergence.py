@@ -152,18 +152,20 @@ def _subset(scene: Scene, rows: np.ndarray) -> Scene:
                               obs_keypoint=scene.obs_keypoint[rows], obs_xy=scene.obs_xy[rows])
 
 
-def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: Callable):
-    """Adjust ``scene`` under the set-aside / re-admission policy (module docstring).
+def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: Callable, start: State | None = None):
+    """Adjust ``scene`` under the set-aside / re-admission policy (module docstring), from ``start`` (a
+    state of this scene's problems, e.g. the solution of an earlier outlier-rejection round) or the
+    scene's own values (robustly re-triangulated first with ``options.retriangulate``).
 
     build(scene) -> BuiltProblem; adjust(scene, start, built) -> RefineOutcome (``built`` may be None).
     Returns the last adjustment's RefineOutcome with ``report["convergence"]`` (docs/report.md).
     """
     full = build(scene)
     problem = full.problem
-    state = problem.initial_state
+    state = problem.initial_state if start is None else start
     report: dict = {"stages": [], "retriangulated_at_start": None}
     stages = report["stages"]
-    if options.retriangulate:
+    if options.retriangulate and start is None:
         state, report["retriangulated_at_start"] = retriangulate_all(problem, state, options.statistics.alpha)
         stages.append({"stage": "retriangulate_all", **report["retriangulated_at_start"]})
     M = problem.num_observations
@@ -315,3 +317,25 @@ def _summary(problem: Problem, scene: Scene, full, outcome, aside: np.ndarray, r
         "excluded_by_reason": dict(Counter(str(reason[m]) for m in rows)),
         "excluded": excluded,
     }
+
+
+def inconsistent_rays(outcome, points: np.ndarray, alpha: float) -> np.ndarray:
+    """Observation rows of ``outcome.input_scene`` (the input's image points) of the points ``points``
+    (P_k,) that the robust re-triangulation at the solution does not accept: outlier rays left in
+    tracks whose redundancy is too low for the χ² test (e.g. two outliers in a track of four), and the
+    observations of those points left with two rays (nothing can test them)."""
+    problem, state = outcome.problem, outcome.solution.state
+    points = np.intersect1d(points, problem.obs_point)
+    if points.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    bound_px = plausibility_factor(alpha) * max(float(outcome.report["sigma0"]), 1.0) * problem.obs_sigma_px
+    new, ok = retriangulate(problem, state, points, bound_px)
+    trial = state.points.copy()
+    trial[points[ok]] = new[ok]
+    plausible, _ = _plausible(problem, _state_with_points(state, trial), plausibility_factor(alpha),
+                              float(outcome.report["sigma0"]))
+    views = np.bincount(problem.obs_point, minlength=len(state.points))
+    short = points[views[points] < 3]           # two rays left: an outlier along the epipolar line is invisible
+    local = np.isin(problem.obs_point, points[ok])
+    rows = problem.obs_index[(local & ~plausible) | np.isin(problem.obs_point, short)]
+    return rows[rows < len(outcome.input_scene.obs_image)]

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from colmap_rig.config import Mode, RefineOptions
-from colmap_rig.convergence import converge
+from colmap_rig.convergence import converge, inconsistent_rays
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.averaging import AveragingResult, average_rig
 from colmap_rig.georeference import control_report, georeference
@@ -132,25 +132,36 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
     ``max_rejection_rounds`` times); ``statistics.outlier_tests`` adds the tests to the report."""
     stats = options.statistics
     removed: list[dict] = []
+    touched = np.zeros(0, dtype=np.int64)      # points that lost image points to the χ² tests
     for round_ in range(stats.max_rejection_rounds + 1):
         outcome = converge(
             scene, options,
             build=lambda s: build_scene_problem(s, options, source=source, parsed_rig_config=parsed_rig_config),
             adjust=lambda s, start, built: _adjust(s, options, source=source, parsed_rig_config=parsed_rig_config,
-                                                   progress=progress, start=start, built=built))
+                                                   progress=progress, start=start, built=built),
+            start=None if round_ == 0 else outcome.solution.state)
         if stats.reject_outliers is None or round_ == stats.max_rejection_rounds:
             break
         tests = point_tests(outcome, alpha=stats.alpha)
         rows = rejected_observations(outcome, tests, stats.reject_outliers)
         rows = rows[rows < len(scene.obs_image)]   # the input's image points; marks (added after them) stay
-        if rows.size == 0:
-            break
-        chosen = set(rows.tolist())
-        removed += [{"round": round_ + 1, **row} for row in outlier_table(outcome, tests, stats.reject_outliers)
-                    if int(outcome.problem.obs_index[row["observation"]]) in chosen]
+        if rows.size:
+            chosen = set(rows.tolist())
+            removed += [{"round": round_ + 1, **row} for row in outlier_table(outcome, tests, stats.reject_outliers)
+                        if int(outcome.problem.obs_index[row["observation"]]) in chosen]
+            touched = np.concatenate([touched, scene.obs_point[rows]])
+            log.info("round %d: removing %d image points with a test statistic above %g", round_ + 1, rows.size,
+                     stats.reject_outliers)
+        else:       # the χ² tests are done: rays that disagree with the re-triangulated points they thinned go too
+            rows = inconsistent_rays(outcome, np.unique(touched), stats.alpha)
+            touched = np.zeros(0, dtype=np.int64)
+            if rows.size == 0:
+                break
+            removed += [{"round": round_ + 1, "observation": int(r), "reason": "inconsistent with the robustly "
+                         "re-triangulated point"} for r in rows]
+            log.info("round %d: removing %d image points inconsistent with their robustly re-triangulated point",
+                     round_ + 1, rows.size)
         keep = np.setdiff1d(np.arange(len(scene.obs_image)), rows)
-        log.info("round %d: removing %d image points with a test statistic above %g", round_ + 1, rows.size,
-                 stats.reject_outliers)
         scene = scene.with_changes(obs_image=scene.obs_image[keep], obs_point=scene.obs_point[keep],
                                    obs_keypoint=scene.obs_keypoint[keep], obs_xy=scene.obs_xy[keep])
     if stats.outlier_tests or stats.reject_outliers is not None:
