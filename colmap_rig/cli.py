@@ -41,6 +41,9 @@ def _add_adjustment(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-iterations", type=int, help="Levenberg–Marquardt iterations at most (default 100)")
     g.add_argument("--reject-outliers", type=float, metavar="K",
                    help="remove image points whose χ²₂ test statistic exceeds K and re-adjust")
+    g.add_argument("--retriangulate", action="store_true", default=None,
+                   help="triangulate every point robustly from the model's poses first (stale points, or points "
+                        "made with other intrinsics)")
     c = p.add_argument_group("control and navigation (define the datum; the output is in the control frame)")
     c.add_argument("--control-points", type=Path, help="CSV point3D_id|name,x,y,z,sx,sy,sz (σ 0 fixed, empty free)")
     c.add_argument("--check-points", type=Path, help="CSV as --control-points, reported, not used")
@@ -68,7 +71,7 @@ def _options(args: argparse.Namespace):
                       ("statistics.outlier_tests", "outlier_tests"),
                       ("statistics.point_covariances", "point_covariances"), ("control_points", "control_points"),
                       ("check_points", "check_points"), ("marks", "marks"), ("exposure_priors", "exposure_priors"),
-                      ("database", "database")):
+                      ("database", "database"), ("retriangulate", "retriangulate")):
         if hasattr(args, attr):
             overrides[key] = getattr(args, attr)
     if getattr(args, "antenna_lever_arm", None) is not None:

@@ -1,0 +1,128 @@
+"""Convergence from hard starts (issue 10): every seeded start reaches the optimum reached from the
+truth (cost within 1e-6 relative, the same ℓ and redundancy); points behind cameras are set aside,
+re-triangulated and re-admitted; gross outliers end within 1.5× of the clean block's object-space error."""
+
+import numpy as np
+import pytest
+
+from colmap_rig.config import CameraOptions, Mode, RefineOptions, SolverOptions, StatisticsOptions
+from colmap_rig.convergence import BEHIND_AT_START
+from colmap_rig.geometry.similarity import helmert_rms
+from colmap_rig.pipeline import refine_scene
+from colmap_rig.simulate.convergent import PIXEL_SIZE_MM, convergent_network, dslr_camera
+from colmap_rig.simulate.generic import generic_block
+
+SIGMA_PX = 0.5
+
+
+def _rig_block(**perturbation):
+    return generic_block(num_frames_per_rig=12, num_points3D=600, track_length=(4, 8), seed=1, noise_px=SIGMA_PX,
+                         **perturbation)
+
+
+def _from_truth(block, options):
+    """The optimum reached from the true values with the block's own (noisy) observations."""
+    start = block.truth.with_changes(obs_xy=block.observed.obs_xy, cameras=block.observed.cameras)
+    return refine_scene(start, options)
+
+
+def _assert_same_optimum(outcome, optimum):
+    assert outcome.report["termination"]["converged"]
+    assert outcome.problem.counts["observations"] == optimum.problem.counts["observations"]
+    assert outcome.problem.counts["redundancy"] == optimum.problem.counts["redundancy"]
+    final, best = outcome.solution.summary.final_cost, optimum.solution.summary.final_cost
+    assert abs(final - best) <= 1e-6 * best
+
+
+@pytest.mark.parametrize("perturbation", [
+    dict(frame_sigma_deg=1.0), dict(frame_sigma_deg=3.0), dict(frame_sigma_deg=10.0),
+    dict(frame_sigma_m=0.05), dict(frame_sigma_m=0.25), dict(frame_sigma_m=1.0),      # 1 %, 5 %, 20 % of 5
+    dict(relative_sigma_deg=2.0), dict(relative_sigma_deg=10.0),
+], ids=["pose-1deg", "pose-3deg", "pose-10deg", "pose-1pct", "pose-5pct", "pose-20pct", "rig-2deg", "rig-10deg"])
+def test_hard_starts_reach_the_optimum_from_the_truth(perturbation):
+    block = _rig_block(**perturbation)
+    options = RefineOptions(image_sigma_px=SIGMA_PX)
+    outcome = refine_scene(block.observed, options)
+    _assert_same_optimum(outcome, _from_truth(block, options))
+    assert outcome.report["convergence"]["observations"]["excluded"] == 0
+
+
+def _behind_block(fraction: float, seed: int):
+    """The convergent self-calibration block with ``fraction`` of its points mirrored through the centre
+    of one camera that sees them (behind it), poses 5 cm / 0.3° off, nominal intrinsics."""
+    calibration, params = dslr_camera("none")
+    block = convergent_network(calibration=calibration, params=params, seed=seed, noise_px=SIGMA_PX,
+                               pose_sigma_m=0.05, pose_sigma_deg=0.3, start_model="SIMPLE_PINHOLE",
+                               start_focal_sigma=0.03, start_pp_sigma_px=0.0, start_distortion_sigma=0.0)
+    scene = block.observed
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(scene.point_id), max(1, int(fraction * len(scene.point_id))), replace=False)
+    first = np.array([np.flatnonzero(scene.obs_point == p)[0] for p in pick])
+    centre = scene.cam_from_world().target_origin_in_source()[scene.obs_image[first]]
+    points = scene.points_in_world.copy()
+    points[pick] = 2.0 * centre - points[pick]
+    camera = CameraOptions(camera_id=1, model="photogrammetric", pixel_size_mm=PIXEL_SIZE_MM, radial=2,
+                           tangential=0, refine=("focal", "principal_point", "radial"))
+    options = RefineOptions(mode=Mode.UNCONSTRAINED, image_sigma_px=SIGMA_PX, cameras=(camera,))
+    return block, scene.with_changes(points_in_world=points), options
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_points_behind_cameras_are_set_aside_and_readmitted(seed):
+    """Without the policy this block stalls at σ0 ≈ 170 px with c ≈ 2–5 mm (100 iterations); with it
+    every observation comes back and the optimum is the one reached from the truth."""
+    block, scene, options = _behind_block(0.05, seed)
+    outcome = refine_scene(scene, options)
+    conv = outcome.report["convergence"]
+    reasons = {s["reason"] for s in conv["stages"] if s["stage"] == "set_aside"}
+    assert BEHIND_AT_START in reasons
+    assert conv["observations"]["readmitted"] == conv["observations"]["set_aside"] > 0
+    assert conv["observations"]["excluded"] == 0 and conv["excluded"] == []
+    assert conv["observations"]["image_points_adjusted"] == conv["observations"]["image_points_total"]
+    assert [s["stage"] for s in conv["stages"]][:4] == ["set_aside", "set_aside", "adjust", "retriangulate"]
+    _assert_same_optimum(outcome, _from_truth(block, options))
+
+
+def test_retriangulate_recovers_stale_points():
+    """``retriangulate``: points moved far off (stale) and some rays replaced by gross outliers are
+    triangulated robustly from the poses; the block then reaches the optimum."""
+    block = _rig_block()
+    scene = block.observed
+    rng = np.random.default_rng(5)
+    stale = scene.points_in_world + rng.normal(0.0, 0.5, scene.points_in_world.shape)
+    options = RefineOptions(image_sigma_px=SIGMA_PX, retriangulate=True)
+    outcome = refine_scene(scene.with_changes(points_in_world=stale), options)
+    info = outcome.report["convergence"]["retriangulated_at_start"]
+    assert info["triangulated"] == info["points"] == len(scene.point_id)
+    _assert_same_optimum(outcome, _from_truth(block, options))
+
+
+def _adjusted_points_rms(outcome, truth):
+    """Helmert RMS of the points in the final adjustment against the truth."""
+    free = np.zeros(len(truth.point_id), dtype=bool)
+    free[outcome.problem.obs_point] = True
+    return helmert_rms(outcome.scene.points_in_world[free], truth.points_in_world[free])[0]
+
+
+@pytest.fixture(scope="module")
+def clean_rms():
+    block = _rig_block()
+    return _adjusted_points_rms(refine_scene(block.observed, RefineOptions(image_sigma_px=SIGMA_PX)), block.truth)
+
+
+@pytest.mark.parametrize("fraction", [0.05, 0.10, 0.20])
+def test_gross_outliers_end_near_the_clean_block(fraction, clean_rms):
+    """A fraction of the image points moved by 10–60 px; Huber, χ² rejection rounds, then the rays that
+    disagree with their robustly re-triangulated points: within 1.5× of the clean block's error."""
+    block = _rig_block()
+    scene = block.observed
+    rng = np.random.default_rng(7)
+    bad = rng.choice(len(scene.obs_image), int(fraction * len(scene.obs_image)), replace=False)
+    angle, size = rng.uniform(0, 2 * np.pi, len(bad)), rng.uniform(10, 60, len(bad))
+    xy = scene.obs_xy.copy()
+    xy[bad] += np.column_stack([np.cos(angle), np.sin(angle)]) * size[:, None]
+    options = RefineOptions(image_sigma_px=SIGMA_PX, solver=SolverOptions(loss="huber", loss_scale_px=1.0),
+                            statistics=StatisticsOptions(reject_outliers=13.8, max_rejection_rounds=10))
+    outcome = refine_scene(scene.with_changes(obs_xy=xy), options)
+    assert outcome.report["termination"]["converged"]
+    assert _adjusted_points_rms(outcome, block.truth) <= 1.5 * clean_rms
