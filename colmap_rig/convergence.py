@@ -146,7 +146,7 @@ def runaway_points(problem: Problem, state: State, in_cost: np.ndarray) -> np.nd
     return seen & (far | flat)
 
 
-def _subset(scene: Scene, rows: np.ndarray) -> Scene:
+def subset_observations(scene: Scene, rows: np.ndarray) -> Scene:
     """``scene`` with only the observation rows ``rows``."""
     return scene.with_changes(obs_image=scene.obs_image[rows], obs_point=scene.obs_point[rows],
                               obs_keypoint=scene.obs_keypoint[rows], obs_xy=scene.obs_xy[rows])
@@ -189,7 +189,7 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
         nonlocal outcome, state, iterations, rounds
         rounds += 1
         keep = np.setdiff1d(np.arange(len(scene.obs_image)), problem.obs_index[aside])
-        outcome = adjust(scene, state, full) if not aside.any() else adjust(_subset(scene, keep), state, None)
+        outcome = adjust(scene, state, full) if not aside.any() else adjust(subset_observations(scene, keep), state, None)
         state = outcome.solution.state
         summary = outcome.solution.summary
         iterations += summary.iterations
@@ -244,6 +244,27 @@ def _plausible(problem: Problem, state: State, factor: float, sigma0: float) -> 
     return ok, norm * problem.obs_sigma_px
 
 
+def best_positions(problem: Problem, state: State, points: np.ndarray, factor: float, sigma0: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Re-triangulate ``points`` (K,) robustly from all their observations in ``problem`` (inlier bound
+    ``factor``·max(σ0, 1)·σ) and keep, per point, the position — as in ``state`` or re-triangulated —
+    under which more of its observations are plausible. Returns all points (P, 3), plausible (M,) bool
+    under them, ok (K,) (triangulated) and the points moved (indices)."""
+    bound_px = factor * max(sigma0, 1.0) * problem.obs_sigma_px
+    new, ok = retriangulate(problem, state, points, bound_px) if points.size else \
+        (np.zeros((0, 3)), np.zeros(0, dtype=bool))
+    trial = state.points.copy()
+    trial[points[ok]] = new[ok]
+    now, _ = _plausible(problem, state, factor, sigma0)
+    then, _ = _plausible(problem, _state_with_points(state, trial), factor, sigma0)
+    P = len(state.points)
+    better = np.bincount(problem.obs_point[then], minlength=P) > np.bincount(problem.obs_point[now], minlength=P)
+    moved = points[ok & better[points]]
+    out = state.points.copy()
+    out[moved] = trial[moved]
+    return out, np.where(np.isin(problem.obs_point, moved), then, now), ok, moved
+
+
 def _readmission(problem: Problem, outcome, aside: np.ndarray, reason: np.ndarray, factor: float,
                  ever_readmitted: np.ndarray, round_: int, stages: list) -> _Readmission:
     """Re-triangulate the points with set-aside observations; the rows that may come back and the points."""
@@ -252,18 +273,7 @@ def _readmission(problem: Problem, outcome, aside: np.ndarray, reason: np.ndarra
     candidates = aside & (reason != RAN_AWAY_AGAIN)
     points_aside = np.unique(problem.obs_point[candidates])
     bound_px = factor * max(sigma0, 1.0) * problem.obs_sigma_px
-    new, ok = retriangulate(problem, state, points_aside, bound_px) if points_aside.size else \
-        (np.zeros((0, 3)), np.zeros(0, dtype=bool))
-    trial = state.points.copy()
-    trial[points_aside[ok]] = new[ok]
-    now, _ = _plausible(problem, state, factor, sigma0)
-    then, _ = _plausible(problem, _state_with_points(state, trial), factor, sigma0)
-    P = len(state.points)
-    better = np.bincount(problem.obs_point[then], minlength=P) > np.bincount(problem.obs_point[now], minlength=P)
-    moved = points_aside[ok & better[points_aside]]
-    points = state.points.copy()
-    points[moved] = trial[moved]
-    plausible = np.where(np.isin(problem.obs_point, moved), then, now)
+    points, plausible, ok, moved = best_positions(problem, state, points_aside, factor, sigma0)
     rows = np.flatnonzero(candidates & plausible)
     stages.append({"stage": "retriangulate", "round": round_, "points": int(points_aside.size),
                    "triangulated": int(np.count_nonzero(ok)), "moved": int(moved.size),
@@ -319,23 +329,40 @@ def _summary(problem: Problem, scene: Scene, full, outcome, aside: np.ndarray, r
     }
 
 
-def inconsistent_rays(outcome, points: np.ndarray, alpha: float) -> np.ndarray:
-    """Observation rows of ``outcome.input_scene`` (the input's image points) of the points ``points``
-    (P_k,) that the robust re-triangulation at the solution does not accept: outlier rays left in
-    tracks whose redundancy is too low for the χ² test (e.g. two outliers in a track of four), and the
-    observations of those points left with two rays (nothing can test them)."""
+def inconsistent_rays(outcome, thinned: np.ndarray, alpha: float) -> np.ndarray:
+    """Observation rows of ``outcome.input_scene`` (the input's image points) that the robust
+    re-triangulation of their point at the solution does not accept — outlier rays left in tracks whose
+    redundancy is too low for the χ² test (e.g. two outliers in a track of four) — and those of the
+    points ``thinned`` (indices) by the tests down to rays from two exposures (nothing can test an error
+    along the epipolar line there: measured, one such point of a 600-point block doubled its Helmert RMS)."""
     problem, state = outcome.problem, outcome.solution.state
-    points = np.intersect1d(points, problem.obs_point)
-    if points.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    bound_px = plausibility_factor(alpha) * max(float(outcome.report["sigma0"]), 1.0) * problem.obs_sigma_px
-    new, ok = retriangulate(problem, state, points, bound_px)
+    points = np.unique(problem.obs_point)
+    factor, sigma0 = plausibility_factor(alpha), float(outcome.report["sigma0"])
+    new, ok = retriangulate(problem, state, points, factor * max(sigma0, 1.0) * problem.obs_sigma_px)
     trial = state.points.copy()
     trial[points[ok]] = new[ok]
-    plausible, _ = _plausible(problem, _state_with_points(state, trial), plausibility_factor(alpha),
-                              float(outcome.report["sigma0"]))
-    views = np.bincount(problem.obs_point, minlength=len(state.points))
-    short = points[views[points] < 3]           # two rays left: an outlier along the epipolar line is invisible
+    plausible, _ = _plausible(problem, _state_with_points(state, trial), factor, sigma0)
+    pairs = np.unique(problem.obs_point * (int(problem.obs_frame.max()) + 1) + problem.obs_frame)
+    exposures = np.bincount(pairs // (int(problem.obs_frame.max()) + 1), minlength=len(state.points))
+    thinned = np.intersect1d(thinned, points)
+    short = thinned[exposures[thinned] < 3]     # rays from two exposures: an error along the epipolar line is invisible
     local = np.isin(problem.obs_point, points[ok])
     rows = problem.obs_index[(local & ~plausible) | np.isin(problem.obs_point, short)]
     return rows[rows < len(outcome.input_scene.obs_image)]
+
+
+def false_alarms(outcome, problem: Problem, removed_rows: np.ndarray, alpha: float) -> tuple[np.ndarray, State]:
+    """Rows (of the scene ``problem`` was built on, which holds every row of ``outcome``'s scene and the
+    ``removed_rows``) removed by the outlier tests that are plausible at ``outcome``'s solution: in
+    front, ‖v‖/σ ≤ √χ²₂(1 − α)·max(σ̂0, 1) at the adjusted or the robustly re-triangulated point
+    (``best_positions``: a weak point moves when it loses a ray), and their point kept by ≥ 2 other image
+    points. At α = 0.001 a few in a thousand good image points fail a test in
+    some round; each one lost weakens its point (measured: one point of a 600-point block, left with
+    rays from two exposures, tripled the block's Helmert RMS)."""
+    state = outcome.solution.state
+    factor = plausibility_factor(alpha)
+    points = np.unique(problem.obs_point[np.isin(problem.obs_index, removed_rows)])
+    positions, plausible, _, _ = best_positions(problem, state, points, factor, float(outcome.report["sigma0"]))
+    support = np.bincount(outcome.problem.obs_point, minlength=len(state.points))
+    rows = np.flatnonzero(np.isin(problem.obs_index, removed_rows) & plausible & (support[problem.obs_point] >= 2))
+    return np.sort(problem.obs_index[rows]), _state_with_points(state, positions)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from colmap_rig.config import Mode, RefineOptions
-from colmap_rig.convergence import converge, inconsistent_rays
+from colmap_rig.convergence import converge, false_alarms, inconsistent_rays, subset_observations
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.averaging import AveragingResult, average_rig
 from colmap_rig.georeference import control_report, georeference
@@ -133,40 +133,65 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
     stats = options.statistics
     removed: list[dict] = []
     touched = np.zeros(0, dtype=np.int64)      # points that lost image points to the χ² tests
-    for round_ in range(stats.max_rejection_rounds + 1):
-        outcome = converge(
-            scene, options,
+    given = scene
+    kept = np.arange(len(scene.obs_image))     # rows of ``given`` still in the adjustment
+    tested_out = np.zeros(0, dtype=np.int64)   # rows of ``given`` removed by the tests
+
+    def adjust_kept(start):
+        return converge(
+            given if len(kept) == len(given.obs_image) else subset_observations(given, kept), options,
             build=lambda s: build_scene_problem(s, options, source=source, parsed_rig_config=parsed_rig_config),
             adjust=lambda s, start, built: _adjust(s, options, source=source, parsed_rig_config=parsed_rig_config,
                                                    progress=progress, start=start, built=built),
-            start=None if round_ == 0 else outcome.solution.state)
-        if stats.reject_outliers is None or round_ == stats.max_rejection_rounds:
-            break
-        tests = point_tests(outcome, alpha=stats.alpha)
-        rows = rejected_observations(outcome, tests, stats.reject_outliers)
-        rows = rows[rows < len(scene.obs_image)]   # the input's image points; marks (added after them) stay
-        if rows.size:
-            chosen = set(rows.tolist())
-            removed += [{"round": round_ + 1, **row} for row in outlier_table(outcome, tests, stats.reject_outliers)
-                        if int(outcome.problem.obs_index[row["observation"]]) in chosen]
-            touched = np.concatenate([touched, scene.obs_point[rows]])
-            log.info("round %d: removing %d image points with a test statistic above %g", round_ + 1, rows.size,
-                     stats.reject_outliers)
-        else:       # the χ² tests are done: rays that disagree with the re-triangulated points they thinned go too
-            rows = inconsistent_rays(outcome, np.unique(touched), stats.alpha)
-            touched = np.zeros(0, dtype=np.int64)
-            if rows.size == 0:
-                break
-            removed += [{"round": round_ + 1, "observation": int(r), "reason": "inconsistent with the robustly "
-                         "re-triangulated point"} for r in rows]
-            log.info("round %d: removing %d image points inconsistent with their robustly re-triangulated point",
-                     round_ + 1, rows.size)
-        keep = np.setdiff1d(np.arange(len(scene.obs_image)), rows)
-        scene = scene.with_changes(obs_image=scene.obs_image[keep], obs_point=scene.obs_point[keep],
-                                   obs_keypoint=scene.obs_keypoint[keep], obs_xy=scene.obs_xy[keep])
+            start=start)
+
+    def rejection_rounds(outcome, first: int):
+        """χ² rounds, then the rays inconsistent with their re-triangulated points, until neither removes any."""
+        nonlocal kept, tested_out, touched, removed
+        for round_ in range(first, first + stats.max_rejection_rounds):
+            scene = outcome.input_scene
+            tests = point_tests(outcome, alpha=stats.alpha)
+            rows = rejected_observations(outcome, tests, stats.reject_outliers)
+            rows = rows[rows < len(scene.obs_image)]   # the input's image points; marks (added after them) stay
+            if rows.size:
+                chosen = set(rows.tolist())
+                removed += [{"round": round_ + 1, **row} for row in outlier_table(outcome, tests, stats.reject_outliers)
+                            if int(outcome.problem.obs_index[row["observation"]]) in chosen]
+                touched = np.concatenate([touched, scene.obs_point[rows]])
+                log.info("round %d: removing %d image points with a test statistic above %g", round_ + 1, rows.size,
+                         stats.reject_outliers)
+            else:       # the χ² tests are done: rays that disagree with their robustly re-triangulated points go
+                rows = inconsistent_rays(outcome, np.unique(touched), stats.alpha)
+                touched = np.zeros(0, dtype=np.int64)
+                if rows.size == 0:
+                    break
+                removed += [{"round": round_ + 1, "observation": int(r), "reason": "inconsistent with the robustly "
+                             "re-triangulated point"} for r in rows]
+                log.info("round %d: removing %d image points inconsistent with their robustly re-triangulated point",
+                         round_ + 1, rows.size)
+            tested_out = np.concatenate([tested_out, kept[rows]])
+            kept = np.delete(kept, rows)
+            outcome = adjust_kept(outcome.solution.state)
+        return outcome, round_ + 1
+
+    outcome = adjust_kept(None)
+    if stats.reject_outliers is not None:
+        outcome, rounds = rejection_rounds(outcome, 0)
+        if tested_out.size:    # false alarms: removed by a test, plausible at the solution without them
+            back, start = false_alarms(outcome, build_scene_problem(given, options, source=source,
+                                                                    parsed_rig_config=parsed_rig_config).problem,
+                                       tested_out, stats.alpha)
+            if back.size:      # once: what the rounds then remove again stays out
+                log.info("re-admitting %d image points removed by the tests and plausible at the solution", back.size)
+                kept = np.union1d(kept, back)
+                readmitted = [{"input_row": int(r), "image_name": given.image_name[int(given.obs_image[r])],
+                               "point_id": int(given.point_id[int(given.obs_point[r])])} for r in back]
+                outcome, _ = rejection_rounds(adjust_kept(start), rounds)
+                outcome.report["outliers_readmitted"] = readmitted
     if stats.outlier_tests or stats.reject_outliers is not None:
         outcome.report["outliers"] = outlier_report(outcome, alpha=stats.alpha, threshold=stats.reject_outliers)
         outcome.report["outliers"]["removed"] = removed
+        outcome.report["outliers"]["readmitted"] = outcome.report.pop("outliers_readmitted", [])
     if stats.point_covariances:
         outcome.report["points"], _ = point_precision_report(outcome)
     return outcome

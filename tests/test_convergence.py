@@ -16,7 +16,7 @@ SIGMA_PX = 0.5
 
 
 def _rig_block(**perturbation):
-    return generic_block(num_frames_per_rig=12, num_points3D=600, track_length=(4, 8), seed=1, noise_px=SIGMA_PX,
+    return generic_block(num_frames_per_rig=12, num_points3D=600, track_length=(5, 10), seed=1, noise_px=SIGMA_PX,
                          **perturbation)
 
 

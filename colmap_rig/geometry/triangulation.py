@@ -104,7 +104,7 @@ def triangulate_robust(cam_from_world: Rigid, rays: np.ndarray, track: np.ndarra
                        seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Triangulation robust to outlier rays: per point, every pair of its rays (at most ``max_pairs``
     drawn at random, seeded) with an intersection angle > ``min_angle_deg`` proposes the midpoint of
-    the two rays; the proposal with the lowest truncated cost Σ min(e², max_angle²) over the point's
+    the two rays, and the least-squares point of all its rays is one more proposal; the proposal with the lowest truncated cost Σ min(e², max_angle²) over the point's
     rays wins (MSAC), and the point is the least-squares intersection of the rays within
     ``max_angle`` of it (twice: inliers re-selected about the refined point).
 
@@ -138,19 +138,24 @@ def triangulate_robust(cam_from_world: Rigid, rays: np.ndarray, track: np.ndarra
     s = (cos_ab * wb - wa) / denom
     t = (wb - cos_ab * wa) / denom
     proposal = 0.5 * (centres[a] + s[:, None] * d[a] + centres[b] + t[:, None] * d[b])   # (K, 3)
+    # and the least-squares point of all the rays (wins where every ray is an inlier: pairs of rays of one
+    # exposure can fit each other better than all of them fit any pair's midpoint)
+    has_pair = np.bincount(track[a], minlength=num_points) > 0
+    every = np.flatnonzero(has_pair)
+    proposal = np.concatenate([proposal, _least_squares_points(d, centres, track, num_points, has_pair)[every]])
+    k_point = np.concatenate([track[a], every])                          # (K,) point of each proposal
     # score each proposal on every ray of its point: rows (proposal, ray)
     counts = np.bincount(track, minlength=num_points)
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    k_point = track[a]
     n_rows = counts[k_point]
-    k_of_row = np.repeat(np.arange(len(a)), n_rows)
+    k_of_row = np.repeat(np.arange(len(proposal)), n_rows)
     ray_of_row = order[np.repeat(first[k_point], n_rows) + np.arange(int(n_rows.sum()))
                        - np.repeat(np.cumsum(n_rows) - n_rows, n_rows)]
     e = _ray_angles(proposal[k_of_row], d[ray_of_row], centres[ray_of_row])
     bound = max_angle[ray_of_row]
-    score = np.bincount(k_of_row, weights=np.minimum(e, bound) ** 2 / bound ** 2, minlength=len(a))
+    score = np.bincount(k_of_row, weights=np.minimum(e, bound) ** 2 / bound ** 2, minlength=len(proposal))
     best = np.full(num_points, -1)
-    if len(a):
+    if len(proposal):
         by_score = np.lexsort((score, k_point))
         is_first = np.r_[True, k_point[by_score][1:] != k_point[by_score][:-1]]
         best[k_point[by_score][is_first]] = by_score[is_first]

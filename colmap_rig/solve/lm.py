@@ -15,11 +15,13 @@ too slowly: the street and Maltese benchmarks took 8 iterations with 1/3, 5 with
 
 A trial that makes an observation newly fail the cheirality test (point behind its camera) is
 rejected like a cost increase. Robust losses enter as IRLS weights recomputed at every
-linearisation.
+linearisation, with the loss' own curvature for points whose observations are mostly beyond the loss
+scale (``_robust_model``); the statistics at the solution use the plain IRLS normal equations.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -40,6 +42,7 @@ logger = logging.getLogger(__name__)
 _GAUSS_NEWTON_LAMBDA = 1e-9   # damping at which a step counts as Gauss–Newton
 _MIN_LAMBDA = 1e-12
 _LAMBDA_DECREASE_FLOOR = 0.1   # λ shrinks at most 10× per accepted step
+_OUTER_SHARE = 0.5             # points with this share of observations beyond the loss scale: second-order model
 
 
 class Problem(Protocol):
@@ -96,6 +99,36 @@ class _Clock:
             return fn(*args, **kwargs)
         finally:
             self.totals[stage] += time.perf_counter() - t
+
+
+def _robust_model(lin: Linearization, weights: np.ndarray, loss: RobustLoss) -> Linearization:
+    """``lin`` with the loss' own curvature for the observations of points whose observations are mostly
+    beyond the loss scale: their residual and Jacobians transformed, J ← (I − γ r̂r̂ᵀ)J, r ← r / (1 − γ),
+    (1 − γ)² = 1 − β (β = ``loss.radial_curvature``), so that JᵀwJ = Jᵀw(I − β r̂r̂ᵀ)J while the gradient
+    Jᵀw r is unchanged. Such a point's IRLS model is far too curved along its residuals (Huber is linear
+    in ‖r‖ there) and IRLS moves it by a fixed fraction per iteration (measured: gain ratio 2.000, the
+    cost lowered by ~1e-8 relative per iteration, 100 iterations without converging); points with
+    mostly inlying observations keep the IRLS model, which majorises the loss and steps safely."""
+    beta = loss.radial_curvature(lin.residual)
+    outer = beta > 0
+    if not outer.any():
+        return lin
+    P = len(lin.point_free)
+    share = np.bincount(lin.obs_point, weights=outer, minlength=P) / np.maximum(
+        np.bincount(lin.obs_point, minlength=P), 1)
+    beta = np.where(share[lin.obs_point] >= _OUTER_SHARE, beta, 0.0)
+    if not np.any(beta > 0):
+        return lin
+    gamma = 1.0 - np.sqrt(1.0 - beta)
+    norm = np.linalg.norm(lin.residual, axis=1)
+    r_hat = lin.residual / np.where(norm > 0, norm, 1.0)[:, None]
+
+    def project(J: np.ndarray) -> np.ndarray:
+        return J - (gamma[:, None] * r_hat)[:, :, None] * np.einsum("mi,mik->mk", r_hat, J)[:, None, :]
+
+    blocks = tuple(dataclasses.replace(b, jacobian=project(b.jacobian)) for b in lin.camera_blocks)
+    return dataclasses.replace(lin, residual=lin.residual / (1.0 - gamma)[:, None],
+                               point_jacobian=project(lin.point_jacobian), camera_blocks=blocks)
 
 
 def _step(system: ReducedSystem, lam: float, sparse: bool, clock: _Clock) -> _Step | None:
@@ -159,7 +192,9 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         raise ValueError(f"{problem.obs_sigma_px.shape=} but the linearization has {lin.residual.shape[0]} observations")
     structure = clock("schur", SchurStructure, lin)
     cost, weights = cost_of(lin.residual, lin.all_prior_residual)
-    system = clock("schur", ReducedSystem, structure, lin, weights, options.min_diagonal)
+    model = _robust_model(lin, weights, loss)
+    system_is_robust_model = model is not lin
+    system = clock("schur", ReducedSystem, structure, model, weights, options.min_diagonal)
     front = clock("evaluate", problem.cheirality, state)
     kind = choose_solver(lin.num_columns, options.dense_max_unknowns)
     sparse = kind is LinearSolver.SPARSE
@@ -249,7 +284,10 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
             lin = system = step = None      # not needed any more: freed before their successors are built
             lin = clock("linearize", problem.linearize, state)
             _, weights = cost_of(lin.residual, lin.all_prior_residual)
-            system = clock("schur", ReducedSystem, structure, lin, weights, options.min_diagonal)
+            model = _robust_model(lin, weights, loss)
+            system_is_robust_model = model is not lin
+            system = clock("schur", ReducedSystem, structure, model, weights, options.min_diagonal)
+            model = None
             record(True, change, step_norm, note + f"rho {rho:.3f}")
         else:
             rejected += 1
@@ -258,6 +296,10 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
             record(False, change, step_norm, note + ("rejected: cost not finite" if not np.isfinite(new_cost)
                                                      else f"rejected: rho {rho:.3f}"))
 
+    if system is not None and system_is_robust_model:     # statistics use the IRLS normal equations
+        final_step = None
+        system = clock("schur", ReducedSystem, structure, lin, cost_of(lin.residual, lin.all_prior_residual)[1],
+                       options.min_diagonal)
     if final_step is not None and final_step.reduced is not None:       # the undamped system is at hand
         reduced, factorization = final_step.reduced, final_step.factorization
     else:

@@ -19,6 +19,10 @@ import numpy as np
 
 from colmap_rig.config import Loss
 
+# the largest fraction of the IRLS curvature along r̂ that the second-order model removes (< 1: positive
+# definite; the transformed residual grows as 1/√(1 − β), 10× at 0.99)
+MAX_RADIAL_CORRECTION = 0.99
+
 
 @dataclass(frozen=True)
 class RobustLoss:
@@ -60,6 +64,23 @@ class RobustLoss:
             root = np.sqrt(1.0 + s / a2)
             return 2.0 * s / (root + 1.0), 1.0 / root         # 2a²(root − 1) without cancellation
         raise ValueError(f"unknown loss {self.kind!r}")
+
+    def radial_curvature(self, residual: np.ndarray) -> np.ndarray:
+        """(M,) β = clip(−2sρ''(s)/ρ'(s), 0, ``MAX_RADIAL_CORRECTION``) of whitened residuals (M, 2): the
+        fraction of the IRLS curvature ρ'·JᵀJ that the loss does not have along the residual's direction
+        (the Gauss–Newton Hessian of ½ρ(‖r‖²) is Jᵀρ'(I − β r̂r̂ᵀ)J, Triggs et al. 2000 §4.3; Huber
+        beyond its scale: β = 1, linear in ‖r‖), clipped below 1 to keep the model positive definite."""
+        residual = np.asarray(residual, dtype=np.float64)
+        u = np.einsum("mi,mi->m", residual, residual) / (self.scale * self.scale)
+        if self.kind is Loss.HUBER:
+            beta = np.where(u > 1.0, 1.0, 0.0)
+        elif self.kind is Loss.CAUCHY:
+            beta = 2.0 * u / (1.0 + u)
+        elif self.kind is Loss.SOFT_L1:
+            beta = u / (1.0 + u)
+        else:
+            beta = np.zeros_like(u)
+        return np.minimum(beta, MAX_RADIAL_CORRECTION)
 
     def cost_and_weights(self, residual: np.ndarray) -> tuple[float, np.ndarray]:
         """½Σρ(‖r_m‖²) and the IRLS weights ρ'(‖r_m‖²) ``(M,)`` of whitened residuals ``(M, 2)``."""

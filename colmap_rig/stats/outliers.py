@@ -25,6 +25,12 @@ Test per observation: T_m = v_mᵀ (σ0² R_m)⁻¹ v_m, v_m = √w_m r_m, χ²�
 variant, σ0 the report's a-posteriori figure: the studentised one, approximately χ²₂). An observation
 whose R_m is near singular (min eigenvalue < ``min_redundancy``, e.g. a point seen twice) cannot be
 tested and is reported untestable.
+
+Under a robust loss the tests are those of the re-weighted solution: R_m from the IRLS-weighted J (an
+outlier, down-weighted, barely moves the solution: R_m ≈ I), the *unweighted* residual v_m = r_m (√w_m
+would shrink a 40 px blunder under Huber to √(40 px · scale)), and σ0 robust: √(median T_m(σ0 = 1) /
+median χ²₂), which the outliers do not inflate (measured: with 20 % of the image points 10–60 px off,
+the IRLS-weighted statistics with the a-posteriori σ0 flagged 2 of 704).
 """
 
 from __future__ import annotations
@@ -39,6 +45,7 @@ import scipy.stats
 from colmap_rig.problem.problem import Problem
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult
+from colmap_rig.config import Loss
 from colmap_rig.solve.loss import RobustLoss
 from colmap_rig.solve.schur import symmetric_inverse_3x3
 
@@ -289,7 +296,8 @@ def point_tests(outcome: Adjusted, *, alpha: float = 0.001, min_redundancy: floa
     lin = outcome.solution.linearization
     if R.shape[0] != lin.residual.shape[0]:
         raise ValueError(f"{R.shape=} but expected ({lin.residual.shape[0]},2,2)")
-    v = np.sqrt(observation_weights(outcome))[:, None] * lin.residual               # (M,2)
+    robust = outcome.solution.summary.loss is not Loss.TRIVIAL
+    v = lin.residual if robust else np.sqrt(observation_weights(outcome))[:, None] * lin.residual   # (M,2)
     finite = np.all(np.isfinite(R), axis=(1, 2))
     Rf = np.where(finite[:, None, None], R, np.eye(2))
     eig = np.linalg.eigvalsh(Rf)[:, 0]
@@ -301,6 +309,8 @@ def point_tests(outcome: Adjusted, *, alpha: float = 0.001, min_redundancy: floa
     quad = np.where(testable, quad, np.nan)
     s0 = outcome.report.get("sigma0")
     sigma0 = float("nan") if s0 is None else float(s0)
+    if robust and np.any(testable):       # outliers must not inflate the σ0 that studentises them
+        sigma0 = float(np.sqrt(np.median(quad[testable]) / scipy.stats.chi2.ppf(0.5, 2)))
     threshold = float(scipy.stats.chi2.ppf(1.0 - alpha, 2))
     stat = quad / sigma0 ** 2
     with np.errstate(invalid="ignore"):
@@ -367,9 +377,10 @@ def outlier_report(outcome: Adjusted, *, alpha: float = 0.001, threshold: float 
     rows = outlier_table(outcome, tests, thr)
     image = float(np.nansum(np.trace(R, axis1=1, axis2=2)))
     return {
-        "definition": "T = v^T (sigma0^2 R)^-1 v per image point (v whitened, IRLS-weighted residual; "
-                      "R = I - J_m N^-1 J_m^T), chi-square with 2 dof under H0; untestable: min eigenvalue of R "
-                      f"< {tests['min_redundancy']:g}",
+        "definition": "T = v^T (sigma0^2 R)^-1 v per image point (v whitened residual, IRLS-weighted under the "
+                      "trivial loss, unweighted under a robust loss with sigma0 = sqrt(median T(sigma0=1) / median "
+                      "chi2_2); R = I - J_m N^-1 J_m^T of the weighted solution), chi-square with 2 dof under H0; "
+                      f"untestable: min eigenvalue of R < {tests['min_redundancy']:g}",
         "alpha": tests["alpha"], "threshold": thr, "sigma0": tests["sigma0"],
         "num_observations": int(R.shape[0]), "num_testable": int(np.count_nonzero(tests["testable"])),
         "num_flagged": len(rows), "num_flagged_apriori": int(np.count_nonzero(tests["flagged_apriori"])),
