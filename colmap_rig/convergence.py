@@ -228,6 +228,7 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
     _final_reasons(problem, state, outcome, aside, reason, factor)
     report.update(_summary(problem, scene, full, outcome, aside, reason, stages, iterations, factor))
     outcome.report["convergence"] = report
+    outcome.report.setdefault("behind_camera", {})["initial"] = int(problem.initial_behind_camera)   # the input's
     return outcome
 
 

@@ -9,6 +9,9 @@ from colmap_rig.config import CameraOptions, Mode, RefineOptions, SolverOptions,
 from colmap_rig.convergence import BEHIND_AT_START
 from colmap_rig.geometry.similarity import helmert_rms
 from colmap_rig.pipeline import refine_scene
+from colmap_rig.report.figure_data import figure_data
+from colmap_rig.report.html import render_report_html
+from colmap_rig.report.summary import refine_summary
 from colmap_rig.simulate.convergent import PIXEL_SIZE_MM, convergent_network, dslr_camera
 from colmap_rig.simulate.generic import generic_block
 
@@ -80,7 +83,13 @@ def test_points_behind_cameras_are_set_aside_and_readmitted(seed):
     assert conv["observations"]["excluded"] == 0 and conv["excluded"] == []
     assert conv["observations"]["image_points_adjusted"] == conv["observations"]["image_points_total"]
     assert [s["stage"] for s in conv["stages"]][:4] == ["set_aside", "set_aside", "adjust", "retriangulate"]
+    assert outcome.report["behind_camera"] == {"initial": conv["stages"][0]["observations"], "final": 0}
     _assert_same_optimum(outcome, _from_truth(block, options))
+    text = refine_summary(outcome.report)
+    assert f"convergence: {conv['observations']['set_aside']} image points set aside" in text
+    assert "behind_camera_at_start" in text
+    page = render_report_html(outcome.report, figure_data(outcome))
+    assert 'id="convergence"' in page and "re-admitted" in page
 
 
 def test_retriangulate_recovers_stale_points():
@@ -95,6 +104,23 @@ def test_retriangulate_recovers_stale_points():
     info = outcome.report["convergence"]["retriangulated_at_start"]
     assert info["triangulated"] == info["points"] == len(scene.point_id)
     _assert_same_optimum(outcome, _from_truth(block, options))
+
+
+def test_huber_irls_converges_on_outliers():
+    """From the truth, 10 % of the image points 10–60 px off, Huber at 1 px and no rejection: IRLS alone
+    crawled (gain ratio 2.000, 100 iterations, ~1e-8 relative per iteration); with the second-order
+    model for points mostly beyond the scale it converges."""
+    block = _rig_block()
+    rng = np.random.default_rng(7)
+    scene = block.truth.with_changes(obs_xy=block.observed.obs_xy)
+    bad = rng.choice(len(scene.obs_image), len(scene.obs_image) // 10, replace=False)
+    xy = scene.obs_xy.copy()
+    angle = rng.uniform(0, 2 * np.pi, len(bad))
+    xy[bad] += np.column_stack([np.cos(angle), np.sin(angle)]) * rng.uniform(10, 60, len(bad))[:, None]
+    options = RefineOptions(image_sigma_px=SIGMA_PX, solver=SolverOptions(loss="huber", loss_scale_px=1.0))
+    outcome = refine_scene(scene.with_changes(obs_xy=xy), options)
+    assert outcome.report["termination"]["converged"]
+    assert outcome.report["iterations"] < 100
 
 
 def _adjusted_points_rms(outcome, truth):

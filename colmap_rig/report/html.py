@@ -99,6 +99,10 @@ def _warnings(report: dict) -> list[str]:
     t = report["termination"]
     if not t["converged"]:
         out.append(f"The solver did not converge ({t['status']}): {t['message']}")
+    excluded = ((report.get("convergence") or {}).get("observations") or {}).get("excluded")
+    if excluded:
+        out.append(f"{excluded} image points were set aside (behind a camera or a runaway point) and could not be "
+                   "re-admitted: they are not in the adjustment (see Convergence).")
     bc = report.get("behind_camera", {})
     if bc.get("initial") or bc.get("final"):
         out.append(f"Observations with their point behind the camera: {bc.get('initial')} at the start, "
@@ -226,6 +230,37 @@ def _outliers(report: dict) -> str:
         parts += ["<h3>Removed</h3>", _table(header, rows(out["removed"][:200]))]
     parts += ["<h3>Largest statistics above the threshold (after the adjustment)</h3>",
               _table(header, rows(out["rows"])) if out["rows"] else '<p class="note">none</p>']
+    return "".join(parts)
+
+
+def _convergence(report: dict) -> str:
+    """The set-aside / re-admission section (empty when nothing was set aside or re-triangulated)."""
+    conv = report.get("convergence") or {}
+    obs = conv.get("observations") or {}
+    start = conv.get("retriangulated_at_start")
+    if not obs.get("set_aside") and not start:
+        return ""
+    parts = ['<h2 id="convergence">Convergence: set aside, re-triangulated, re-admitted</h2>',
+             f'<p class="note">{_e(conv["policy"])}</p>',
+             _kv([("image points: total · in the final adjustment",
+                   _e(f"{obs['image_points_total']} · {obs['image_points_adjusted']}"), None),
+                  ("set aside · re-admitted · excluded",
+                   _e(f"{obs['set_aside']} · {obs['readmitted']} · {obs['excluded']}"), None),
+                  ("adjustments · iterations in all", _e(f"{conv['adjustments']} · {conv['iterations_total']}"), None)]
+                 + ([("re-triangulated at the start", _e(f"{start['triangulated']} of {start['points']} points, inlier "
+                                                         f"bound {start['inlier_bound_px']:.3g} px"), None)]
+                    if start else []))]
+    rows = []
+    for st in conv.get("stages") or []:
+        what = ", ".join(f"{k} {_fmt(v) if isinstance(v, float) else v}" for k, v in st.items()
+                         if k not in ("stage", "round"))
+        rows.append([(_e(st.get("round", "")), True), (_e(st["stage"]), False), (_e(what), False)])
+    parts.append(_table(["round", "stage", "what"], rows))
+    if conv.get("excluded"):
+        parts += ["<h3>Finally excluded</h3>", _table(
+            ["image", "point", "reason", "residual [px]"],
+            [[(_e(x["image"]), False), (_e(x["point3D_id"]), True), (_e(x["reason"]), False),
+              (_e(_fmt(x["residual_px"], ".4g")), True)] for x in conv["excluded"][:200]])]
     return "".join(parts)
 
 
@@ -590,6 +625,7 @@ def render_report_html(report: dict, data: FigureData, *, title: str | None = No
         _cameras(report),
         _control(report),
         _point_precision(report),
+        _convergence(report),
         _outliers(report),
         _compare(report),
         '<h2 id="figures">Figures</h2>', figs,

@@ -78,12 +78,15 @@ def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
     bc = report.get("behind_camera", {})
     if bc.get("initial") or bc.get("final"):
         lines.append(f"observations behind their camera: {bc['initial']} at start, {bc['final']} at the end")
+    lines += convergence_lines(report.get("convergence") or {})
     out = report.get("outliers")
     if out:
         lines.append(f"outlier test per image point (χ²₂, α = {out['alpha']:g}, threshold {out['threshold']:.3g}): "
                      f"{out['num_flagged']} of {out['num_testable']} testable flagged"
                      + (f"; {len(out['removed'])} removed in {max(r['round'] for r in out['removed'])} rounds"
-                        if out.get("removed") else ""))
+                        if out.get("removed") else "")
+                     + (f", {len(out['readmitted'])} re-admitted (plausible at the solution)"
+                        if out.get("readmitted") else ""))
     header = ["sensor", "rig", "ref", "obs", "rms [px]", "angle [deg]", "lever arm (x y z)", 'σ rot. x y z ["]',
               "σ lever arm x y z"]
     if truth_errors is not None:
@@ -110,6 +113,39 @@ def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
                          f"{_fmt(entry['std_y']['median'], '.3g')} / {_fmt(entry['std_z']['median'], '.3g')}")
     lines += [f"warning: {w}" for w in report.get("warnings") or []]
     return "\n".join(lines)
+
+
+def convergence_lines(conv: dict) -> list[str]:
+    """What the set-aside / re-admission policy did (nothing when nothing was set aside)."""
+    obs = conv.get("observations") or {}
+    lines = []
+    start = conv.get("retriangulated_at_start")
+    if start:
+        lines.append(f"re-triangulated robustly at the start: {start['triangulated']} of {start['points']} points "
+                     f"(inlier bound {start['inlier_bound_px']:.3g} px), {start['kept_as_given']} kept as given")
+    if not obs.get("set_aside"):
+        return lines
+    lines.append(f"convergence: {obs['set_aside']} image points set aside, {obs['readmitted']} re-admitted, "
+                 f"{obs['excluded']} excluded; {obs['image_points_adjusted']} of {obs['image_points_total']} in the "
+                 f"final adjustment · {conv['adjustments']} adjustments, {conv['iterations_total']} iterations")
+    for stage in conv.get("stages") or []:
+        kind = stage["stage"]
+        if kind == "set_aside":
+            text = f"set aside {stage['observations']} image points of {stage['points']} points ({stage['reason']})"
+        elif kind == "adjust":
+            text = (f"adjusted on {stage['observations_in_cost']} image points: {stage['iterations']} iterations, "
+                    f"{stage['status']}, σ0 {stage['sigma0']:.4g}")
+        elif kind == "retriangulate":
+            text = (f"re-triangulated {stage['triangulated']} of {stage['points']} points ({stage['moved']} moved, "
+                    f"inlier bound {stage['inlier_bound_px']:.3g} px)")
+        elif kind == "readmit":
+            text = f"re-admitted {stage['observations']} image points of {stage['points']} points"
+        else:
+            continue
+        lines.append(f"  round {stage.get('round', '')}: {text}")
+    if conv.get("excluded_by_reason"):
+        lines.append("  excluded: " + ", ".join(f"{n} {why}" for why, n in conv["excluded_by_reason"].items()))
+    return lines
 
 
 def _camera_lines(cameras: list[dict], fits: list[dict]) -> list[str]:
