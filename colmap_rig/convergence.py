@@ -23,7 +23,7 @@ The rounds, at most ``_MAX_ROUNDS`` adjustments:
    are plausible;
 5. re-admit the set-aside observations that are then plausible: point in front of the camera and
    whitened residual ‖v‖/σ ≤ √χ²₂(1 − α) · max(σ̂0, 1) (σ̂0 of the last adjustment, α
-   ``statistics.alpha``); next round.
+   ``READMIT_ALPHA`` = 1e-6: 5.26); next round.
 
 What cannot come back is finally excluded with its reason. When everything comes back, the last
 adjustment is the problem of the whole scene, started from a converged state: ℓ, the redundancy and
@@ -51,6 +51,10 @@ _MAX_ROUNDS = 5             # adjustments (set-aside / re-admission rounds), the
 _RUNAWAY_RADII = 100.0      # a point this many block radii from the block centre has run away
 _RUNAWAY_ANGLE_DEG = 1e-3   # ... or one whose rays meet at less than this
 _START_BOUND_MEDIANS = 3.0  # --retriangulate: inlier bound = this × the median residual of the linear points
+# the bound for re-admission: what is set aside here is suspected of a bad start, not of being an outlier
+# (the outlier tests judge that); at α = 0.001 one good image point in a thousand stays out (measured: 1 of
+# 354 set aside on a convergent block, 2.23 px against a bound of 1.87 px at σ 0.5 px); α = 1e-6: 5.26 σ
+READMIT_ALPHA = 1e-6
 
 # why an observation is set aside or finally excluded
 BEHIND_AT_START = "behind_camera_at_start"
@@ -157,23 +161,24 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
     state of this scene's problems, e.g. the solution of an earlier outlier-rejection round) or the
     scene's own values (robustly re-triangulated first with ``options.retriangulate``).
 
-    build(scene) -> BuiltProblem; adjust(scene, start, built) -> RefineOutcome (``built`` may be None).
+    build(scene, options) -> BuiltProblem; adjust(scene, options, start, built) -> RefineOutcome (``built`` may
+    be None).
     Returns the last adjustment's RefineOutcome with ``report["convergence"]`` (docs/report.md).
     """
-    full = build(scene)
+    full = build(scene, options)
     problem = full.problem
     state = problem.initial_state if start is None else start
     report: dict = {"stages": [], "retriangulated_at_start": None}
     stages = report["stages"]
     if options.retriangulate and start is None:
-        state, report["retriangulated_at_start"] = retriangulate_all(problem, state, options.statistics.alpha)
+        state, report["retriangulated_at_start"] = retriangulate_all(problem, state, READMIT_ALPHA)
         stages.append({"stage": "retriangulate_all", **report["retriangulated_at_start"]})
     M = problem.num_observations
     own = problem.obs_index < len(scene.obs_image)      # the input's image points (marks are never set aside)
     aside = np.zeros(M, dtype=bool)
     reason = np.full(M, "", dtype=object)
     ever_readmitted = np.zeros(len(state.points), dtype=bool)
-    factor = plausibility_factor(options.statistics.alpha)
+    factor = plausibility_factor(READMIT_ALPHA)
     rounds = iterations = 0
     outcome = None
 
@@ -189,7 +194,8 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
         nonlocal outcome, state, iterations, rounds
         rounds += 1
         keep = np.setdiff1d(np.arange(len(scene.obs_image)), problem.obs_index[aside])
-        outcome = adjust(scene, state, full) if not aside.any() else adjust(subset_observations(scene, keep), state, None)
+        outcome = adjust(scene, options, state, full) if not aside.any() else \
+            adjust(subset_observations(scene, keep), options, state, None)
         state = outcome.solution.state
         summary = outcome.solution.summary
         iterations += summary.iterations

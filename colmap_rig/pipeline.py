@@ -140,9 +140,9 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
     def adjust_kept(start):
         return converge(
             given if len(kept) == len(given.obs_image) else subset_observations(given, kept), options,
-            build=lambda s: build_scene_problem(s, options, source=source, parsed_rig_config=parsed_rig_config),
-            adjust=lambda s, start, built: _adjust(s, options, source=source, parsed_rig_config=parsed_rig_config,
-                                                   progress=progress, start=start, built=built),
+            build=lambda s, o: build_scene_problem(s, o, source=source, parsed_rig_config=parsed_rig_config),
+            adjust=lambda s, o, start, built: _adjust(s, o, source=source, parsed_rig_config=parsed_rig_config,
+                                                      progress=progress, start=start, built=built),
             start=start)
 
     def rejection_rounds(outcome, first: int):
