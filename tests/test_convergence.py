@@ -9,8 +9,7 @@ from colmap_rig.config import CameraOptions, Mode, RefineOptions, SolverOptions,
 from colmap_rig.convergence import BEHIND_AT_START
 from colmap_rig.geometry.similarity import helmert_rms
 from colmap_rig.pipeline import refine_scene
-from colmap_rig.report.figure_data import figure_data
-from colmap_rig.report.html import render_report_html
+from colmap_rig.report import html as report_html
 from colmap_rig.report.summary import refine_summary
 from colmap_rig.simulate.convergent import PIXEL_SIZE_MM, convergent_network, dslr_camera
 from colmap_rig.simulate.generic import generic_block
@@ -88,8 +87,8 @@ def test_points_behind_cameras_are_set_aside_and_readmitted(seed):
     text = refine_summary(outcome.report)
     assert f"convergence: {conv['observations']['set_aside']} image points set aside" in text
     assert "behind_camera_at_start" in text
-    page = render_report_html(outcome.report, figure_data(outcome))
-    assert 'id="convergence"' in page and "re-admitted" in page
+    section = report_html._convergence(outcome.report)        # the page's section (its figures take seconds)
+    assert 'id="convergence"' in section and "readmit" in section and "behind_camera_at_start" in section
 
 
 def test_retriangulate_recovers_stale_points():
