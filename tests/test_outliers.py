@@ -159,20 +159,24 @@ def test_injected_blunder_is_largest_and_flagged(maltese):
     json.loads(dumps(rep))
 
 
-def test_point_seen_twice_is_untestable(outcome):
-    """A two-ray point: its 4 residuals have 1 redundancy between them, so every R_m is rank 1."""
+def test_point_seen_twice_is_tested_across_the_epipolar_line(outcome):
+    """A two-ray point: its 4 residuals have 1 redundancy between them, so every R_m is rank 1; each is
+    tested on the redundant component (χ²₁), its statistic the χ²₂ value of the same p-value."""
     tests = ol.point_tests(outcome)
     lin = outcome.solution.linearization
     two = np.bincount(lin.obs_point)[lin.obs_point] == 2
     assert two.any()
-    assert not np.any(tests["testable"][two])
     assert np.all(tests["min_eigenvalue"][two] < 1e-9)
-    assert np.array_equal(tests["testable"], tests["min_eigenvalue"] >= ol.MIN_REDUNDANCY)
-    assert not np.any(tests["flagged"] & ~tests["testable"])
-    assert np.all(np.isnan(tests["statistic"][~tests["testable"]]))
-    assert np.all(np.isnan(tests["p_value"][~tests["testable"]]))
+    assert np.all(tests["testable"][two])
     R = tests["redundancy"]
     np.testing.assert_allclose(R, np.swapaxes(R, 1, 2))
+    m = np.flatnonzero(two)[0]
+    lam, vec = np.linalg.eigh(R[m])
+    v = np.sqrt(ol.observation_weights(outcome)[m]) * lin.residual[m]
+    t1 = (vec[:, 1] @ v) ** 2 / lam[1] / tests["sigma0"] ** 2
+    assert tests["p_value"][m] == pytest.approx(scipy.stats.chi2.sf(t1, 1), rel=1e-9)
+    assert not np.any(tests["flagged"] & ~tests["testable"])
+    assert np.all(np.isnan(tests["statistic"][~tests["testable"]]))
 
 
 def test_bad_alpha(outcome):

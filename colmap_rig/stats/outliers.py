@@ -23,8 +23,9 @@ with the gauge held (DESIGN.md "Counting").
 
 Test per observation: T_m = v_mᵀ (σ0² R_m)⁻¹ v_m, v_m = √w_m r_m, χ²₂ under H0 (σ0 = 1: the a-priori
 variant, σ0 the report's a-posteriori figure: the studentised one, approximately χ²₂). An observation
-whose R_m is near singular (min eigenvalue < ``min_redundancy``, e.g. a point seen twice) cannot be
-tested and is reported untestable.
+whose R_m has rank 1 (a point seen twice: only the component across the epipolar line is redundant)
+is tested on that component, χ²₁, its statistic given as the χ²₂ value of the same p-value; one whose
+R_m vanishes cannot be tested and is reported untestable.
 
 Under a robust loss the tests are those of the re-weighted solution: R_m from the IRLS-weighted J (an
 outlier, down-weighted, barely moves the solution: R_m ≈ I), the *unweighted* residual v_m = r_m (√w_m
@@ -300,19 +301,31 @@ def point_tests(outcome: Adjusted, *, alpha: float = 0.001, min_redundancy: floa
     v = lin.residual if robust else np.sqrt(observation_weights(outcome))[:, None] * lin.residual   # (M,2)
     finite = np.all(np.isfinite(R), axis=(1, 2))
     Rf = np.where(finite[:, None, None], R, np.eye(2))
-    eig = np.linalg.eigvalsh(Rf)[:, 0]
+    eigenvalues, eigenvectors = np.linalg.eigh(Rf)
+    eig = eigenvalues[:, 0]
     min_eig = np.where(finite, eig, np.nan)
     testable = finite & (eig >= min_redundancy)
     a, b, d = Rf[:, 0, 0], Rf[:, 0, 1], Rf[:, 1, 1]
     det = np.where(testable, a * d - b * b, 1.0)
     quad = (d * v[:, 0] ** 2 - 2.0 * b * v[:, 0] * v[:, 1] + a * v[:, 1] ** 2) / det   # vᵀR⁻¹v
     quad = np.where(testable, quad, np.nan)
+    # rank 1 (a point seen twice: only the component across the epipolar line is redundant): that
+    # component's χ²₁ statistic, given as the χ²₂ value of the same p-value so that one threshold holds
+    one_d = finite & ~testable & (eigenvalues[:, 1] >= min_redundancy)
+    across = np.einsum("mi,mi->m", eigenvectors[one_d, :, 1], v[one_d]) ** 2 / eigenvalues[one_d, 1]
+
+    def as_chi2_2(t1: np.ndarray) -> np.ndarray:
+        return scipy.stats.chi2.isf(scipy.stats.chi2.sf(t1, 1), 2)
+
+    quad[one_d] = as_chi2_2(across)
     s0 = outcome.report.get("sigma0")
     sigma0 = float("nan") if s0 is None else float(s0)
     if robust and np.any(testable):       # outliers must not inflate the σ0 that studentises them
         sigma0 = float(np.sqrt(np.median(quad[testable]) / scipy.stats.chi2.ppf(0.5, 2)))
     threshold = float(scipy.stats.chi2.ppf(1.0 - alpha, 2))
     stat = quad / sigma0 ** 2
+    stat[one_d] = as_chi2_2(across / sigma0 ** 2)
+    testable = testable | one_d
     with np.errstate(invalid="ignore"):
         flagged = testable & (stat > threshold)
         flagged_apriori = testable & (quad > threshold)
