@@ -107,7 +107,7 @@ def test_retriangulate_recovers_stale_points():
 
 def test_huber_irls_converges_on_outliers():
     """From the truth, 10 % of the image points 10–60 px off, Huber at 1 px and no rejection: IRLS alone
-    crawled (gain ratio 2.000, 100 iterations, ~1e-8 relative per iteration); with the second-order
+    crawled (gain ratio 2.000, 100 iterations without converging); with the second-order
     model for points mostly beyond the scale it converges."""
     block = _rig_block()
     rng = np.random.default_rng(7)

@@ -107,7 +107,7 @@ def _robust_model(lin: Linearization, weights: np.ndarray, loss: RobustLoss) -> 
     (1 − γ)² = 1 − β (β = ``loss.radial_curvature``), so that JᵀwJ = Jᵀw(I − β r̂r̂ᵀ)J while the gradient
     Jᵀw r is unchanged. Such a point's IRLS model is far too curved along its residuals (Huber is linear
     in ‖r‖ there) and IRLS moves it by a fixed fraction per iteration (measured: gain ratio 2.000, the
-    cost lowered by ~1e-8 relative per iteration, 100 iterations without converging); points with
+    cost lowered by ~5e-7 relative per iteration, 100 iterations without converging); points with
     mostly inlying observations keep the IRLS model, which majorises the loss and steps safely."""
     beta = loss.radial_curvature(lin.residual)
     outer = beta > 0
