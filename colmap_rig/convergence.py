@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 import scipy.stats
@@ -50,6 +50,7 @@ log = logging.getLogger(__name__)
 _MAX_ROUNDS = 5             # adjustments (set-aside / re-admission rounds), the runaway re-adjustments included
 _RUNAWAY_RADII = 100.0      # a point this many block radii from the block centre has run away
 _RUNAWAY_ANGLE_DEG = 1e-3   # ... or one whose rays meet at less than this
+_ANGLE_CHECK_RADII = 10.0   # the angle is checked beyond this many radii only (all pairs of rays: Σ k²/2)
 _START_BOUND_MEDIANS = 3.0  # --retriangulate: inlier bound = this × the median residual of the linear points
 # the bound for re-admission: what is set aside here is suspected of a bad start, not of being an outlier
 # (the outlier tests judge that); at α = 0.001 one good image point in a thousand stays out (measured: 1 of
@@ -65,6 +66,9 @@ IMPLAUSIBLE = "residual_above_bound"
 NOT_TRIANGULABLE = "point_not_triangulable"
 RAN_AWAY_AGAIN = "point_ran_away_after_readmission"
 ROUNDS_EXHAUSTED = "rounds_exhausted"
+# why an image point goes after the outlier tests
+INCONSISTENT = "inconsistent_with_robustly_retriangulated_point"
+UNTESTABLE = "track_thinned_to_two_exposures"
 
 
 def plausibility_factor(alpha: float) -> float:
@@ -126,11 +130,13 @@ def retriangulate_all(problem: Problem, state: State, alpha: float) -> tuple[Sta
 
 def runaway_points(problem: Problem, state: State, in_cost: np.ndarray) -> np.ndarray:
     """(P,) bool: free points farther than ``_RUNAWAY_RADII`` block radii from the block centre, or
-    whose in-cost rays (``in_cost`` (M,) bool) meet at less than ``_RUNAWAY_ANGLE_DEG``.
+    farther than ``_ANGLE_CHECK_RADII`` whose in-cost rays (``in_cost`` (M,) bool) meet at less than
+    ``_RUNAWAY_ANGLE_DEG``.
 
     Block centre: the median projection centre; radius: the larger of the 90th percentile of the
     centres' distances from it and the median distance of the points."""
-    centres = problem.cam_from_world(state).target_origin_in_source()[np.unique(problem.obs_image)]
+    all_centres = problem.cam_from_world(state).target_origin_in_source()
+    centres = all_centres[np.unique(problem.obs_image)]
     centre = np.median(centres, axis=0)
     seen = np.zeros(len(state.points), dtype=bool)
     seen[problem.obs_point[in_cost]] = True
@@ -140,13 +146,15 @@ def runaway_points(problem: Problem, state: State, in_cost: np.ndarray) -> np.nd
     distance = np.linalg.norm(state.points - centre, axis=1)
     radius = max(float(np.percentile(np.linalg.norm(centres - centre, axis=1), 90)),
                  float(np.median(distance[seen])), np.finfo(float).tiny)
-    rows = np.flatnonzero(in_cost)
-    all_centres = problem.cam_from_world(state).target_origin_in_source()
-    direction = state.points[problem.obs_point[rows]] - all_centres[problem.obs_image[rows]]
-    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-300)
-    angle = max_intersection_angle(direction, problem.obs_point[rows], len(state.points))
     far = ~(distance <= _RUNAWAY_RADII * radius)
-    flat = angle < np.deg2rad(_RUNAWAY_ANGLE_DEG)
+    flat = np.zeros_like(far)
+    distant = seen & ~far & ~(distance <= _ANGLE_CHECK_RADII * radius)     # only these can meet at ~0°
+    rows = np.flatnonzero(in_cost & distant[problem.obs_point])
+    if rows.size:
+        direction = state.points[problem.obs_point[rows]] - all_centres[problem.obs_image[rows]]
+        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-300)
+        angle = max_intersection_angle(direction, problem.obs_point[rows], len(state.points))
+        flat = distant & (angle < np.deg2rad(_RUNAWAY_ANGLE_DEG))
     return seen & (far | flat)
 
 
@@ -214,13 +222,12 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
         run(round_)
         ran = runaway_points(problem, state, ~aside)
         rows = np.flatnonzero(own & ~aside & ran[problem.obs_point])
-        if rows.size:
+        if rows.size and rounds < _MAX_ROUNDS:        # (the last adjustment keeps what it holds)
             again = ever_readmitted[problem.obs_point[rows]]
             set_aside(rows[~again], RUNAWAY, round_)
             if again.any():
                 set_aside(rows[again], RAN_AWAY_AGAIN, round_)
-            if rounds < _MAX_ROUNDS:
-                run(round_)
+            run(round_)
         if not aside.any() or rounds >= _MAX_ROUNDS:
             break
         readmit = _readmission(problem, outcome, aside, reason, factor, ever_readmitted, round_, stages)
@@ -238,9 +245,16 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
     return outcome
 
 
-class _Readmission:
-    def __init__(self, rows: np.ndarray, points: np.ndarray):
-        self.rows, self.points = rows, points
+def input_rows(outcome, num_rows: int) -> np.ndarray:
+    """Rows (of the ``num_rows`` observations of the scene :func:`converge` was given) that
+    ``outcome.input_scene`` holds, in its order: all but the finally excluded ones."""
+    excluded = [e["observation"] for e in outcome.report["convergence"]["excluded"]]
+    return np.setdiff1d(np.arange(num_rows), np.asarray(excluded, dtype=np.int64))
+
+
+class _Readmission(NamedTuple):
+    rows: np.ndarray      # (K,) problem rows that come back
+    points: np.ndarray    # (P, 3) the points, re-triangulated where that made more image points plausible
 
 
 def _plausible(problem: Problem, state: State, factor: float, sigma0: float) -> tuple[np.ndarray, np.ndarray]:
@@ -336,12 +350,13 @@ def _summary(problem: Problem, scene: Scene, full, outcome, aside: np.ndarray, r
     }
 
 
-def inconsistent_rays(outcome, thinned: np.ndarray, alpha: float) -> np.ndarray:
+def inconsistent_rays(outcome, thinned: np.ndarray, alpha: float) -> tuple[np.ndarray, list[str]]:
     """Observation rows of ``outcome.input_scene`` (the input's image points) that the robust
     re-triangulation of their point at the solution does not accept — outlier rays left in tracks whose
     redundancy is too low for the χ² test (e.g. two outliers in a track of four) — and those of the
     points ``thinned`` (indices) by the tests down to rays from two exposures (nothing can test an error
-    along the epipolar line there: measured, one such point of a 600-point block doubled its Helmert RMS)."""
+    along the epipolar line there: measured, one such point of a 600-point block doubled its Helmert RMS).
+    Returns the rows and their reasons (``INCONSISTENT``, ``UNTESTABLE``)."""
     problem, state = outcome.problem, outcome.solution.state
     points = np.unique(problem.obs_point)
     factor, sigma0 = plausibility_factor(alpha), float(outcome.report["sigma0"])
@@ -353,9 +368,12 @@ def inconsistent_rays(outcome, thinned: np.ndarray, alpha: float) -> np.ndarray:
     exposures = np.bincount(pairs // (int(problem.obs_frame.max()) + 1), minlength=len(state.points))
     thinned = np.intersect1d(thinned, points)
     short = thinned[exposures[thinned] < 3]     # rays from two exposures: an error along the epipolar line is invisible
-    local = np.isin(problem.obs_point, points[ok])
-    rows = problem.obs_index[(local & ~plausible) | np.isin(problem.obs_point, short)]
-    return rows[rows < len(outcome.input_scene.obs_image)]
+    inconsistent = np.isin(problem.obs_point, points[ok]) & ~plausible
+    untestable = np.isin(problem.obs_point, short) & ~inconsistent
+    rows = problem.obs_index[inconsistent | untestable]
+    why = np.where(inconsistent, INCONSISTENT, UNTESTABLE)[inconsistent | untestable]
+    own = rows < len(outcome.input_scene.obs_image)
+    return rows[own], [str(w) for w in why[own]]
 
 
 def false_alarms(outcome, problem: Problem, removed_rows: np.ndarray, alpha: float) -> tuple[np.ndarray, State]:

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from colmap_rig.config import Mode, RefineOptions
-from colmap_rig.convergence import converge, false_alarms, inconsistent_rays, subset_observations
+from colmap_rig.convergence import converge, false_alarms, inconsistent_rays, input_rows, subset_observations
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.averaging import AveragingResult, average_rig
 from colmap_rig.georeference import control_report, georeference
@@ -131,7 +131,8 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
     whose test statistic exceeds K are removed and the block re-adjusted (at most
     ``max_rejection_rounds`` times); ``statistics.outlier_tests`` adds the tests to the report."""
     stats = options.statistics
-    removed: list[dict] = []
+    removed: list[dict] = []                   # by the χ² tests
+    dropped: list[dict] = []                   # after them: inconsistent with the re-triangulated point, or untestable
     touched = np.zeros(0, dtype=np.int64)      # points that lost image points to the χ² tests
     given = scene
     kept = np.arange(len(scene.obs_image))     # rows of ``given`` still in the adjustment
@@ -147,7 +148,7 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
 
     def rejection_rounds(outcome, first: int):
         """χ² rounds, then the rays inconsistent with their re-triangulated points, until neither removes any."""
-        nonlocal kept, tested_out, touched, removed
+        nonlocal kept, tested_out, touched, removed, dropped
         for round_ in range(first, first + stats.max_rejection_rounds):
             scene = outcome.input_scene
             tests = point_tests(outcome, alpha=stats.alpha)
@@ -161,14 +162,16 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
                 log.info("round %d: removing %d image points with a test statistic above %g", round_ + 1, rows.size,
                          stats.reject_outliers)
             else:       # the χ² tests are done: rays that disagree with their robustly re-triangulated points go
-                rows = inconsistent_rays(outcome, np.unique(touched), stats.alpha)
+                rows, reasons = inconsistent_rays(outcome, np.unique(touched), stats.alpha)
                 touched = np.zeros(0, dtype=np.int64)
                 if rows.size == 0:
                     break
-                removed += [{"round": round_ + 1, "observation": int(r), "reason": "inconsistent with the robustly "
-                             "re-triangulated point"} for r in rows]
+                dropped += [{"round": round_ + 1, "image_name": scene.image_name[int(scene.obs_image[r])],
+                             "point_id": int(scene.point_id[int(scene.obs_point[r])]), "reason": why}
+                            for r, why in zip(rows, reasons)]
                 log.info("round %d: removing %d image points inconsistent with their robustly re-triangulated point",
                          round_ + 1, rows.size)
+            rows = input_rows(outcome, len(kept))[rows]       # rows of the scene converge was given
             tested_out = np.concatenate([tested_out, kept[rows]])
             kept = np.delete(kept, rows)
             outcome = adjust_kept(outcome.solution.state)
@@ -191,6 +194,7 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
     if stats.outlier_tests or stats.reject_outliers is not None:
         outcome.report["outliers"] = outlier_report(outcome, alpha=stats.alpha, threshold=stats.reject_outliers)
         outcome.report["outliers"]["removed"] = removed
+        outcome.report["outliers"]["removed_after_tests"] = dropped
         outcome.report["outliers"]["readmitted"] = outcome.report.pop("outliers_readmitted", [])
     if stats.point_covariances:
         outcome.report["points"], _ = point_precision_report(outcome)

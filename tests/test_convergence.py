@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from colmap_rig.config import CameraOptions, Mode, RefineOptions, SolverOptions, StatisticsOptions
-from colmap_rig.convergence import BEHIND_AT_START
+from colmap_rig.convergence import BEHIND_AT_START, INCONSISTENT, UNTESTABLE
 from colmap_rig.geometry.similarity import helmert_rms
 from colmap_rig.pipeline import refine_scene
 from colmap_rig.report import html as report_html
@@ -151,3 +151,7 @@ def test_gross_outliers_end_near_the_clean_block(fraction, clean_rms):
     outcome = refine_scene(scene.with_changes(obs_xy=xy), options)
     assert outcome.report["termination"]["converged"]
     assert _adjusted_points_rms(outcome, block.truth) <= 1.5 * clean_rms
+    out = outcome.report["outliers"]
+    assert len(out["removed"]) >= 0.8 * len(bad)
+    assert {r["reason"] for r in out["removed_after_tests"]} <= {INCONSISTENT, UNTESTABLE}
+    assert all({"input_row", "image_name", "point_id"} <= set(r) for r in out["readmitted"])

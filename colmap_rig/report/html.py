@@ -217,7 +217,9 @@ def _outliers(report: dict) -> str:
                                                  f"{out['num_flagged']} · {out['num_flagged_apriori']}"), None),
         ("Σ redundancy numbers · counted r", _e(f"{out['redundancy_sum']['total']:.2f} · "
                                                f"{out['redundancy_sum']['counted']}"), None),
-        ("removed (re-adjusted)", _e(len(out.get("removed", []))), None)])
+        ("removed (re-adjusted)", _e(len(out.get("removed", []))), None),
+        ("removed after the tests · re-admitted", _e(f"{len(out.get('removed_after_tests', []))} · "
+                                                    f"{len(out.get('readmitted', []))}"), None)])
 
     def rows(items):
         return [[(_e(r.get("round", "")), True), (_e(r["image_name"]), False), (_e(r["point_id"]), True),

@@ -85,6 +85,8 @@ def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
                      f"{out['num_flagged']} of {out['num_testable']} testable flagged"
                      + (f"; {len(out['removed'])} removed in {max(r['round'] for r in out['removed'])} rounds"
                         if out.get("removed") else "")
+                     + (f", {len(out['removed_after_tests'])} more after them (inconsistent with the robustly "
+                        f"re-triangulated point, or untestable)" if out.get("removed_after_tests") else "")
                      + (f", {len(out['readmitted'])} re-admitted (plausible at the solution)"
                         if out.get("readmitted") else ""))
     header = ["sensor", "rig", "ref", "obs", "rms [px]", "angle [deg]", "lever arm (x y z)", 'σ rot. x y z ["]',

@@ -16,7 +16,8 @@ too slowly: the street and Maltese benchmarks took 8 iterations with 1/3, 5 with
 A trial that makes an observation newly fail the cheirality test (point behind its camera) is
 rejected like a cost increase. Robust losses enter as IRLS weights recomputed at every
 linearisation, with the loss' own curvature for points whose observations are mostly beyond the loss
-scale (``_robust_model``); the statistics at the solution use the plain IRLS normal equations.
+scale once IRLS proves too cautious (``_robust_model``); the statistics at the solution use the
+plain IRLS normal equations.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from colmap_rig.config import SolverOptions
+from colmap_rig.config import Loss, SolverOptions
 from colmap_rig.problem.linearization import Linearization
 from colmap_rig.solve.linear import Factorization, LinearSolver, choose_solver, factorize, rank_deficiency
 from colmap_rig.solve.loss import RobustLoss
@@ -43,6 +44,10 @@ _GAUSS_NEWTON_LAMBDA = 1e-9   # damping at which a step counts as Gauss–Newton
 _MIN_LAMBDA = 1e-12
 _LAMBDA_DECREASE_FLOOR = 0.1   # λ shrinks at most 10× per accepted step
 _OUTER_SHARE = 0.5             # points with this share of observations beyond the loss scale: second-order model
+# ... once an accepted step's gain ratio exceeds this (the IRLS model too curved: ρ → 2 where Huber is linear);
+# from the start, far from the optimum, the second-order model (not a majoriser) took 200 iterations where
+# IRLS took a few (the parity block with Huber)
+_SECOND_ORDER_RHO = 1.5
 
 
 class Problem(Protocol):
@@ -192,9 +197,9 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         raise ValueError(f"{problem.obs_sigma_px.shape=} but the linearization has {lin.residual.shape[0]} observations")
     structure = clock("schur", SchurStructure, lin)
     cost, weights = cost_of(lin.residual, lin.all_prior_residual)
-    model = _robust_model(lin, weights, loss)
-    system_is_robust_model = model is not lin
-    system = clock("schur", ReducedSystem, structure, model, weights, options.min_diagonal)
+    system = clock("schur", ReducedSystem, structure, lin, weights, options.min_diagonal)
+    system_is_robust_model = False
+    second_order = False      # once IRLS proves too cautious (gain ratio > _SECOND_ORDER_RHO): _robust_model
     front = clock("evaluate", problem.cheirality, state)
     kind = choose_solver(lin.num_columns, options.dense_max_unknowns)
     sparse = kind is LinearSolver.SPARSE
@@ -284,7 +289,8 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
             lin = system = step = None      # not needed any more: freed before their successors are built
             lin = clock("linearize", problem.linearize, state)
             _, weights = cost_of(lin.residual, lin.all_prior_residual)
-            model = _robust_model(lin, weights, loss)
+            second_order |= rho > _SECOND_ORDER_RHO and loss.kind is not Loss.TRIVIAL
+            model = _robust_model(lin, weights, loss) if second_order else lin
             system_is_robust_model = model is not lin
             system = clock("schur", ReducedSystem, structure, model, weights, options.min_diagonal)
             model = None
