@@ -155,3 +155,14 @@ def test_gross_outliers_end_near_the_clean_block(fraction, clean_rms):
     assert len(out["removed"]) >= 0.8 * len(bad)
     assert {r["reason"] for r in out["removed_after_tests"]} <= {INCONSISTENT, UNTESTABLE}
     assert all({"input_row", "image_name", "point_id"} <= set(r) for r in out["readmitted"])
+
+
+@pytest.mark.parametrize("command", ["refine", "compare"])
+def test_retriangulate_flag(command):
+    """``--retriangulate`` on refine and compare sets ``RefineOptions.retriangulate`` (default off)."""
+    from colmap_rig.cli import _options, build_parser
+
+    args = ["in", "out"] if command == "refine" else ["in"]
+    parser = build_parser()
+    assert _options(parser.parse_args([command, *args, "--retriangulate"])).retriangulate is True
+    assert _options(parser.parse_args([command, *args])).retriangulate is False
