@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from colmap_rig.config import Mode, RefineOptions
+from colmap_rig.convergence import converge, false_alarms, inconsistent_rays, input_rows, subset_observations
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.averaging import AveragingResult, average_rig
 from colmap_rig.georeference import control_report, georeference
@@ -126,42 +127,96 @@ class RefineOutcome:
 
 def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = None,
                  parsed_rig_config: list | None = None, progress=None) -> RefineOutcome:
-    """group → average → build → solve → figures; with ``statistics.reject_outliers`` K, image points
+    """group → average → build → solve → figures, under the set-aside / re-admission policy of
+    :mod:`colmap_rig.convergence` (points behind cameras, runaway points); with ``statistics.reject_outliers`` K, image points
     whose test statistic exceeds K are removed and the block re-adjusted (at most
     ``max_rejection_rounds`` times); ``statistics.outlier_tests`` adds the tests to the report."""
     stats = options.statistics
-    removed: list[dict] = []
-    for round_ in range(stats.max_rejection_rounds + 1):
-        outcome = _adjust(scene, options, source=source, parsed_rig_config=parsed_rig_config, progress=progress)
-        if stats.reject_outliers is None or round_ == stats.max_rejection_rounds:
-            break
-        tests = point_tests(outcome, alpha=stats.alpha)
-        rows = rejected_observations(outcome, tests, stats.reject_outliers)
-        rows = rows[rows < len(scene.obs_image)]   # the input's image points; marks (added after them) stay
-        if rows.size == 0:
-            break
-        chosen = set(rows.tolist())
-        removed += [{"round": round_ + 1, **row} for row in outlier_table(outcome, tests, stats.reject_outliers)
-                    if int(outcome.problem.obs_index[row["observation"]]) in chosen]
-        keep = np.setdiff1d(np.arange(len(scene.obs_image)), rows)
-        log.info("round %d: removing %d image points with a test statistic above %g", round_ + 1, rows.size,
-                 stats.reject_outliers)
-        scene = scene.with_changes(obs_image=scene.obs_image[keep], obs_point=scene.obs_point[keep],
-                                   obs_keypoint=scene.obs_keypoint[keep], obs_xy=scene.obs_xy[keep])
+    removed: list[dict] = []                   # by the χ² tests
+    dropped: list[dict] = []                   # after them: inconsistent with the re-triangulated point, or untestable
+    touched = np.zeros(0, dtype=np.int64)      # points that lost image points to the χ² tests
+    given = scene
+    kept = np.arange(len(scene.obs_image))     # rows of ``given`` still in the adjustment
+    tested_out = np.zeros(0, dtype=np.int64)   # rows of ``given`` removed by the tests
+
+    def adjust_kept(start):
+        return converge(
+            given if len(kept) == len(given.obs_image) else subset_observations(given, kept), options,
+            build=lambda s, o: build_scene_problem(s, o, source=source, parsed_rig_config=parsed_rig_config),
+            adjust=lambda s, o, start, built: _adjust(s, o, source=source, parsed_rig_config=parsed_rig_config,
+                                                      progress=progress, start=start, built=built),
+            start=start)
+
+    def rejection_rounds(outcome, first: int):
+        """χ² rounds, then the rays inconsistent with their re-triangulated points, until neither removes any."""
+        nonlocal kept, tested_out, touched, removed, dropped
+        for round_ in range(first, first + stats.max_rejection_rounds):
+            scene = outcome.input_scene
+            tests = point_tests(outcome, alpha=stats.alpha)
+            rows = rejected_observations(outcome, tests, stats.reject_outliers)
+            rows = rows[rows < len(scene.obs_image)]   # the input's image points; marks (added after them) stay
+            if rows.size:
+                chosen = set(rows.tolist())
+                removed += [{"round": round_ + 1, **row} for row in outlier_table(outcome, tests, stats.reject_outliers)
+                            if int(outcome.problem.obs_index[row["observation"]]) in chosen]
+                touched = np.concatenate([touched, scene.obs_point[rows]])
+                log.info("round %d: removing %d image points with a test statistic above %g", round_ + 1, rows.size,
+                         stats.reject_outliers)
+            else:       # the χ² tests are done: rays that disagree with their robustly re-triangulated points go
+                rows, reasons = inconsistent_rays(outcome, np.unique(touched), stats.alpha)
+                touched = np.zeros(0, dtype=np.int64)
+                if rows.size == 0:
+                    break
+                dropped += [{"round": round_ + 1, "image_name": scene.image_name[int(scene.obs_image[r])],
+                             "point_id": int(scene.point_id[int(scene.obs_point[r])]), "reason": why}
+                            for r, why in zip(rows, reasons)]
+                log.info("round %d: removing %d image points inconsistent with their robustly re-triangulated point",
+                         round_ + 1, rows.size)
+            rows = input_rows(outcome, len(kept))[rows]       # rows of the scene converge was given
+            tested_out = np.concatenate([tested_out, kept[rows]])
+            kept = np.delete(kept, rows)
+            outcome = adjust_kept(outcome.solution.state)
+        return outcome, round_ + 1
+
+    outcome = adjust_kept(None)
+    if stats.reject_outliers is not None:
+        outcome, rounds = rejection_rounds(outcome, 0)
+        if tested_out.size:    # false alarms: removed by a test, plausible at the solution without them
+            back, start = false_alarms(outcome, build_scene_problem(given, options, source=source,
+                                                                    parsed_rig_config=parsed_rig_config).problem,
+                                       tested_out, stats.alpha)
+            if back.size:      # once: what the rounds then remove again stays out
+                log.info("re-admitting %d image points removed by the tests and plausible at the solution", back.size)
+                kept = np.union1d(kept, back)
+                readmitted = [{"input_row": int(r), "image_name": given.image_name[int(given.obs_image[r])],
+                               "point_id": int(given.point_id[int(given.obs_point[r])])} for r in back]
+                outcome, _ = rejection_rounds(adjust_kept(start), rounds)
+                outcome.report["outliers_readmitted"] = readmitted
     if stats.outlier_tests or stats.reject_outliers is not None:
         with stage("outlier tests (redundancy numbers)"):
             outcome.report["outliers"] = outlier_report(outcome, alpha=stats.alpha, threshold=stats.reject_outliers)
         outcome.report["outliers"]["removed"] = removed
+        outcome.report["outliers"]["removed_after_tests"] = dropped
+        outcome.report["outliers"]["readmitted"] = outcome.report.pop("outliers_readmitted", [])
     if stats.point_covariances:
         with stage("point covariances"):
             outcome.report["points"], _ = point_precision_report(outcome)
     return outcome
 
 
-def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed_rig_config: list | None,
-            progress) -> RefineOutcome:
-    """One adjustment of ``scene`` with its report (no outlier rejection)."""
-    t0 = time.perf_counter()
+@dataclass(frozen=True, kw_only=True)
+class BuiltProblem:
+    """A scene grouped, georeferenced and made into a Problem (``build_s``: seconds for the problem)."""
+
+    grouped: GroupedScene
+    geo: object
+    problem: Problem
+    build_s: float
+
+
+def build_scene_problem(scene: Scene, options: RefineOptions, *, source: Path | None = None,
+                        parsed_rig_config: list | None = None) -> BuiltProblem:
+    """group → average → georeference → build_problem of ``scene`` (nothing solved)."""
     with stage("grouping and averaging"):
         grouped = group_scene(scene, options, source=source, parsed_rig_config=parsed_rig_config)
     geo = georeference(grouped.scene, options)
@@ -174,14 +229,26 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
         if exc.path is None and options.source is not None:
             raise InputError(options.source, exc.problem) from None
         raise
-    initial_image, initial_prior = problem.residuals(problem.initial_state)
+    return BuiltProblem(grouped=grouped, geo=geo, problem=problem, build_s=time.perf_counter() - t1)
+
+
+def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed_rig_config: list | None,
+            progress, start=None, built: BuiltProblem | None = None) -> RefineOutcome:
+    """One adjustment of ``scene`` with its report (no outlier rejection), from ``start`` (a State of
+    this scene's problems, e.g. an earlier solution) or the scene's own values; ``built``: the problem
+    of ``scene`` when the caller has built it already."""
+    t0 = time.perf_counter()
+    built = built or build_scene_problem(scene, options, source=source, parsed_rig_config=parsed_rig_config)
+    grouped, geo, problem = built.grouped, built.geo, built.problem
+    start = problem.initial_state if start is None else start
+    initial_image, initial_prior = problem.residuals(start)
     bad = ~np.isfinite(initial_image).all(axis=1)
     if bad.any() or not np.isfinite(initial_prior).all():
         raise InputError(source, f"{int(bad.sum())} image residuals and {int((~np.isfinite(initial_prior)).sum())} "
                                  f"prior rows are not finite at the start (NaN or infinite coordinates, points at "
                                  f"infinity?): nothing adjusted")
     t2 = time.perf_counter()
-    solution = solve(problem, problem.initial_state, options.solver, progress=progress)
+    solution = solve(problem, start, options.solver, progress=progress)
     t3 = time.perf_counter()
     calibrated = problem.intrinsics.adjusted or problem.intrinsics.converted
     cameras, camera_fits = write_back_cameras(problem.intrinsics, solution.state, grouped.scene.cameras) \
@@ -208,7 +275,7 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
     t4 = time.perf_counter()
     timings = solution.summary.timings
     report["timing_s"] = {
-        "total": t4 - t0, **grouped.report["timing_s"], "build": t2 - t1, "solve": t3 - t2, "statistics": t4 - t3,
+        "total": t4 - t0, **grouped.report["timing_s"], "build": built.build_s, "solve": t3 - t2, "statistics": t4 - t3,
         "solve_stages": {"linearize": timings.linearize, "schur": timings.schur, "factorize": timings.factorize,
                          "evaluate": timings.evaluate},
     }
