@@ -20,8 +20,10 @@ import pycolmap
 
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.io.binary_layout import check_binary_model
 from colmap_rig.io.output import output_folder
 from colmap_rig.scene.types import CameraTable, RigLayout, Scene
+from colmap_rig.scene.validate import validate_scene
 
 logger = logging.getLogger(__name__)
 
@@ -42,6 +44,8 @@ def read_model(path: Path) -> Scene:
     """
     path = Path(path)
     ext = _model_format(path)
+    if ext == ".bin":   # pycolmap reads past a file's end, and allocates whatever counts it declares
+        check_binary_model(path, _ALL)
     rec = pycolmap.Reconstruction()
     try:
         (rec.read_binary if ext == ".bin" else rec.read_text)(str(path))
@@ -78,10 +82,6 @@ def _model_format(path: Path) -> str:
         file = path / f"{name}{ext}"
         if ext == ".bin" and file.is_file() and file.stat().st_size == 0:
             raise InputError(file, "is empty (0 bytes)")
-        if ext == ".bin" and file.is_file() and file.stat().st_size < 8:
-            # pycolmap reads the count past the end and may go on with whatever it got
-            raise InputError(file, f"is truncated: {file.stat().st_size} bytes, shorter than the 8-byte count "
-                                   f"every COLMAP binary file starts with")
     rigs, frames = (path / f"rigs{ext}").is_file(), (path / f"frames{ext}").is_file()
     if rigs != frames:
         missing = "frames" if rigs else "rigs"
@@ -182,6 +182,13 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
         height=np.array([c.height for c in cams], dtype=np.int64),
         params=tuple(np.array(c.params, dtype=np.float64) for c in cams))
 
+    files = _sources(file_of)
+    for c in cams:
+        focal = np.array(c.params, dtype=np.float64)[list(c.focal_length_idxs())]
+        if not np.all(focal > 0):   # NaN too
+            raise InputError(files["cameras"], f"camera {c.camera_id} ({c.model_name}): focal length "
+                                               f"{' '.join(f'{f:g}' for f in focal)} (must be positive)")
+
     image_ids = np.array(sorted(images_map), dtype=np.int64)
     images = [images_map[int(i)] for i in image_ids]
     image_names = tuple(im.name for im in images)
@@ -204,6 +211,7 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
         for s, pose in others:
             if pose is None:
                 raise InputError(file_of("rigs"), f"rig {rid}: camera {s.id} has no sensor_from_rig")
+            _check_quaternion(pose, files["rigs"], f"rig {rid}: camera {s.id}'s sensor_from_rig")
             sensor_rig.append(r)
             sensor_cam_id.append(s.id)
             sensor_poses.append(pose)
@@ -217,6 +225,9 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
     frame_rig = _index_of(np.array([f.rig_id for f in frames], dtype=np.int64), rig_ids, file_of("rigs"),
                           "rig (of a frame)")
     frame_posed = np.array([f.has_pose() for f in frames], dtype=bool)
+    for f, posed in zip(frames, frame_posed):
+        if posed:
+            _check_quaternion(f.rig_from_world, files["frames"], f"frame {f.frame_id}: rig_from_world")
     rig_from_world = _rigid_from_pycolmap(
         [f.rig_from_world if posed else pycolmap.Rigid3d() for f, posed in zip(frames, frame_posed)])
 
@@ -267,15 +278,36 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
     obs_xy = np.concatenate([np.zeros((0, 2))] + [keypoints[i][k] for i, k in enumerate(obs_keypoint[1:])])
 
     sensor_from_rig = _rigid_from_pycolmap(sensor_poses)
-    origin = _choose_origin(points_world, sensor_from_rig[image_sensor].compose(rig_from_world[image_frame])
-                            .target_origin_in_source()[frame_posed[image_frame]])
-    return Scene(
+    centres = sensor_from_rig[image_sensor].compose(rig_from_world[image_frame]).target_origin_in_source()
+    finite = np.isfinite(points_world).all(axis=1)
+    origin = _choose_origin(points_world[finite], centres[frame_posed[image_frame] & np.isfinite(centres).all(axis=1)])
+    scene = Scene(
         cameras=cameras, image_id=image_ids, image_name=image_names, image_camera=image_camera,
         keypoints=tuple(keypoints), layout=layout, sensor_from_rig=sensor_from_rig,
         rig_from_world=_shift_rig_from_world(rig_from_world, frame_posed, -origin),
         frame_posed=frame_posed, point_id=point_id, points_in_world=points_world - origin,
         point_color=point_color, obs_image=obs_image_arr, obs_point=obs_point,
         obs_keypoint=obs_keypoint_arr, obs_xy=obs_xy, origin=origin)
+    validate_scene(scene, files)
+    return scene
+
+
+def _sources(file_of: FileOf) -> dict[str, Path | None]:
+    """The file each part of the model comes from (None in memory); without rigs/frames files,
+    pycolmap made one rig per camera and one frame per image from cameras and images."""
+    files = {name: file_of(name) for name in _ALL}
+    for name, made_from in (("rigs", "cameras"), ("frames", "images")):
+        if files[name] is not None and not files[name].is_file():
+            files[name] = files[made_from]
+    return files
+
+
+def _check_quaternion(pose: pycolmap.Rigid3d, file: Path | None, what: str) -> None:
+    """Refuse a zero or far from unit quaternion (pycolmap turns a zero one into the identity)."""
+    norm = float(np.linalg.norm(pose.rotation.quat))
+    if not abs(norm - 1.0) < 1e-3:
+        raise InputError(file, f"{what} has a quaternion of norm {norm:g} ({'zero' if norm == 0 else 'not unit'}; "
+                               f"[w, x, y, z] must be a unit quaternion)")
 
 
 def _choose_origin(points_in_world: np.ndarray, centres: np.ndarray) -> np.ndarray:
