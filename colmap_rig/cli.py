@@ -8,13 +8,58 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from colmap_rig import __version__
 from colmap_rig.errors import ColmapRigError
 
 log = logging.getLogger(__name__)
+
+EXIT_BAD_INPUT = 2          # the input (a file, an option) was refused; nothing written
+EXIT_ADJUSTMENT_FAILED = 3  # the adjustment failed; the output holds the best state found
+EXIT_INTERNAL = 1           # an unexpected error (a bug): one line, the traceback with --debug
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    value = finite_float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    value = finite_float(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return value
 
 
 def _add_grouping(p: argparse.ArgumentParser) -> None:
@@ -35,11 +80,11 @@ def _add_adjustment(p: argparse.ArgumentParser) -> None:
 
     g = p.add_argument_group("adjustment")
     g.add_argument("--mode", type=Mode, choices=list(Mode), help="constrained (CRO-BBA, default) | unconstrained | fixed-rig")
-    g.add_argument("--image-sigma-px", type=float, help="a-priori σ of image coordinates in pixels (default 1)")
+    g.add_argument("--image-sigma-px", type=positive_float, help="a-priori σ of image coordinates in pixels (default 1)")
     g.add_argument("--loss", type=Loss, choices=list(Loss), help="robust loss (default trivial)")
-    g.add_argument("--loss-scale", type=float, help="robust loss scale in pixels (default 1)")
-    g.add_argument("--max-iterations", type=int, help="Levenberg–Marquardt iterations at most (default 100)")
-    g.add_argument("--reject-outliers", type=float, metavar="K",
+    g.add_argument("--loss-scale", type=positive_float, help="robust loss scale in pixels (default 1)")
+    g.add_argument("--max-iterations", type=positive_int, help="Levenberg–Marquardt iterations at most (default 100)")
+    g.add_argument("--reject-outliers", type=positive_float, metavar="K",
                    help="remove image points whose χ²₂ test statistic exceeds K and re-adjust")
     c = p.add_argument_group("control and navigation (define the datum; the output is in the control frame)")
     c.add_argument("--control-points", type=Path, help="CSV point3D_id|name,x,y,z,sx,sy,sz (σ 0 fixed, empty free)")
@@ -47,7 +92,7 @@ def _add_adjustment(p: argparse.ArgumentParser) -> None:
     c.add_argument("--marks", type=Path, help="CSV image_name,point_name,u,v[,sigma_px] of named points")
     c.add_argument("--exposure-priors", type=Path, help="CSV image_name,x,y,z,sx,sy,sz of GNSS antenna positions")
     c.add_argument("--database", type=Path, help="COLMAP database whose pose priors are exposure priors")
-    c.add_argument("--antenna-lever-arm", type=float, nargs=3, metavar=("X", "Y", "Z"),
+    c.add_argument("--antenna-lever-arm", type=finite_float, nargs=3, metavar=("X", "Y", "Z"),
                    help="GNSS antenna in the rig frame, control units")
 
 
@@ -155,7 +200,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     if outcome.solution.summary.status == "failure":
         log.error("the adjustment failed (%s): %s holds the best state found", outcome.solution.summary.message,
                   args.output)
-        return 3
+        return EXIT_ADJUSTMENT_FAILED
     return 0
 
 
@@ -191,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"colmap-rig {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
     parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors on stderr")
+    parser.add_argument("--debug", action="store_true", help="show the Python traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("inspect", help="counts, rig/exposure grouping and averaging report of a model")
@@ -239,14 +285,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="simulate the Maltese-cross block, refine it and compare with the truth")
     p.add_argument("out", type=Path, nargs="?", default=Path("colmap-rig-demo"),
                    help="working folder (default ./colmap-rig-demo; replaced if it exists)")
-    p.add_argument("--noise-px", type=float, default=0.5)
+    p.add_argument("--noise-px", type=non_negative_float, default=0.5)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("simulate", help="write a synthetic block with ground truth")
     p.add_argument("kind", choices=["maltese", "forward"], help="maltese: paper 000 §5.1; forward: street rig")
     p.add_argument("out", type=Path)
-    p.add_argument("--noise-px", type=float, default=0.5, help="image noise σ in pixels (default 0.5)")
+    p.add_argument("--noise-px", type=non_negative_float, default=0.5, help="image noise σ in pixels (default 0.5)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--shared-camera", action="store_true", help="one camera for all heads (as COLMAP's importer)")
     p.add_argument("--overwrite", action="store_true")
@@ -259,8 +305,51 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1 else logging.INFO)
     logging.basicConfig(level=level, format="%(levelname).1s %(name)s: %(message)s", stream=sys.stderr, force=True)
-    try:
-        return args.func(args)
-    except ColmapRigError as exc:
-        print(f"colmap-rig: error: {exc}", file=sys.stderr)
-        return 2
+    with _signals_as_exceptions():
+        try:
+            return args.func(args)
+        except BaseException as exc:
+            if args.debug or isinstance(exc, SystemExit):
+                raise
+            code, line = _one_line(exc)
+            print(f"colmap-rig: {line}", file=sys.stderr)
+            return code
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread like KeyboardInterrupt for SIGINT, so that the temporary
+    output folder is removed on the way out (``io.output.output_folder``)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+class _signals_as_exceptions:
+    """While a command runs: SIGTERM raises :class:`Terminated` (SIGINT raises KeyboardInterrupt)."""
+
+    def __enter__(self):
+        main_thread = threading.current_thread() is threading.main_thread()
+        self._previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+
+    def __exit__(self, *exc_info) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+
+
+def _one_line(exc: BaseException) -> tuple[int, str]:
+    """Exit code and message of an exception that ends a command (no traceback)."""
+    if isinstance(exc, KeyboardInterrupt):
+        return 128 + signal.SIGINT, "interrupted (SIGINT): nothing written; the input and any earlier output unchanged"
+    if isinstance(exc, Terminated):
+        return 128 + signal.SIGTERM, "terminated (SIGTERM): nothing written; the input and any earlier output unchanged"
+    if isinstance(exc, ColmapRigError):
+        return EXIT_BAD_INPUT, f"error: {exc}"
+    if isinstance(exc, OSError):     # a file the command reads or writes: the OS said no
+        where = exc.filename if exc.filename is not None else "file system"
+        problem = exc.strerror or str(exc) or type(exc).__name__
+        return EXIT_BAD_INPUT, f"error: {where}: {problem}"
+    if isinstance(exc, MemoryError):
+        return EXIT_INTERNAL, "error: out of memory"
+    message = " ".join(str(exc).split())[:300] or type(exc).__name__
+    return EXIT_INTERNAL, f"error: internal error ({type(exc).__name__}: {message}); run with --debug for the traceback"

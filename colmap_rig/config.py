@@ -10,12 +10,29 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from colmap_rig.errors import InputError
+
+
+def _require(owner, condition, names: tuple[str, ...], rule: str) -> None:
+    """ValueError naming the first of ``names`` (fields of ``owner``, None skipped) whose values
+    (a number or a tuple of numbers) are not all finite and ``condition``."""
+    for name in names:
+        value = getattr(owner, name)
+        if value is None:
+            continue
+        values = value if isinstance(value, tuple) else (value,)
+        if not all(math.isfinite(v) and condition(v) for v in values):
+            raise ValueError(f"{name}={value} must be{rule or ' finite'}")
+
+
+def _positive(owner, *names: str) -> None:
+    _require(owner, lambda v: v > 0, names, " > 0 and finite")
 
 
 class Mode(enum.StrEnum):
@@ -75,6 +92,12 @@ class AveragingOptions:
     min_lever_arm_snr: float = 10.0       # averaged lever arm / its standard error, to enter the scale
     max_scale_dispersion: float = 0.05    # robust relative dispersion of the per-sensor scale ratios
 
+    def __post_init__(self) -> None:
+        _positive(self, "min_rotation_sigma_deg", "min_translation_sigma", "min_lever_arm_snr", "max_scale_dispersion")
+        _require(self, lambda v: 0 < v < 1, ("outlier_probability",), " in (0, 1)")
+        if self.min_exposures < 1:
+            raise ValueError(f"min_exposures={self.min_exposures} must be >= 1")
+
 
 @dataclass(frozen=True, kw_only=True)
 class SensorOptions:
@@ -84,6 +107,9 @@ class SensorOptions:
     image_sigma_px: float | None = None                       # overrides the global σ
     prior_rotation_sigma_deg: tuple[float, float, float] | None = None   # soft rig constraint
     prior_translation_sigma: tuple[float, float, float] | None = None    # model units
+
+    def __post_init__(self) -> None:
+        _positive(self, "image_sigma_px", "prior_rotation_sigma_deg", "prior_translation_sigma")
 
 
 class CameraModelKind(enum.StrEnum):
@@ -146,9 +172,13 @@ class CameraOptions:
             raise ValueError(f"radial={self.radial} must be 0..3")
         if self.tangential not in (0, 2):
             raise ValueError(f"tangential={self.tangential} must be 0 or 2")
-        for name, (_, sigma) in self.priors.items():
-            if not sigma > 0:
-                raise ValueError(f"priors.{name}: σ={sigma} must be > 0")
+        _positive(self, "pixel_size_mm", "sensor_size_mm")
+        for name, (value, sigma) in self.priors.items():
+            if not (math.isfinite(value) and math.isfinite(sigma) and sigma > 0):
+                raise ValueError(f"priors.{name}: σ={sigma} must be > 0 (value {value} and σ finite)")
+        for name, value in self.values.items():
+            if not math.isfinite(value):
+                raise ValueError(f"values.{name}={value} must be finite")
         if self.model != CameraModelKind.COLMAP:     # the parameter set is known without the model: check it now
             from colmap_rig.camera.calibration import PhotogrammetricCalibration, admissible
 
@@ -181,12 +211,9 @@ class SolverOptions:
     def __post_init__(self) -> None:
         if self.max_iterations < 0:
             raise ValueError(f"max_iterations={self.max_iterations} must be >= 0")
-        for name in ("function_tolerance", "gradient_tolerance", "parameter_tolerance", "rank_tolerance"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
-        for name in ("initial_lambda", "max_lambda", "min_diagonal", "loss_scale_px"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}={getattr(self, name)} must be > 0")
+        _require(self, lambda v: v >= 0, ("function_tolerance", "gradient_tolerance", "parameter_tolerance",
+                                          "rank_tolerance"), " >= 0 and finite")
+        _positive(self, "initial_lambda", "max_lambda", "min_diagonal", "loss_scale_px")
         if self.blas_threads is not None and self.blas_threads < 1:
             raise ValueError(f"blas_threads={self.blas_threads} must be >= 1 (or null for numpy's default)")
         if self.dense_max_unknowns < 0 or self.rank_check_max_unknowns < 0:
@@ -207,8 +234,7 @@ class StatisticsOptions:
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha < 1.0:
             raise ValueError(f"alpha={self.alpha} must be in (0, 1)")
-        if self.reject_outliers is not None and not self.reject_outliers > 0:
-            raise ValueError(f"reject_outliers={self.reject_outliers} must be > 0")
+        _positive(self, "reject_outliers")
         if self.max_rejection_rounds < 1:
             raise ValueError(f"max_rejection_rounds={self.max_rejection_rounds} must be >= 1")
 
@@ -235,6 +261,8 @@ class RefineOptions:
     source: Path | None = field(default=None, compare=False, metadata={"yaml": False})  # the YAML read, for messages
 
     def __post_init__(self) -> None:
+        _positive(self, "image_sigma_px")
+        _require(self, lambda v: True, ("antenna_lever_arm",), "")
         if self.exposure_priors is not None and self.database is not None:
             raise ValueError("give exposure_priors or database, not both")
         ids = [c.camera_id for c in self.cameras]
@@ -318,6 +346,8 @@ def _convert(value, hint, where: str, path: Path, base: Path):
     if hint in (int, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or (hint is int and not isinstance(value, int)):
             raise InputError(path, f"{where} must be a number ({hint.__name__})")
+        if not math.isfinite(value):      # YAML's .inf and .nan
+            raise InputError(path, f"{where} must be a finite number, not {value}")
         return hint(value)
     if hint is str:
         if not isinstance(value, str):

@@ -39,6 +39,8 @@ from colmap_rig.stats.points import point_precision_report
 
 log = logging.getLogger(__name__)
 
+MAX_BEHIND_FRACTION = 0.5   # more image points than this behind their cameras at the start: refused, not adjusted
+
 
 @dataclass(frozen=True, kw_only=True)
 class GroupedScene:
@@ -176,6 +178,11 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
         raise InputError(source, f"{int(bad.sum())} image residuals and {int((~np.isfinite(initial_prior)).sum())} "
                                  f"prior rows are not finite at the start (NaN or infinite coordinates, points at "
                                  f"infinity?): nothing adjusted")
+    behind = int(np.count_nonzero(~problem.cheirality(problem.initial_state)))
+    if behind > MAX_BEHIND_FRACTION * len(problem.obs_image):
+        raise InputError(source, f"{behind} of {len(problem.obs_image)} image points are behind their cameras at the "
+                                 f"start: poses or points mirrored (world_from_cam given as cam_from_world, a "
+                                 f"quaternion convention?); nothing adjusted")
     t2 = time.perf_counter()
     solution = solve(problem, problem.initial_state, options.solver, progress=progress)
     t3 = time.perf_counter()

@@ -42,8 +42,14 @@ def output_folder(out_dir: Path, *, overwrite: bool, inputs: Sequence[Path] = ()
             raise InputError(out_dir, "output path exists and is not a folder")
         if any(out_dir.iterdir()) and not overwrite:
             raise InputError(out_dir, "output folder exists and is not empty; use --overwrite to replace it")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+    try:
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+    except OSError as exc:    # a file in the way, a read-only or full file system, no permission
+        in_the_way = next((p for p in out_dir.parents if p.exists() and not p.is_dir()), None)
+        problem = f"{in_the_way} is a file, not a folder" if in_the_way else \
+            f"{exc.strerror or exc} in {out_dir.parent}"
+        raise InputError(out_dir, f"cannot create the output folder: {problem}") from None
     umask = os.umask(0)
     os.umask(umask)
     tmp.chmod(0o777 & ~umask)

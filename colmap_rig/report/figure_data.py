@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import zipfile
+import zlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -64,13 +66,55 @@ def save_figure_data(path: Path, data: FigureData) -> None:
     np.savez_compressed(path, **arrays)
 
 
+# per array: its shape (letters are sizes that must agree between arrays) and dtype kinds
+_SCHEMA = {
+    "sensor_name": (("S",), "U"), "sensor_is_ref": (("S",), "b"), "sensor_size": (("S", 2), "iuf"),
+    "image_sensor": (("I",), "iu"), "image_frame": (("I",), "iu"), "obs_sensor": (("M",), "iu"),
+    "obs_xy": (("M", 2), "f"), "v_px": (("M", 2), "f"), "scene_obs_image": (("A",), "iu"),
+    "scene_obs_point": (("A",), "iu"), "num_points": ((), "iu"), "offset_sensor": (("N",), "iu"),
+    "offset_rotation_arcsec": (("N", 3), "f"), "offset_centre": (("N", 3), "f"), "has_offsets": ((), "b"),
+    "cost_history": (("K",), "f"),
+}
+# index arrays and the size their values index into
+_INDEXES = {"image_sensor": "S", "obs_sensor": "S", "offset_sensor": "S", "scene_obs_image": "I",
+            "scene_obs_point": "num_points"}
+
+
+def _check_arrays(values: dict[str, np.ndarray]) -> str | None:
+    """The first way ``values`` differ from what :func:`save_figure_data` writes, None if they do not."""
+    sizes: dict[str, int] = {}
+    for name, (shape, kinds) in _SCHEMA.items():
+        a = values[name]
+        if a.dtype.kind not in kinds or a.ndim != len(shape):
+            return f"{name} is a {a.ndim}-d {a.dtype} array"
+        for dim, n in zip(shape, a.shape):
+            if (n != dim) if isinstance(dim, int) else (sizes.setdefault(dim, n) != n):
+                return f"{name} has shape {a.shape}, inconsistent with the other arrays"
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            return f"{name} holds non-finite values"
+    sizes["num_points"] = int(values["num_points"])
+    for name, bound in _INDEXES.items():
+        a = values[name]
+        if a.size and (a.min() < 0 or a.max() >= sizes[bound]):
+            return f"{name} holds indices outside 0..{sizes[bound] - 1}"
+    return None
+
+
 def load_figure_data(path: Path) -> FigureData:
-    """Read a report_data.npz written by :func:`save_figure_data`."""
+    """Read a report_data.npz written by :func:`save_figure_data`; InputError if it is not one."""
+    hint = "was it written by colmap-rig refine?"
     try:
-        with np.load(path, allow_pickle=False) as z:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise InputError(path, f"is a single numpy array, not the report data archive; {hint}")
+        with loaded as z:
             values = {f.name: z[f.name] for f in fields(FigureData)}
-    except (OSError, KeyError, ValueError) as exc:
-        raise InputError(path, f"cannot read the report data ({exc}); was it written by colmap-rig refine?") from None
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, MemoryError) as exc:
+        problem = exc.strerror if isinstance(exc, OSError) and exc.strerror else " ".join(str(exc).split())[:200]
+        raise InputError(path, f"cannot read the report data ({type(exc).__name__}: {problem}); {hint}") from None
+    problem = _check_arrays(values)
+    if problem is not None:
+        raise InputError(path, f"not the report data colmap-rig writes: {problem}; {hint}")
     values["sensor_name"] = tuple(str(x) for x in values["sensor_name"])
     values["num_points"] = int(values["num_points"])
     values["has_offsets"] = bool(values["has_offsets"])
