@@ -22,6 +22,7 @@ from colmap_rig.errors import InputError
 from colmap_rig.geometry.se3 import Rigid
 from colmap_rig.io.binary_layout import check_binary_model
 from colmap_rig.io.output import output_folder
+from colmap_rig.io.text_layout import check_text_model
 from colmap_rig.scene.types import CameraTable, RigLayout, Scene
 from colmap_rig.scene.validate import validate_scene
 
@@ -46,6 +47,8 @@ def read_model(path: Path) -> Scene:
     ext = _model_format(path)
     if ext == ".bin":   # pycolmap reads past a file's end, and allocates whatever counts it declares
         check_binary_model(path, _ALL)
+    else:               # pycolmap names no line, may blame another file, and skips some broken lines
+        check_text_model(path, _ALL)
     rec = pycolmap.Reconstruction()
     try:
         (rec.read_binary if ext == ".bin" else rec.read_text)(str(path))
