@@ -382,13 +382,18 @@ def load_options(path: str | Path, overrides: dict | None = None) -> RefineOptio
 
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")
     except OSError as exc:
         raise InputError(path, f"cannot read config: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise InputError(path, "the config is not UTF-8 text") from None
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader.get()) or {}
     except yaml.YAMLError as exc:
-        raise InputError(path, f"invalid YAML: {str(exc).splitlines()[0]} {getattr(exc, 'problem_mark', '') or ''}".strip()) from None
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1} column {mark.column + 1}: " if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise InputError(path, f"invalid YAML: {where}{' '.join(str(problem).split())}") from None
     options = dataclasses.replace(_build(RefineOptions, data, "", path, path.parent.resolve()), source=path)
     return apply_overrides(options, overrides or {})
 

@@ -267,7 +267,9 @@ def regenerate_report(output: Path, out: Path, *, overwrite: bool = False) -> di
 
     source = Path(output) / "report.json"
     try:
-        report = json.loads(source.read_text())
+        report = json.loads(source.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise InputError(source, "not UTF-8 text (is it a colmap-rig refine output?)") from None
     except OSError as exc:
         raise InputError(source, f"cannot read: {exc.strerror} (is {output} a colmap-rig refine output?)") from None
     except json.JSONDecodeError as exc:

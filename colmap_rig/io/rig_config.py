@@ -105,9 +105,11 @@ def read_rig_config(path_or_list: str | Path | list) -> list[RigConfigRig]:
     else:
         path = Path(path_or_list)
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8-sig")
         except OSError as exc:
             raise InputError(path, f"cannot read rig config: {exc.strerror}") from None
+        except UnicodeDecodeError:
+            raise InputError(path, "the rig config is not UTF-8 text") from None
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
