@@ -27,7 +27,7 @@ import sys
 import tempfile
 import time
 from collections import Counter
-from dataclasses import dataclass, fields
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -53,16 +53,14 @@ NASTY_WORDS = (0, 1, 2, 0xFF, 2 ** 31 - 1, 2 ** 31, 2 ** 32 - 1, 2 ** 32, 2 ** 4
 BLOW_UP = ("bad_alloc", "MemoryError", "std::length_error")
 
 
-@dataclass
 class Corpus:
     """A small valid block and one valid file of every kind, in ``root``; ``work`` is where cases go."""
 
-    root: Path
-    work: Path
-    scene: object
-    files: dict      # parser -> (file name, valid bytes)
-    work_model: str | None = None   # ".bin"/".txt": the work folder holds that valid model
-    last_key: str | None = None     # the model file the last case replaced
+    def __init__(self, root: Path, work: Path, scene, files: dict):
+        self.root, self.work, self.scene = root, work, scene
+        self.files = files               # parser or model file -> (file name, valid bytes)
+        self.work_model = None           # ".bin"/".txt": the work folder holds that valid model
+        self.last_key = None             # the model file the last case replaced
 
 
 def _synth_model(folder: Path, text: bool) -> None:
