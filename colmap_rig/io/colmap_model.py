@@ -307,7 +307,8 @@ def _sources(file_of: FileOf) -> dict[str, Path | None]:
 
 def _check_quaternion(pose: pycolmap.Rigid3d, file: Path | None, what: str) -> None:
     """Refuse a zero or far from unit quaternion (pycolmap turns a zero one into the identity)."""
-    norm = float(np.linalg.norm(pose.rotation.quat))
+    with np.errstate(over="ignore"):
+        norm = float(np.linalg.norm(pose.rotation.quat))
     if not abs(norm - 1.0) < 1e-3:
         raise InputError(file, f"{what} has a quaternion of norm {norm:g} ({'zero' if norm == 0 else 'not unit'}; "
                                f"[w, x, y, z] must be a unit quaternion)")
