@@ -79,61 +79,78 @@ class _Walk:
                             f"follow (truncated, or not a COLMAP {self.name}.bin)")
 
 
-def _cameras(w: _Walk, k: int) -> None:
+def _cameras(w: _Walk, n: int) -> None:
     params = camera_model_num_params()
-    start = w.pos
-    w.skip(4, f"camera record {k}")
-    model_id = w.read(_I32, f"camera record {k}")
-    n = params.get(model_id)
-    if n is None:
-        raise w.fail(f"camera record {k} (byte {start}): unknown camera model id {model_id}")
-    w.skip(16 + 8 * n, f"camera record {k} ({n} parameters)")
+    for k in range(n):
+        start = w.pos
+        w.skip(4, f"camera record {k}")
+        model_id = w.read(_I32, f"camera record {k}")
+        num = params.get(model_id)
+        if num is None:
+            raise w.fail(f"camera record {k} (byte {start}): unknown camera model id {model_id}")
+        w.skip(16 + 8 * num, f"camera record {k} ({num} parameters)")
 
 
-def _images(w: _Walk, k: int) -> None:
-    w.skip(64, f"image record {k}")
-    end = w.buf.find(b"\0", w.pos)
-    if end < 0:
-        raise w.fail(f"truncated: the name of image record {k} (from byte {w.pos}) has no terminating NUL")
-    try:
-        bytes(w.buf[w.pos:end]).decode("utf-8")
-    except UnicodeDecodeError:
-        raise w.fail(f"image record {k} (byte {w.pos}): the image name is not UTF-8 text") from None
-    w.pos = end + 1
-    n = w.read(_U64, f"image record {k}")
-    w.count(n, 24, f"image record {k}", "points2D")
-    w.pos += 24 * n
+def _images(w: _Walk, n: int) -> None:
+    buf, size, pos = w.buf, w.size, w.pos
+    find, unpack = buf.find, _U64.unpack_from
+    for k in range(n):
+        name = pos + 64
+        end = find(b"\0", name) if name <= size else -1
+        if end < 0:
+            raise w.fail(f"truncated: image record {k} (from byte {pos}) ends before its name's terminating NUL")
+        try:
+            bytes(buf[name:end]).decode("utf-8")
+        except UnicodeDecodeError:
+            raise w.fail(f"image record {k} (byte {name}): the image name is not UTF-8 text") from None
+        w.pos = end + 1
+        num = w.read(_U64, f"image record {k}") if end + 9 > size else unpack(buf, end + 1)[0]
+        pos = end + 9 + 24 * num
+        if pos > size:
+            w.pos = end + 9
+            w.count(num, 24, f"image record {k}", "points2D")
+    w.pos = pos
 
 
-def _points3D(w: _Walk, k: int) -> None:
-    w.skip(43, f"3D point record {k}")
-    n = w.read(_U64, f"3D point record {k}")
-    w.count(n, 8, f"3D point record {k}", "track elements")
-    w.pos += 8 * n
+def _points3D(w: _Walk, n: int) -> None:
+    buf, size, pos = w.buf, w.size, w.pos
+    unpack = _U64.unpack_from
+    for k in range(n):
+        head = pos + 51
+        if head > size:
+            w.pos = pos
+            w.skip(51, f"3D point record {k}")
+        num = unpack(buf, head - 8)[0]
+        pos = head + 8 * num
+        if pos > size:
+            w.pos = head
+            w.count(num, 8, f"3D point record {k}", "track elements")
+    w.pos = pos
 
 
-def _rigs(w: _Walk, k: int) -> None:
-    w.skip(4, f"rig record {k}")
-    n = w.read(_U32, f"rig record {k}")
-    if n == 0:
-        return
-    w.skip(8, f"rig record {k}'s reference sensor")
-    w.count(n - 1, 9, f"rig record {k}", "non-reference sensors")
-    for j in range(n - 1):
-        w.skip(8, f"rig record {k} sensor {j + 1}")
-        has_pose = w.read(_U8, f"rig record {k} sensor {j + 1}")
-        if has_pose:
-            w.skip(56, f"rig record {k} sensor {j + 1}'s sensor_from_rig")
+def _rigs(w: _Walk, n: int) -> None:
+    for k in range(n):
+        w.skip(4, f"rig record {k}")
+        num = w.read(_U32, f"rig record {k}")
+        if num == 0:
+            continue
+        w.skip(8, f"rig record {k}'s reference sensor")
+        w.count(num - 1, 9, f"rig record {k}", "non-reference sensors")
+        for j in range(num - 1):
+            w.skip(8, f"rig record {k} sensor {j + 1}")
+            if w.read(_U8, f"rig record {k} sensor {j + 1}"):
+                w.skip(56, f"rig record {k} sensor {j + 1}'s sensor_from_rig")
 
 
-def _frames(w: _Walk, k: int) -> None:
-    w.skip(64, f"frame record {k}")
-    n = w.read(_U32, f"frame record {k}")
-    w.count(n, 16, f"frame record {k}", "data ids")
-    w.pos += 16 * n
+def _frames(w: _Walk, n: int) -> None:
+    for k in range(n):
+        w.skip(64, f"frame record {k}")
+        num = w.read(_U32, f"frame record {k}")
+        w.count(num, 16, f"frame record {k}", "data ids")
+        w.pos += 16 * num
 
 
-_RECORD: dict[str, Callable[[_Walk, int], None]] = {
+_RECORDS: dict[str, Callable[[_Walk, int], None]] = {
     "cameras": _cameras, "images": _images, "points3D": _points3D, "rigs": _rigs, "frames": _frames}
 
 
@@ -152,9 +169,7 @@ def check_binary_file(path: Path, name: str) -> int:
                 w = _Walk(path, buf, name)
                 n = w.read(_U64, "the record count")
                 w.count(n, _MIN_RECORD[name], "the header", f"{_WHAT[name]} records")
-                record = _RECORD[name]
-                for k in range(n):
-                    record(w, k)
+                _RECORDS[name](w, n)
                 if w.pos != w.size:
                     raise w.fail(f"{w.size - w.pos} bytes after the last of its {n} {_WHAT[name]} records "
                                  f"(ends at byte {w.pos} of {w.size}): corrupt, or not a COLMAP {name}.bin")

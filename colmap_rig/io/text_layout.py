@@ -13,6 +13,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import numpy as np
+
 from colmap_rig.errors import InputError
 from colmap_rig.io.binary_layout import camera_model_num_params
 
@@ -78,9 +80,21 @@ def _image(tokens: list[str]) -> None:
     _int(tokens[8], "CAMERA_ID")
 
 
+def _all_parse(tokens: list[str], dtype) -> bool:
+    """All ``tokens`` parse as ``dtype`` (float: and are finite) — numpy's fast path of the checks."""
+    try:
+        values = np.array(tokens, dtype=dtype)
+    except (ValueError, OverflowError):
+        return False
+    return dtype is not float or bool(np.isfinite(values).all())
+
+
 def _points2D(tokens: list[str]) -> None:
     if len(tokens) % 3:
         raise _BadLine(f"{len(tokens)} values in the points2D line, not a multiple of 3 (X Y POINT3D_ID)")
+    xy = [t for k, t in enumerate(tokens) if k % 3 != 2]
+    if _all_parse(xy, float) and _all_parse(tokens[2::3], np.int64):
+        return
     for k in range(0, len(tokens), 3):
         _float(tokens[k], "X")
         _float(tokens[k + 1], "Y")
@@ -97,6 +111,8 @@ def _point3D(tokens: list[str]) -> None:
     _float(tokens[7], "ERROR")
     if (len(tokens) - 8) % 2:
         raise _BadLine(f"{len(tokens) - 8} track values, not pairs of IMAGE_ID POINT2D_IDX")
+    if _all_parse(tokens[8:], np.int64):
+        return
     for t in tokens[8:]:
         _int(t, "track entry")
 
