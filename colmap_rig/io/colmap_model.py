@@ -177,15 +177,15 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
     cams_map, rigs_map, frames_map = rec.cameras, rec.rigs, rec.frames
     images_map, points_map = rec.images, rec.points3D
 
+    files = _sources(file_of)
     cam_ids = np.array(sorted(cams_map), dtype=np.int64)
     cams = [cams_map[int(c)] for c in cam_ids]
     cameras = CameraTable(
         camera_id=cam_ids, model=tuple(c.model_name for c in cams),
-        width=np.array([c.width for c in cams], dtype=np.int64),
-        height=np.array([c.height for c in cams], dtype=np.int64),
+        width=_int64([c.width for c in cams], files["cameras"], "camera width"),
+        height=_int64([c.height for c in cams], files["cameras"], "camera height"),
         params=tuple(np.array(c.params, dtype=np.float64) for c in cams))
 
-    files = _sources(file_of)
     for c in cams:
         focal = np.array(c.params, dtype=np.float64)[list(c.focal_length_idxs())]
         if not np.all(focal > 0):   # NaN too
@@ -261,7 +261,7 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
         frame_rig=frame_rig, frame_name=tuple(f"frame {f}" for f in frame_ids),
         image_sensor=image_sensor, image_frame=image_frame)
 
-    point_id = np.array(sorted(points_map), dtype=np.int64)
+    point_id = _int64(sorted(points_map), files["points3D"], "3D point id")
     pts = [points_map[int(p)] for p in point_id]
     points_world = np.array([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3)
     point_color = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)
@@ -275,7 +275,7 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
         k = np.array(im.get_observation_point2D_idxs(), dtype=np.int64)
         obs_image.append(np.full(len(k), i, dtype=np.int64))
         obs_keypoint.append(k)
-        obs_pid.append(np.array([p2d[j].point3D_id for j in k.tolist()], dtype=np.int64))
+        obs_pid.append(_int64([p2d[j].point3D_id for j in k.tolist()], files["images"], "3D point id"))
     obs_image_arr, obs_keypoint_arr = np.concatenate(obs_image), np.concatenate(obs_keypoint)
     obs_point = _index_of(np.concatenate(obs_pid), point_id, file_of("points3D"), "3D point (observed in an image)")
     obs_xy = np.concatenate([np.zeros((0, 2))] + [keypoints[i][k] for i, k in enumerate(obs_keypoint[1:])])
@@ -293,6 +293,14 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
         obs_keypoint=obs_keypoint_arr, obs_xy=obs_xy, origin=origin)
     validate_scene(scene, files)
     return scene
+
+
+def _int64(values: Sequence[int], file: Path | None, what: str) -> np.ndarray:
+    """(N,) int64 of pycolmap's unsigned 64-bit values; InputError for one beyond int64."""
+    a = np.array(values, dtype=np.uint64)
+    if a.size and a.max() > np.iinfo(np.int64).max:
+        raise InputError(file, f"{what} {int(a.max())} is out of range (at most {np.iinfo(np.int64).max})")
+    return a.astype(np.int64)
 
 
 def _sources(file_of: FileOf) -> dict[str, Path | None]:

@@ -1,6 +1,6 @@
 """What a model says, checked before anything is adjusted: one InputError naming the file and the record.
 
-Cameras of positive size with finite parameters, finite poses, finite points of a plausible
+Cameras of a positive size (at most ``MAX_IMAGE_SIZE`` px a side) with finite parameters, finite poses, finite points of a plausible
 magnitude, finite image points, unique non-empty image names. Points merely far from the
 block (near-parallel rays) are the adjustment's business, not refused here; only magnitudes no
 float64 adjustment can use are: a point farther from the block than ``MAX_RELATIVE_DISTANCE``
@@ -20,6 +20,7 @@ from colmap_rig.scene.types import Scene
 
 MAX_RELATIVE_DISTANCE = 1e8
 MAX_COORDINATE = 1e12
+MAX_IMAGE_SIZE = 1_000_000   # pixels per side: ten times the widest stitched panoramas
 
 
 def _first(mask: np.ndarray) -> int:
@@ -30,11 +31,11 @@ def validate_scene(scene: Scene, files: Mapping[str, Path | None]) -> None:
     """Refuse a scene no adjustment can start from; ``files`` names the source of each part
     (keys cameras, images, rigs, frames, points3D; None for an in-memory model)."""
     cams = scene.cameras
-    bad = (cams.width <= 0) | (cams.height <= 0)
+    bad = (cams.width <= 0) | (cams.height <= 0) | (cams.width > MAX_IMAGE_SIZE) | (cams.height > MAX_IMAGE_SIZE)
     if bad.any():
         c = _first(bad)
         raise InputError(files.get("cameras"), f"camera {cams.camera_id[c]}: image size {cams.width[c]}×"
-                                               f"{cams.height[c]} (must be positive)")
+                                               f"{cams.height[c]} (must be positive, at most {MAX_IMAGE_SIZE} px)")
     for c, p in enumerate(cams.params):
         if not np.all(np.isfinite(p)):
             raise InputError(files.get("cameras"), f"camera {cams.camera_id[c]}: parameters {p.tolist()} are not "
