@@ -339,10 +339,11 @@ class _signals_as_exceptions:
 
 def _one_line(exc: BaseException) -> tuple[int, str]:
     """Exit code and message of an exception that ends a command (no traceback)."""
+    unchanged = "stopped, no partial output left; the input and any earlier output unchanged"
     if isinstance(exc, KeyboardInterrupt):
-        return 128 + signal.SIGINT, "interrupted (SIGINT): nothing written; the input and any earlier output unchanged"
+        return 128 + signal.SIGINT, f"interrupted (SIGINT): {unchanged}"
     if isinstance(exc, Terminated):
-        return 128 + signal.SIGTERM, "terminated (SIGTERM): nothing written; the input and any earlier output unchanged"
+        return 128 + signal.SIGTERM, f"terminated (SIGTERM): {unchanged}"
     if isinstance(exc, ColmapRigError):
         return EXIT_BAD_INPUT, f"error: {exc}"
     if isinstance(exc, OSError):     # a file the command reads or writes: the OS said no

@@ -111,7 +111,8 @@ def build_corpus(root: Path) -> Corpus:
     marks = "image_name,point_name,u,v,sigma_px\n" + "".join(
         f"{names[k]},P{k % 3},{100.5 + k},{200.25 - k},{'' if k % 2 else 0.5}\n" for k in range(6))
     priors = "image_name,x,y,z,sx,sy,sz,omega,phi,kappa,somega,sphi,skappa\n" + "".join(
-        f"{n},{k}.0,{2 * k}.5,100.0,0.05,0.05,0.1,0.1,-0.2,{k * 10}.0,0.01,0.01,0.05\n" for k, n in enumerate(names[:6]))
+        f"{n},{k}.0,{2 * k}.5,100.0,0.05,0.05,0.1,0.1,-0.2,{k * 10}.0,0.01,0.01,0.05\n"
+        for k, n in enumerate(names[:6]))
     yaml_text = (Path(__file__).resolve().parents[1] / "configs" / "default.yaml").read_text() + (
         "sensors:\n  'camera 1': {refine: rotation, image_sigma_px: 0.7, prior_rotation_sigma_deg: [0.1, 0.1, 0.1]}\n"
         "cameras:\n  - {camera_id: 1, model: photogrammetric, pixel_size_mm: 0.004, radial: 2, "
