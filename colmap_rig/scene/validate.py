@@ -1,8 +1,8 @@
 """What a model says, checked before anything is adjusted: one InputError naming the file and the record.
 
 Cameras of a positive size (at most ``MAX_IMAGE_SIZE`` px a side) with finite parameters, finite
-poses, finite points of a plausible
-magnitude, finite image points, unique non-empty image names. Points merely far from the
+poses, finite points of a plausible magnitude, finite image points, unique non-empty image
+names. Points merely far from the
 block (near-parallel rays) are the adjustment's business, not refused here; only magnitudes no
 float64 adjustment can use are: a point farther from the block than ``MAX_RELATIVE_DISTANCE``
 times the block's extent subtends less than 1e-8 rad of parallax over the block (1e-4 px at a
