@@ -267,7 +267,7 @@ def test_corrupt_report_data_is_one_line(tmp_path, capsys):
     assert not (tmp_path / "again").exists()
 
 
-def test_internal_errors_are_one_line_and_debug_shows_the_traceback(model, tmp_path, capsys, monkeypatch):
+def test_internal_and_os_errors_are_one_line_and_debug_shows_the_traceback(model, tmp_path, capsys, monkeypatch):
     from colmap_rig import pipeline
 
     def boom(*args, **kwargs):
@@ -279,6 +279,12 @@ def test_internal_errors_are_one_line_and_debug_shows_the_traceback(model, tmp_p
     assert len(err) == 1 and "internal error (RuntimeError: a bug)" in err[0] and "--debug" in err[0]
     with pytest.raises(RuntimeError):
         main(["-q", "--debug", "inspect", str(model)])
+
+    def denied(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", "/somewhere/cameras.bin")
+
+    monkeypatch.setattr(pipeline, "inspect_model", denied)
+    _refused(["inspect", str(model)], capsys, "colmap-rig: error: /somewhere/cameras.bin: Permission denied")
 
 
 # ------------------------------------------------------------------------------------- interruption
