@@ -19,6 +19,7 @@ import pycolmap
 
 from colmap_rig.errors import InputError
 from colmap_rig.scene.control import ControlPoints, ExposurePriors, Marks
+from colmap_rig.scene.validate import MAX_COORDINATE
 
 logger = logging.getLogger(__name__)
 
@@ -89,6 +90,8 @@ class _Table:
             raise self.fail(line, f"{column} {cell!r} is not a number") from None
         if not math.isfinite(value):
             raise self.fail(line, f"{column} {cell!r} is not a finite number")
+        if abs(value) > MAX_COORDINATE:
+            raise self.fail(line, f"{column} {cell!r} is beyond {MAX_COORDINATE:g} (no adjustment can use it)")
         return value
 
     def axes(self, line: int, row: dict[str, str], values: tuple[str, ...], sigmas: tuple[str, ...],
