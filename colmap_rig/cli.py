@@ -347,9 +347,8 @@ def _one_line(exc: BaseException) -> tuple[int, str]:
     if isinstance(exc, ColmapRigError):
         return EXIT_BAD_INPUT, f"error: {exc}"
     if isinstance(exc, OSError):     # a file the command reads or writes: the OS said no
-        where = exc.filename if exc.filename is not None else "file system"
         problem = exc.strerror or str(exc) or type(exc).__name__
-        return EXIT_BAD_INPUT, f"error: {where}: {problem}"
+        return EXIT_BAD_INPUT, f"error: {exc.filename}: {problem}" if exc.filename else f"error: {problem}"
     if isinstance(exc, MemoryError):
         return EXIT_INTERNAL, "error: out of memory"
     message = " ".join(str(exc).split())[:300] or type(exc).__name__
