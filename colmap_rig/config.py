@@ -108,8 +108,9 @@ class SensorOptions:
     prior_rotation_sigma_deg: tuple[float, float, float] | None = None   # soft rig constraint
     prior_translation_sigma: tuple[float, float, float] | None = None    # model units
 
-    def __post_init__(self) -> None:
-        _positive(self, "image_sigma_px", "prior_rotation_sigma_deg", "prior_translation_sigma")
+    def __post_init__(self) -> None:   # > 0 is checked where the sensor is known (problem.build_problem)
+        _require(self, lambda v: True, ("image_sigma_px", "prior_rotation_sigma_deg", "prior_translation_sigma"),
+                 " finite")
 
 
 class CameraModelKind(enum.StrEnum):
