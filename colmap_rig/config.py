@@ -293,6 +293,9 @@ class _UniqueKeyLoader:
                 seen = set()
                 for key_node, _ in node.value:
                     key = loader.construct_object(key_node, deep=deep)
+                    if not isinstance(key, (str, int, float, bool, type(None))):
+                        raise yaml.constructor.ConstructorError(
+                            None, None, f"a key must be a name, not a {type(key).__name__}", key_node.start_mark)
                     if key in seen:
                         raise yaml.constructor.ConstructorError(
                             None, None, f"duplicate key {key!r}", key_node.start_mark)
