@@ -129,6 +129,8 @@ def read_control_points(path: str | Path) -> ControlPoints:
                 raise table.fail(n, f"point3D_id {cell!r} is not an integer") from None
             if pid < 0:
                 raise table.fail(n, f"point3D_id {pid} is negative")
+            if pid >= 2 ** 63:
+                raise table.fail(n, f"point3D_id {pid} is out of range (at most 2^63 - 1)")
             label, name = str(pid), None
         else:
             pid, name = -1, table.text(n, row, "name")

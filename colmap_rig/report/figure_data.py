@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import zipfile
-import zlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -109,7 +107,9 @@ def load_figure_data(path: Path) -> FigureData:
             raise InputError(path, f"is a single numpy array, not the report data archive; {hint}")
         with loaded as z:
             values = {f.name: z[f.name] for f in fields(FigureData)}
-    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, MemoryError) as exc:
+    except InputError:
+        raise
+    except Exception as exc:   # numpy reading a damaged archive: BadZipFile, zlib.error, EOFError, TokenError, ...
         problem = exc.strerror if isinstance(exc, OSError) and exc.strerror else " ".join(str(exc).split())[:200]
         raise InputError(path, f"cannot read the report data ({type(exc).__name__}: {problem}); {hint}") from None
     problem = _check_arrays(values)
