@@ -340,3 +340,34 @@ def test_signal_during_refine_ends_in_one_line(maltese, tmp_path, signum, code, 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]              # no .out.tmp-*
     assert _hashes(out) == {"earlier.txt": hashlib.sha256(b"an earlier output").hexdigest()}
     assert _hashes(maltese) == before
+
+
+# ------------------------------------------------------------------------------------- found by fuzzing
+
+
+def test_camera_width_beyond_int64_is_refused(model):
+    f = model / "cameras.bin"
+    data = bytearray(f.read_bytes())
+    data[16:24] = struct.pack("<Q", 2 ** 63 + 5)               # camera record 0's width
+    f.write_bytes(bytes(data))
+    with pytest.raises(InputError, match="camera width 9223372036854775813 is out of range") as err:
+        read_model(model)
+    assert err.value.path == f
+
+
+def test_yaml_key_that_is_a_mapping_is_refused(tmp_path):
+    from colmap_rig.config import load_options
+
+    config = tmp_path / "c.yaml"
+    config.write_text("mode: constrained\n? {a: 1}\n: 3\n")
+    with pytest.raises(InputError, match="line 2 column 3: a key must be a name"):
+        load_options(config)
+
+
+def test_control_point_id_beyond_int64_is_refused(tmp_path):
+    from colmap_rig.io.control_files import read_control_points
+
+    csv = tmp_path / "gcp.csv"
+    csv.write_text(f"point3D_id,x,y,z,sx,sy,sz\n{2 ** 64},1,2,3,0.1,0.1,0.1\n")
+    with pytest.raises(InputError, match="line 2: point3D_id 18446744073709551616 is out of range"):
+        read_control_points(csv)
