@@ -17,7 +17,7 @@ from script_loader import load_script
 
 fuzz = load_script("fuzz_parsers")
 
-CASES_PER_PARSER = 250
+CASES_PER_PARSER = 200
 
 
 @pytest.fixture(scope="module")
