@@ -7,8 +7,8 @@ points, marks, exposure priors and report_data.npz. Each case mutates one valid 
 synthetic block (the others stay valid). Anything else — another exception, a blow-up reported
 as an error (``bad_alloc``/``MemoryError``), a case slower than ``--slow`` seconds — is a failure.
 
-    python scripts/fuzz_parsers.py --cases 10000            # all parsers, 10 000 cases each
-    python scripts/fuzz_parsers.py --cases 500 --parsers binary_model,text_model --seed 3
+    PYTHONPATH=. python scripts/fuzz_parsers.py --cases 10000     # all parsers, 10 000 cases each
+    PYTHONPATH=. python scripts/fuzz_parsers.py --cases 500 --parsers binary_model,text_model --seed 3
 
 Prints per parser: ok / clean error / failure counts, the slowest case and the first failures;
 the process runs under an address-space limit (``--memory-gb``), so that a blow-up fails one
@@ -23,7 +23,6 @@ import json
 import shutil
 import string
 import struct
-import sys
 import tempfile
 import time
 from collections import Counter
@@ -34,16 +33,14 @@ import numpy as np
 from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from colmap_rig.config import GroupingOptions, load_options  # noqa: E402
-from colmap_rig.errors import InputError  # noqa: E402
-from colmap_rig.io import control_files  # noqa: E402
-from colmap_rig.io.colmap_model import read_model  # noqa: E402
-from colmap_rig.io.frame_map import read_frame_map  # noqa: E402
-from colmap_rig.io.rig_config import read_rig_config  # noqa: E402
-from colmap_rig.report.figure_data import FigureData, load_figure_data, save_figure_data  # noqa: E402
-from colmap_rig.scene.grouping import group_images  # noqa: E402
+from colmap_rig.config import GroupingOptions, load_options
+from colmap_rig.errors import InputError
+from colmap_rig.io import control_files
+from colmap_rig.io.colmap_model import read_model
+from colmap_rig.io.frame_map import read_frame_map
+from colmap_rig.io.rig_config import read_rig_config
+from colmap_rig.report.figure_data import FigureData, load_figure_data, save_figure_data
+from colmap_rig.scene.grouping import group_images
 
 MODEL_FILES = ("cameras", "images", "points3D", "rigs", "frames")
 NASTY_TOKENS = ("nan", "inf", "-inf", "-1", "0", "-0", "1e308", "1e-320", "4294967296", "99999999999999999999",
