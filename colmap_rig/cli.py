@@ -80,10 +80,12 @@ def _add_adjustment(p: argparse.ArgumentParser) -> None:
 
     g = p.add_argument_group("adjustment")
     g.add_argument("--mode", type=Mode, choices=list(Mode), help="constrained (CRO-BBA, default) | unconstrained | fixed-rig")
-    g.add_argument("--image-sigma-px", type=positive_float, help="a-priori σ of image coordinates in pixels (default 1)")
+    g.add_argument("--image-sigma-px", type=positive_float,
+                   help="a-priori σ of image coordinates in pixels (default 1)")
     g.add_argument("--loss", type=Loss, choices=list(Loss), help="robust loss (default trivial)")
     g.add_argument("--loss-scale", type=positive_float, help="robust loss scale in pixels (default 1)")
-    g.add_argument("--max-iterations", type=positive_int, help="Levenberg–Marquardt iterations at most (default 100)")
+    g.add_argument("--max-iterations", type=positive_int,
+                   help="Levenberg–Marquardt iterations at most (default 100)")
     g.add_argument("--reject-outliers", type=positive_float, metavar="K",
                    help="remove image points whose χ²₂ test statistic exceeds K and re-adjust")
     c = p.add_argument_group("control and navigation (define the datum; the output is in the control frame)")
