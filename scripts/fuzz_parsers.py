@@ -311,7 +311,8 @@ def run_case(parser: str, corpus: Corpus, key: str, content: bytes) -> str:
             raise ValueError(f"unknown parser {parser!r}")
     except InputError as exc:
         text = str(exc)
-        if "\n" in text or any(word in text for word in BLOW_UP):
+        # a failed allocation reported as an error is a blow-up, unless the message only quotes the input
+        if "\n" in text or any(word in text and word.encode() not in content for word in BLOW_UP):
             raise AssertionError(f"not a clean one-line error: {text!r}") from None
         return "error"
     return "ok"
