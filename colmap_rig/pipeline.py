@@ -41,6 +41,8 @@ from colmap_rig.stats.points import point_precision_report
 
 log = logging.getLogger(__name__)
 
+MAX_BEHIND_FRACTION = 0.5   # more image points than this behind their cameras at the start: refused, not adjusted
+
 
 @dataclass(frozen=True, kw_only=True)
 class GroupedScene:
@@ -247,6 +249,11 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
         raise InputError(source, f"{int(bad.sum())} image residuals and {int((~np.isfinite(initial_prior)).sum())} "
                                  f"prior rows are not finite at the start (NaN or infinite coordinates, points at "
                                  f"infinity?): nothing adjusted")
+    behind = int(np.count_nonzero(~problem.cheirality(problem.initial_state)))
+    if behind > MAX_BEHIND_FRACTION * len(problem.obs_image):
+        raise InputError(source, f"{behind} of {len(problem.obs_image)} image points are behind their cameras at the "
+                                 f"start: poses or points mirrored (world_from_cam given as cam_from_world, a "
+                                 f"quaternion convention?); nothing adjusted")
     t2 = time.perf_counter()
     solution = solve(problem, start, options.solver, progress=progress)
     t3 = time.perf_counter()
@@ -334,7 +341,9 @@ def regenerate_report(output: Path, out: Path, *, overwrite: bool = False) -> di
 
     source = Path(output) / "report.json"
     try:
-        report = json.loads(source.read_text())
+        report = json.loads(source.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise InputError(source, "not UTF-8 text (is it a colmap-rig refine output?)") from None
     except OSError as exc:
         raise InputError(source, f"cannot read: {exc.strerror} (is {output} a colmap-rig refine output?)") from None
     except json.JSONDecodeError as exc:

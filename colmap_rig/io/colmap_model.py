@@ -20,8 +20,11 @@ import pycolmap
 
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.io.binary_layout import check_binary_model
 from colmap_rig.io.output import output_folder
+from colmap_rig.io.text_layout import check_text_model
 from colmap_rig.scene.types import CameraTable, RigLayout, Scene
+from colmap_rig.scene.validate import validate_scene
 
 logger = logging.getLogger(__name__)
 
@@ -42,6 +45,10 @@ def read_model(path: Path) -> Scene:
     """
     path = Path(path)
     ext = _model_format(path)
+    if ext == ".bin":   # pycolmap reads past a file's end, and allocates whatever counts it declares
+        check_binary_model(path, _ALL)
+    else:               # pycolmap names no line, may blame another file, and skips some broken lines
+        check_text_model(path, _ALL)
     rec = pycolmap.Reconstruction()
     try:
         (rec.read_binary if ext == ".bin" else rec.read_text)(str(path))
@@ -78,10 +85,6 @@ def _model_format(path: Path) -> str:
         file = path / f"{name}{ext}"
         if ext == ".bin" and file.is_file() and file.stat().st_size == 0:
             raise InputError(file, "is empty (0 bytes)")
-        if ext == ".bin" and file.is_file() and file.stat().st_size < 8:
-            # pycolmap reads the count past the end and may go on with whatever it got
-            raise InputError(file, f"is truncated: {file.stat().st_size} bytes, shorter than the 8-byte count "
-                                   f"every COLMAP binary file starts with")
     rigs, frames = (path / f"rigs{ext}").is_file(), (path / f"frames{ext}").is_file()
     if rigs != frames:
         missing = "frames" if rigs else "rigs"
@@ -174,13 +177,20 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
     cams_map, rigs_map, frames_map = rec.cameras, rec.rigs, rec.frames
     images_map, points_map = rec.images, rec.points3D
 
+    files = _sources(file_of)
     cam_ids = np.array(sorted(cams_map), dtype=np.int64)
     cams = [cams_map[int(c)] for c in cam_ids]
     cameras = CameraTable(
         camera_id=cam_ids, model=tuple(c.model_name for c in cams),
-        width=np.array([c.width for c in cams], dtype=np.int64),
-        height=np.array([c.height for c in cams], dtype=np.int64),
+        width=_int64([c.width for c in cams], files["cameras"], "camera width"),
+        height=_int64([c.height for c in cams], files["cameras"], "camera height"),
         params=tuple(np.array(c.params, dtype=np.float64) for c in cams))
+
+    for c in cams:
+        focal = np.array(c.params, dtype=np.float64)[list(c.focal_length_idxs())]
+        if not np.all(focal > 0):   # NaN too
+            raise InputError(files["cameras"], f"camera {c.camera_id} ({c.model_name}): focal length "
+                                               f"{' '.join(f'{f:g}' for f in focal)} (must be positive)")
 
     image_ids = np.array(sorted(images_map), dtype=np.int64)
     images = [images_map[int(i)] for i in image_ids]
@@ -204,6 +214,7 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
         for s, pose in others:
             if pose is None:
                 raise InputError(file_of("rigs"), f"rig {rid}: camera {s.id} has no sensor_from_rig")
+            _check_quaternion(pose, files["rigs"], f"rig {rid}: camera {s.id}'s sensor_from_rig")
             sensor_rig.append(r)
             sensor_cam_id.append(s.id)
             sensor_poses.append(pose)
@@ -217,6 +228,9 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
     frame_rig = _index_of(np.array([f.rig_id for f in frames], dtype=np.int64), rig_ids, file_of("rigs"),
                           "rig (of a frame)")
     frame_posed = np.array([f.has_pose() for f in frames], dtype=bool)
+    for f, posed in zip(frames, frame_posed):
+        if posed:
+            _check_quaternion(f.rig_from_world, files["frames"], f"frame {f.frame_id}: rig_from_world")
     rig_from_world = _rigid_from_pycolmap(
         [f.rig_from_world if posed else pycolmap.Rigid3d() for f, posed in zip(frames, frame_posed)])
 
@@ -247,7 +261,7 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
         frame_rig=frame_rig, frame_name=tuple(f"frame {f}" for f in frame_ids),
         image_sensor=image_sensor, image_frame=image_frame)
 
-    point_id = np.array(sorted(points_map), dtype=np.int64)
+    point_id = _int64(sorted(points_map), files["points3D"], "3D point id")
     pts = [points_map[int(p)] for p in point_id]
     points_world = np.array([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3)
     point_color = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)
@@ -261,21 +275,51 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
         k = np.array(im.get_observation_point2D_idxs(), dtype=np.int64)
         obs_image.append(np.full(len(k), i, dtype=np.int64))
         obs_keypoint.append(k)
-        obs_pid.append(np.array([p2d[j].point3D_id for j in k.tolist()], dtype=np.int64))
+        obs_pid.append(_int64([p2d[j].point3D_id for j in k.tolist()], files["images"], "3D point id"))
     obs_image_arr, obs_keypoint_arr = np.concatenate(obs_image), np.concatenate(obs_keypoint)
     obs_point = _index_of(np.concatenate(obs_pid), point_id, file_of("points3D"), "3D point (observed in an image)")
     obs_xy = np.concatenate([np.zeros((0, 2))] + [keypoints[i][k] for i, k in enumerate(obs_keypoint[1:])])
 
     sensor_from_rig = _rigid_from_pycolmap(sensor_poses)
-    origin = _choose_origin(points_world, sensor_from_rig[image_sensor].compose(rig_from_world[image_frame])
-                            .target_origin_in_source()[frame_posed[image_frame]])
-    return Scene(
+    centres = sensor_from_rig[image_sensor].compose(rig_from_world[image_frame]).target_origin_in_source()
+    finite = np.isfinite(points_world).all(axis=1)
+    origin = _choose_origin(points_world[finite], centres[frame_posed[image_frame] & np.isfinite(centres).all(axis=1)])
+    scene = Scene(
         cameras=cameras, image_id=image_ids, image_name=image_names, image_camera=image_camera,
         keypoints=tuple(keypoints), layout=layout, sensor_from_rig=sensor_from_rig,
         rig_from_world=_shift_rig_from_world(rig_from_world, frame_posed, -origin),
         frame_posed=frame_posed, point_id=point_id, points_in_world=points_world - origin,
         point_color=point_color, obs_image=obs_image_arr, obs_point=obs_point,
         obs_keypoint=obs_keypoint_arr, obs_xy=obs_xy, origin=origin)
+    validate_scene(scene, files)
+    return scene
+
+
+def _int64(values: Sequence[int], file: Path | None, what: str) -> np.ndarray:
+    """(N,) int64 of pycolmap's unsigned 64-bit values; InputError for one beyond int64."""
+    a = np.array(values, dtype=np.uint64)
+    if a.size and a.max() > np.iinfo(np.int64).max:
+        raise InputError(file, f"{what} {int(a.max())} is out of range (at most {np.iinfo(np.int64).max})")
+    return a.astype(np.int64)
+
+
+def _sources(file_of: FileOf) -> dict[str, Path | None]:
+    """The file each part of the model comes from (None in memory); without rigs/frames files,
+    pycolmap made one rig per camera and one frame per image from cameras and images."""
+    files = {name: file_of(name) for name in _ALL}
+    for name, made_from in (("rigs", "cameras"), ("frames", "images")):
+        if files[name] is not None and not files[name].is_file():
+            files[name] = files[made_from]
+    return files
+
+
+def _check_quaternion(pose: pycolmap.Rigid3d, file: Path | None, what: str) -> None:
+    """Refuse a zero or far from unit quaternion (pycolmap turns a zero one into the identity)."""
+    with np.errstate(over="ignore"):
+        norm = float(np.linalg.norm(pose.rotation.quat))
+    if not abs(norm - 1.0) < 1e-3:
+        raise InputError(file, f"{what} has a quaternion of norm {norm:g} ({'zero' if norm == 0 else 'not unit'}; "
+                               f"[w, x, y, z] must be a unit quaternion)")
 
 
 def _choose_origin(points_in_world: np.ndarray, centres: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ import pycolmap
 
 from colmap_rig.errors import InputError
 from colmap_rig.scene.control import ControlPoints, ExposurePriors, Marks
+from colmap_rig.scene.validate import MAX_COORDINATE
 
 logger = logging.getLogger(__name__)
 
@@ -89,6 +90,8 @@ class _Table:
             raise self.fail(line, f"{column} {cell!r} is not a number") from None
         if not math.isfinite(value):
             raise self.fail(line, f"{column} {cell!r} is not a finite number")
+        if abs(value) > MAX_COORDINATE:
+            raise self.fail(line, f"{column} {cell!r} is beyond {MAX_COORDINATE:g} (no adjustment can use it)")
         return value
 
     def axes(self, line: int, row: dict[str, str], values: tuple[str, ...], sigmas: tuple[str, ...],
@@ -126,6 +129,8 @@ def read_control_points(path: str | Path) -> ControlPoints:
                 raise table.fail(n, f"point3D_id {cell!r} is not an integer") from None
             if pid < 0:
                 raise table.fail(n, f"point3D_id {pid} is negative")
+            if pid >= 2 ** 63:
+                raise table.fail(n, f"point3D_id {pid} is out of range (at most 2^63 - 1)")
             label, name = str(pid), None
         else:
             pid, name = -1, table.text(n, row, "name")
