@@ -231,6 +231,11 @@ def build_scene_problem(scene: Scene, options: RefineOptions, *, source: Path | 
         if exc.path is None and options.source is not None:
             raise InputError(options.source, exc.problem) from None
         raise
+    behind = int(np.count_nonzero(~problem.cheirality(problem.initial_state)))
+    if behind > MAX_BEHIND_FRACTION * len(problem.obs_image):
+        raise InputError(source, f"{behind} of {len(problem.obs_image)} image points are behind their cameras at the "
+                                 f"start: poses or points mirrored (world_from_cam given as cam_from_world, a "
+                                 f"quaternion convention?); nothing adjusted")
     return BuiltProblem(grouped=grouped, geo=geo, problem=problem, build_s=time.perf_counter() - t1)
 
 
@@ -249,11 +254,6 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
         raise InputError(source, f"{int(bad.sum())} image residuals and {int((~np.isfinite(initial_prior)).sum())} "
                                  f"prior rows are not finite at the start (NaN or infinite coordinates, points at "
                                  f"infinity?): nothing adjusted")
-    behind = int(np.count_nonzero(~problem.cheirality(problem.initial_state)))
-    if behind > MAX_BEHIND_FRACTION * len(problem.obs_image):
-        raise InputError(source, f"{behind} of {len(problem.obs_image)} image points are behind their cameras at the "
-                                 f"start: poses or points mirrored (world_from_cam given as cam_from_world, a "
-                                 f"quaternion convention?); nothing adjusted")
     t2 = time.perf_counter()
     solution = solve(problem, start, options.solver, progress=progress)
     t3 = time.perf_counter()
