@@ -1,5 +1,6 @@
 """colmap-rig: rig-constrained photogrammetric bundle block adjustment for COLMAP models."""
 
+from colmap_rig import imageio  # noqa: F401  (loads cv2 before anything loads pycolmap: see imageio)
 from colmap_rig._version_check import check_pycolmap
 
 __version__ = "0.1.0"
