@@ -179,6 +179,17 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_undistort(args: argparse.Namespace) -> int:
+    from colmap_rig.imagetools.undistort import undistort_workspace
+
+    doc = undistort_workspace(args.refined, args.images, args.out, scale=args.scale, interpolation=args.interpolation,
+                              jpeg_quality=args.jpeg_quality, workers=args.workers, overwrite=args.overwrite)
+    sizes = ", ".join(f"{c['key']}: {c['width']}x{c['height']}" for c in doc["cameras"][:8])
+    more = f" (+{len(doc['cameras']) - 8} more)" if len(doc["cameras"]) > 8 else ""
+    print(f"wrote {args.out}: images/ ({doc['images']} undistorted), sparse/ (PINHOLE: {sizes}{more}), stereo/")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from colmap_rig import demo
 
@@ -235,6 +246,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="new folder for report.json and report.html")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_report)
+
+    from colmap_rig.imagetools.undistort import Interpolation, Scale
+
+    p = sub.add_parser("undistort", help="pinhole images of the adjusted cameras + PINHOLE model: COLMAP's dense workspace")
+    p.add_argument("refined", type=Path, help="a colmap-rig refine output folder (cameras.yaml: the exact cameras)")
+    p.add_argument("images", type=Path, help="folder of the input images (paths as the image names)")
+    p.add_argument("out", type=Path, help="new workspace folder: images/, sparse/, stereo/")
+    p.add_argument("--scale", type=Scale, choices=list(Scale), default=Scale.MAX,
+                   help="max: every source pixel kept (blank borders, default); min: no blank pixel (cropped); "
+                        "1: the source size and focal length")
+    p.add_argument("--interpolation", type=Interpolation, choices=list(Interpolation), default=Interpolation.LINEAR)
+    p.add_argument("--jpeg-quality", type=int, default=95, help="quality of JPEGs written (default 95)")
+    p.add_argument("--workers", type=int, default=2, help="threads remapping and writing images (default 2)")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_undistort)
 
     p = sub.add_parser("demo", help="simulate the Maltese-cross block, refine it and compare with the truth")
     p.add_argument("out", type=Path, nargs="?", default=Path("colmap-rig-demo"),

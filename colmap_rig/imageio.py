@@ -5,14 +5,18 @@ pycolmap and OpenCV's wheels each bring a zlib; with pycolmap loaded *before* cv
 copy and the interpreter aborts (``free(): invalid pointer``). Importing cv2 first works, so
 ``colmap_rig/__init__.py`` imports this module before anything imports pycolmap. When a caller
 imported pycolmap before colmap_rig (the Python API), writes that may deflate (PNG, TIFF) go to a
-worker process started by ``spawn`` that imports this module first (:func:`cv2_first`).
+child interpreter that loads cv2 alone (:func:`cv2_first` tells which case this process is; the child
+is a plain subprocess, so scripts need no ``if __name__ == "__main__"`` guard).
 """
 
 from __future__ import annotations
 
+import atexit
 import logging
+import pickle
+import subprocess
 import sys
-from concurrent.futures import ProcessPoolExecutor
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +31,17 @@ logger = logging.getLogger(__name__)
 
 JPEG_QUALITY = 95                   # default quality of the JPEGs written (undistorted images)
 _DEFLATING = (".png", ".tif", ".tiff")
-_worker: ProcessPoolExecutor | None = None
+# the child: one (path, image, params) request after the other on stdin, True/False back on stdout
+_CHILD = ("import pickle, sys, cv2\n"
+          "while True:\n"
+          "    try:\n"
+          "        path, image, params = pickle.load(sys.stdin.buffer)\n"
+          "    except EOFError:\n"
+          "        break\n"
+          "    pickle.dump(bool(cv2.imwrite(path, image, params)), sys.stdout.buffer)\n"
+          "    sys.stdout.buffer.flush()\n")
+_child: subprocess.Popen | None = None
+_child_lock = threading.Lock()
 
 
 def cv2_first() -> bool:
@@ -45,26 +59,32 @@ def read_image(path: Path) -> np.ndarray:
     return image
 
 
-def _write_here(path: str, image: np.ndarray, params: list[int]) -> bool:
-    return bool(cv2.imwrite(path, image, params))
+def _write_in_child(path: str, image: np.ndarray, params: list[int]) -> bool:
+    """cv2.imwrite in the child interpreter (started on first use, ended at exit)."""
+    global _child
+    with _child_lock:
+        if _child is None or _child.poll() is not None:
+            logger.info("pycolmap was imported before cv2: PNG/TIFF files are written by a child process")
+            _child = subprocess.Popen([sys.executable, "-c", _CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+            atexit.register(_child.stdin.close)
+        try:
+            pickle.dump((path, np.ascontiguousarray(image), params), _child.stdin)
+            _child.stdin.flush()
+            return bool(pickle.load(_child.stdout))
+        except (BrokenPipeError, EOFError):
+            raise OSError(f"{path}: the image writer process ended (exit code {_child.poll()})") from None
 
 
 def write_image(path: Path, image: np.ndarray, *, jpeg_quality: int = JPEG_QUALITY) -> None:
     """Write ``image`` (as :func:`read_image` returns it) in the format of ``path``'s suffix, keeping its
     dtype (16-bit PNG/TIFF stay 16-bit); JPEG at ``jpeg_quality``. Raises OSError when OpenCV refuses."""
-    global _worker
     path = Path(path)
     suffix = path.suffix.lower()
     params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if suffix in (".jpg", ".jpeg") else []
     if _CV2_FIRST or suffix not in _DEFLATING:
-        ok = _write_here(str(path), image, params)
+        ok = bool(cv2.imwrite(str(path), image, params))
     else:                            # pycolmap came first: deflate in a process that loaded cv2 first
-        if _worker is None:
-            import multiprocessing
-
-            logger.info("pycolmap was imported before cv2: PNG/TIFF files are written by a worker process")
-            _worker = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-        ok = _worker.submit(_write_here, str(path), image, params).result()
+        ok = _write_in_child(str(path), image, params)
     if not ok:
         raise OSError(f"{path}: OpenCV could not write a {image.dtype} image of shape {image.shape}")
 

@@ -20,7 +20,7 @@ from colmap_rig.geometry.averaging import AveragingResult, average_rig
 from colmap_rig.georeference import control_report, georeference
 from colmap_rig.io import colmap_model, rig_config
 from colmap_rig.io.grouping_sources import read_grouping_sources
-from colmap_rig.io.cameras_yaml import write_cameras_yaml
+from colmap_rig.io.cameras_yaml import write_cameras_yaml, write_csv
 from colmap_rig.io.output import output_folder
 from colmap_rig.jsonio import write_json
 from colmap_rig.problem import Problem, build_problem
@@ -30,7 +30,7 @@ from colmap_rig.report.refine_report import refine_report
 from colmap_rig.scene.grouping import Grouping, group_images
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult, solve
-from colmap_rig.problem.intrinsics import calibration_entries, write_back_cameras
+from colmap_rig.problem.intrinsics import calibration_entries, image_groups, write_back_cameras
 from colmap_rig.stats.covariance import covariance_report
 from colmap_rig.stats.intrinsics import intrinsics_report
 from colmap_rig.stats.network import network_report
@@ -243,6 +243,9 @@ def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: b
         if "cameras" in outcome.report:
             write_cameras_yaml(tmp / "cameras.yaml", calibration_entries(
                 outcome.problem.intrinsics, outcome.solution.state, outcome.grouped.scene.cameras))
+            groups = image_groups(outcome.problem.intrinsics, outcome.problem.obs_image, outcome.grouped.scene)
+            if groups:       # which image is in which group of cameras.yaml's image_values (undistort reads it)
+                write_csv(tmp / "image_groups.csv", groups)
         data = figure_data(outcome)
         save_figure_data(tmp / REPORT_DATA, data)
         if html:

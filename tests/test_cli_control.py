@@ -289,6 +289,18 @@ def test_image_variant_focal_per_group_is_written_to_cameras_yaml(sim, tmp_path)
     values = options.cameras[0].image_values
     assert set(values) == {g["group"] for g in groups}
     assert values["3"]["fx"] == pytest.approx(cam["values"]["fx"] + groups[3]["delta"]["fx"], rel=1e-12)
+    # image_groups.csv says which image is in which group: undistort gives every image its group's camera
+    from colmap_rig.imagetools.cameras import image_cameras, read_image_groups
+    from colmap_rig.io.colmap_model import read_model
+
+    scene = read_model(out)
+    image_group = read_image_groups(out / "image_groups.csv")
+    assert set(image_group) == set(scene.image_name)
+    entries = {e.camera_id: e for e in options.cameras}
+    for i, camera in enumerate(image_cameras(scene, out)):
+        name, cid = scene.image_name[i], int(scene.cameras.camera_id[scene.image_camera[i]])
+        assert camera.key == f"camera {cid}, group {image_group[name]}"
+        assert camera.params[0] == entries[cid].image_values[image_group[name]]["fx"]
 
 
 @pytest.mark.parametrize("case", ["gnss_unknown_image", "camera_not_in_model", "named_without_marks",

@@ -433,3 +433,17 @@ def calibration_entries(intrinsics: Intrinsics, state, cameras: CameraTable) -> 
                                          for i, k in enumerate(rows)}
             out.append(entry)
     return out
+
+
+def image_groups(intrinsics: Intrinsics, obs_image: np.ndarray, scene: Scene) -> list[dict]:
+    """{image_name, camera_id, group} of every image observed by a camera with image-variant intrinsics
+    (the labels of ``calibration_entries``' ``image_values``); ``obs_image`` (M,) scene image per problem row."""
+    rows: dict[int, dict] = {}
+    for group in intrinsics.groups:
+        has = group.obs_delta >= 0
+        for i, d in zip(obs_image[group.obs[has]].tolist(), group.obs_delta[has].tolist()):
+            if i not in rows:
+                rows[i] = {"image_name": scene.image_name[i],
+                           "camera_id": int(scene.cameras.camera_id[scene.image_camera[i]]),
+                           "group": group.delta_label[d]}
+    return [rows[i] for i in sorted(rows)]

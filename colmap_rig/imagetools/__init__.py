@@ -1,0 +1,1 @@
+"""Image-side tools with OpenCV: exact undistortion, coded-target marks, residual thumbnails."""
