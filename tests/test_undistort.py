@@ -10,13 +10,14 @@ import pytest
 import yaml
 
 from colmap_rig import imageio
+from colmap_rig.cli import main
 from colmap_rig.camera.calibration import AFFINITIES, FORMULATIONS, ColmapCalibration, PhotogrammetricCalibration
 from colmap_rig.camera.fitting import colmap_from_calibration
 from colmap_rig.camera.models import SUPPORTED_MODELS
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
 from colmap_rig.imagetools.cameras import ImageCamera
-from colmap_rig.imagetools.undistort import (Interpolation, Scale, Undistorted, undistort_image, undistort_points, undistort_workspace,
+from colmap_rig.imagetools.undistort import (Interpolation, Scale, Undistorted, undistort_image, undistort_points,
                                              undistorted_camera, undistortion_maps)
 from colmap_rig.io.colmap_model import write_model_files
 from colmap_rig.scene.types import CameraTable, RigLayout, Scene
@@ -193,14 +194,15 @@ def workspace(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("undistort")
     refined, images, exact, names = make_refined(tmp, np.random.default_rng(3))
     out = tmp / "dense"
-    summary = undistort_workspace(refined, images, out, scale="max", workers=2, progress=False)
-    return out, exact, names, summary
+    assert main(["-q", "undistort", str(refined), str(images), str(out), "--scale", "max", "--workers", "2"]) == 0
+    return out, exact, names
 
 
 def test_workspace_layout_and_configs(workspace):
-    out, exact, names, summary = workspace
-    assert summary["images"] == len(names)
-    assert len(summary["cameras"]) == len(exact)      # the image-variant camera: one per group
+    out, exact, names = workspace
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    assert rec.num_reg_images() == len(names)
+    assert len(rec.cameras) == len(exact)      # the image-variant camera: one per group
     for sub in ("images", "sparse", "stereo/depth_maps/sub", "stereo/normal_maps/sub", "stereo/consistency_graphs/sub"):
         assert (out / sub).is_dir()
     lines = (out / "stereo" / "patch-match.cfg").read_text().splitlines()
@@ -210,7 +212,7 @@ def test_workspace_layout_and_configs(workspace):
 
 
 def test_images_keep_format_and_depth(workspace):
-    out, exact, names, _ = workspace
+    out, exact, names = workspace
     rec = pycolmap.Reconstruction(str(out / "sparse"))
     by_name = {im.name: im for im in rec.images.values()}
     for name in names:
@@ -225,7 +227,7 @@ def test_images_keep_format_and_depth(workspace):
 def test_points_reproject_into_the_undistorted_images(workspace):
     """pycolmap's PINHOLE projection of the refined points = the original camera's projection carried through
     the undistortion maps (≤ 0.01 px), for every model; the written points2D agree too."""
-    out, exact, names, _ = workspace
+    out, exact, names = workspace
     rec = pycolmap.Reconstruction(str(out / "sparse"))
     assert {c.model.name for c in rec.cameras.values()} == {"PINHOLE"}
     by_name = {im.name: im for im in rec.images.values()}
