@@ -1,6 +1,8 @@
 """colmap-rig: rig-constrained photogrammetric bundle block adjustment for COLMAP models."""
 
-from colmap_rig._version_check import check_pycolmap
+# cv2 before pycolmap (see colmap_rig.imageio): a cv2 loaded after pycolmap aborts on writing a PNG
+from colmap_rig import imageio as _imageio  # noqa: F401
+from colmap_rig._version_check import check_pycolmap  # noqa: E402
 
 __version__ = "0.1.0"
 PYCOLMAP_VERSION = check_pycolmap()
