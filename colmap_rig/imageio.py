@@ -1,12 +1,12 @@
-"""The one entry point to OpenCV's image files: reading, writing, encoding, with the import-order guard.
+"""The one entry to OpenCV (cv2) and image files: reading, writing, encoding, with the import-order guard.
 
-pycolmap and OpenCV's wheels each bring a zlib; with pycolmap loaded *before* cv2, zlib's
-``deflateEnd`` inside ``cv2.imwrite``/``cv2.imencode`` of a PNG frees a pointer of the other
-copy and the interpreter aborts (``free(): invalid pointer``). Importing cv2 first works, so
-``colmap_rig/__init__.py`` imports this module before anything imports pycolmap. When a caller
-imported pycolmap before colmap_rig (the Python API), writes that may deflate (PNG, TIFF) go to a
-child interpreter that loads cv2 alone (:func:`cv2_first` tells which case this process is; the child
-is a plain subprocess, so scripts need no ``if __name__ == "__main__"`` guard).
+pycolmap 4.2.1's ``_core`` exports its bundled zlib symbols; a cv2 loaded *after* it resolves
+libpng's ``deflateEnd`` to them and ``cv2.imwrite``/``cv2.imencode`` of a PNG aborts the
+interpreter (``free(): invalid pointer``). cv2 loaded first is safe, so ``colmap_rig/__init__``
+imports this module before anything touches pycolmap, and every cv2 user imports ``cv2`` from here.
+When a caller imported pycolmap before colmap_rig (the Python API), writes that may deflate (PNG,
+TIFF) go to a child interpreter that loads cv2 alone (a plain subprocess: scripts need no
+``if __name__ == "__main__"`` guard); :func:`cv2_first` tells which case this process is.
 """
 
 from __future__ import annotations
@@ -21,11 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-from colmap_rig.errors import InputError
+from colmap_rig.errors import ColmapRigError, InputError
 
-_CV2_FIRST = "pycolmap" not in sys.modules   # pycolmap already loaded: assume the aborting order
+# pycolmap already loaded and cv2 not: writing PNGs here would abort the process (checked on write)
+_LOADED_AFTER_PYCOLMAP = "pycolmap" in sys.modules and "cv2" not in sys.modules
 
 import cv2  # noqa: E402  (after the import-order check)
+
+__all__ = ["JPEG_QUALITY", "cv2", "cv2_first", "encode_jpeg", "read_image", "write_image"]
 
 logger = logging.getLogger(__name__)
 
@@ -46,16 +49,16 @@ _child_lock = threading.Lock()
 
 def cv2_first() -> bool:
     """True when cv2 was loaded before pycolmap in this process (PNG writes are safe here)."""
-    return _CV2_FIRST
+    return not _LOADED_AFTER_PYCOLMAP
 
 
-def read_image(path: Path) -> np.ndarray:
-    """The image as stored: (H, W) or (H, W, C) in BGR(A) order, its own dtype (uint8, uint16, float32)."""
-    path = Path(path)
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+def read_image(path: Path, *, gray: bool = False, unchanged: bool = False) -> np.ndarray:
+    """Read an image as uint8 (H, W) if ``gray`` else (H, W, 3) BGR; ``unchanged``: as stored, (H, W) or
+    (H, W, C) in its own dtype (uint8, uint16, float32). An unreadable file raises InputError."""
+    flag = cv2.IMREAD_UNCHANGED if unchanged else cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR
+    image = cv2.imread(str(path), flag)
     if image is None:
-        why = "no such file" if not path.exists() else "not an image OpenCV can read"
-        raise InputError(path, f"cannot read the image: {why}")
+        raise InputError(path, "no such image file" if not Path(path).exists() else "not a readable image")
     return image
 
 
@@ -72,21 +75,25 @@ def _write_in_child(path: str, image: np.ndarray, params: list[int]) -> bool:
             _child.stdin.flush()
             return bool(pickle.load(_child.stdout))
         except (BrokenPipeError, EOFError):
-            raise OSError(f"{path}: the image writer process ended (exit code {_child.poll()})") from None
+            raise ColmapRigError(f"{path}: the image writer process ended (exit code {_child.poll()})") from None
 
 
 def write_image(path: Path, image: np.ndarray, *, jpeg_quality: int = JPEG_QUALITY) -> None:
-    """Write ``image`` (as :func:`read_image` returns it) in the format of ``path``'s suffix, keeping its
-    dtype (16-bit PNG/TIFF stay 16-bit); JPEG at ``jpeg_quality``. Raises OSError when OpenCV refuses."""
+    """Write ``image`` (H, W) or (H, W, C) BGR(A) in the format of ``path``'s suffix, keeping its dtype
+    (16-bit PNG/TIFF stay 16-bit); JPEG at ``jpeg_quality``; folders are made."""
     path = Path(path)
+    image = np.asarray(image)
+    if image.ndim not in (2, 3):
+        raise ValueError(f"{image.shape=} but expected (H,W) or (H,W,C)")
     suffix = path.suffix.lower()
     params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if suffix in (".jpg", ".jpeg") else []
-    if _CV2_FIRST or suffix not in _DEFLATING:
-        ok = bool(cv2.imwrite(str(path), image, params))
-    else:                            # pycolmap came first: deflate in a process that loaded cv2 first
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if _LOADED_AFTER_PYCOLMAP and suffix in _DEFLATING:   # deflate in a process that loaded cv2 first
         ok = _write_in_child(str(path), image, params)
+    else:
+        ok = bool(cv2.imwrite(str(path), image, params))
     if not ok:
-        raise OSError(f"{path}: OpenCV could not write a {image.dtype} image of shape {image.shape}")
+        raise ColmapRigError(f"{path}: could not be written (a {image.dtype} image of shape {image.shape})")
 
 
 def encode_jpeg(image: np.ndarray, quality: int = 80) -> bytes:

@@ -216,7 +216,7 @@ def test_images_keep_format_and_depth(workspace):
     rec = pycolmap.Reconstruction(str(out / "sparse"))
     by_name = {im.name: im for im in rec.images.values()}
     for name in names:
-        img = imageio.read_image(out / "images" / name)
+        img = imageio.read_image(out / "images" / name, unchanged=True)
         cam = rec.cameras[by_name[name].camera_id]
         assert img.shape[:2] == (cam.height, cam.width)
         assert img.dtype == (np.uint16 if name.endswith(".tif") else np.uint8)

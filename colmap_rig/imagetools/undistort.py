@@ -242,7 +242,7 @@ def undistort_workspace(refined: Path, images: Path, out: Path, *, scale: Scale 
     with output_folder(out, overwrite=overwrite, inputs=[refined, images]) as tmp:
         def one(i: int) -> None:
             name = scene.image_name[i]
-            image = imageio.read_image(images / name)
+            image = imageio.read_image(images / name, unchanged=True)
             target = tmp / "images" / name
             target.parent.mkdir(parents=True, exist_ok=True)
             imageio.write_image(target, undistort_image(image, maps[cameras[i].key], flag), jpeg_quality=jpeg_quality)
