@@ -51,6 +51,14 @@ def _add_adjustment(p: argparse.ArgumentParser) -> None:
                    help="GNSS antenna in the rig frame, control units")
 
 
+def _add_image_residuals(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("residuals on the images (report.html)")
+    g.add_argument("--images", type=Path, help="image folder (paths as the image names): draw the residuals on "
+                                                "the worst images and on --show-images")
+    g.add_argument("--show-images", nargs="+", default=[], metavar="NAME", help="images to show besides the worst")
+    g.add_argument("--worst-images", type=int, default=6, metavar="N", help="how many worst images by RMS (default 6)")
+
+
 def _options(args: argparse.Namespace):
     from colmap_rig.config import RefineOptions, apply_overrides, load_options
 
@@ -141,7 +149,8 @@ def cmd_refine(args: argparse.Namespace) -> int:
     try:
         outcome = pipeline.refine_model(args.input, args.output, _options(args), overwrite=args.overwrite,
                                         text=args.text, html=not args.no_html,
-                                        compare_colmap=args.compare_colmap, progress=update)
+                                        compare_colmap=args.compare_colmap, progress=update, images=args.images,
+                                        show_images=tuple(args.show_images), worst_images=args.worst_images)
     finally:
         bar.close()
     print(summary.refine_summary(outcome.report))
@@ -174,7 +183,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from colmap_rig import pipeline
 
-    pipeline.regenerate_report(args.output_dir, args.out, overwrite=args.overwrite)
+    pipeline.regenerate_report(args.output_dir, args.out, overwrite=args.overwrite, images=args.images,
+                               show_images=tuple(args.show_images), worst_images=args.worst_images)
     print(f"wrote {args.out} (report.json, report.html)")
     return 0
 
@@ -232,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the 3×3 covariance of every point (faster)")
     p.add_argument("--compare-colmap", action="store_true",
                    help="also adjust with COLMAP's rig bundle adjustment and report both side by side")
+    _add_image_residuals(p)
     p.set_defaults(func=cmd_refine)
 
     p = sub.add_parser("compare", help="colmap-rig and COLMAP's rig bundle adjustment on the same input, side by side")
@@ -245,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("output_dir", type=Path, help="a colmap-rig refine output folder")
     p.add_argument("--out", type=Path, required=True, help="new folder for report.json and report.html")
     p.add_argument("--overwrite", action="store_true")
+    _add_image_residuals(p)
     p.set_defaults(func=cmd_report)
 
     from colmap_rig.imagetools.undistort import Interpolation, Scale

@@ -34,7 +34,7 @@ from colmap_rig.problem.intrinsics import calibration_entries, image_groups, wri
 from colmap_rig.stats.covariance import covariance_report
 from colmap_rig.stats.intrinsics import intrinsics_report
 from colmap_rig.stats.network import network_report
-from colmap_rig.stats.outliers import outlier_report, outlier_table, point_tests, rejected_observations
+from colmap_rig.stats.outliers import outlier_report_and_tests, outlier_table, point_tests, rejected_observations
 from colmap_rig.stats.points import point_precision_report
 
 log = logging.getLogger(__name__)
@@ -121,6 +121,7 @@ class RefineOutcome:
     problem: Problem
     solution: SolveResult
     report: dict
+    observation_tests: dict | None = None    # stats.outliers.point_tests arrays, when the tests were run
 
 
 def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = None,
@@ -148,8 +149,10 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
         scene = scene.with_changes(obs_image=scene.obs_image[keep], obs_point=scene.obs_point[keep],
                                    obs_keypoint=scene.obs_keypoint[keep], obs_xy=scene.obs_xy[keep])
     if stats.outlier_tests or stats.reject_outliers is not None:
-        outcome.report["outliers"] = outlier_report(outcome, alpha=stats.alpha, threshold=stats.reject_outliers)
+        outcome.report["outliers"], tests = outlier_report_and_tests(outcome, alpha=stats.alpha,
+                                                                     threshold=stats.reject_outliers)
         outcome.report["outliers"]["removed"] = removed
+        outcome = dataclasses.replace(outcome, observation_tests=tests)
     if stats.point_covariances:
         outcome.report["points"], _ = point_precision_report(outcome)
     return outcome
@@ -226,10 +229,14 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
 
 
 def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: bool = False, text: bool = False,
-                 html: bool = True, compare_colmap: bool = False, progress=None) -> RefineOutcome:
+                 html: bool = True, compare_colmap: bool = False, progress=None, images: Path | None = None,
+                 show_images: tuple[str, ...] = (), worst_images: int = 6) -> RefineOutcome:
     """``colmap-rig refine``: read, refine, write the COLMAP model, ``rig_config.json``, ``report.json``
     and (``html``) the self-contained ``report.html`` with its figures; ``compare_colmap`` adds the
-    side-by-side comparison with COLMAP's rig bundle adjustment to the report."""
+    side-by-side comparison with COLMAP's rig bundle adjustment to the report; ``images`` (the image
+    folder) adds the residuals drawn on the ``worst_images`` worst images and on ``show_images``."""
+    if images is not None and not Path(images).is_dir():
+        raise InputError(images, "image folder not found")
     scene = colmap_model.read_model(model)
     outcome = refine_scene(scene, options, source=model, progress=progress)
     outcome.report.update({"input": str(model), "output": str(out)})
@@ -249,16 +256,31 @@ def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: b
         data = figure_data(outcome)
         save_figure_data(tmp / REPORT_DATA, data)
         if html:
-            write_report_html(tmp / "report.html", outcome.report, data)
+            write_report_html(tmp / "report.html", outcome.report, data,
+                              thumbnails=_thumbnails(data, images, show_images, worst_images))
     return outcome
 
 
 REPORT_DATA = "report_data.npz"   # the arrays report.html is drawn from, beside report.json
 
 
-def regenerate_report(output: Path, out: Path, *, overwrite: bool = False) -> dict:
+def _thumbnails(data, images: Path | None, show: tuple[str, ...], worst: int):
+    """(thumbnails, vector scale) of the residuals on the images, or None without an image folder."""
+    if images is None:
+        return None
+    from colmap_rig.imagetools.thumbnails import residual_thumbnails
+
+    try:
+        return residual_thumbnails(data, images, show=tuple(show), worst=worst)
+    except ValueError as exc:
+        raise InputError(None, str(exc)) from None
+
+
+def regenerate_report(output: Path, out: Path, *, overwrite: bool = False, images: Path | None = None,
+                      show_images: tuple[str, ...] = (), worst_images: int = 6) -> dict:
     """``colmap-rig report``: draw report.html again into a new folder from what ``refine`` saved in
-    ``output`` (report.json and report_data.npz), without adjusting anything."""
+    ``output`` (report.json and report_data.npz), without adjusting anything; ``images`` as in
+    :func:`refine_model`."""
     import json
 
     source = Path(output) / "report.json"
@@ -272,7 +294,8 @@ def regenerate_report(output: Path, out: Path, *, overwrite: bool = False) -> di
     with output_folder(out, overwrite=overwrite, inputs=[Path(output)]) as tmp:
         write_json(tmp / "report.json", report)
         save_figure_data(tmp / REPORT_DATA, data)
-        write_report_html(tmp / "report.html", report, data)
+        write_report_html(tmp / "report.html", report, data,
+                          thumbnails=_thumbnails(data, images, show_images, worst_images))
     return report
 
 

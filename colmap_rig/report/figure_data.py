@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +32,12 @@ class FigureData:
     offset_centre: np.ndarray        # (N, 3)
     has_offsets: bool                # False: the input images' poses were not at hand
     cost_history: np.ndarray         # (K,)
+    # per image point and image, for the residuals drawn on the images (absent from older report_data.npz)
+    obs_image: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))   # (M,) image of each point
+    obs_statistic: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (M,) outlier test T, NaN untested
+    outlier_threshold: float = float("nan")                                  # T above it: flagged
+    image_name: tuple[str, ...] = ()                                         # (I,)
+    image_size: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))  # (I, 2) width, height
 
 
 def figure_data(outcome) -> FigureData:
@@ -39,6 +45,9 @@ def figure_data(outcome) -> FigureData:
     rs, problem = outcome.rig_scene, outcome.problem
     lay = rs.layout
     image_r, _ = problem.residuals(outcome.solution.state)
+    tests = getattr(outcome, "observation_tests", None)
+    statistic = np.full(len(problem.obs_image), np.nan) if tests is None else np.asarray(tests["statistic"])
+    threshold = (outcome.report.get("outliers") or {}).get("threshold", float("nan"))
     inp = outcome.input_scene
     if inp is not None:
         if inp.num_images != rs.num_images:
@@ -54,13 +63,17 @@ def figure_data(outcome) -> FigureData:
         obs_sensor=lay.image_sensor[problem.obs_image], obs_xy=problem.obs_xy,
         v_px=-image_r * problem.obs_sigma_px[:, None], scene_obs_image=rs.obs_image, scene_obs_point=rs.obs_point,
         num_points=len(rs.point_id), offset_sensor=sensor, offset_rotation_arcsec=rot, offset_centre=ctr,
-        has_offsets=inp is not None, cost_history=np.asarray(outcome.solution.summary.cost_history))
+        has_offsets=inp is not None, cost_history=np.asarray(outcome.solution.summary.cost_history),
+        obs_image=problem.obs_image, obs_statistic=statistic, outlier_threshold=float(threshold),
+        image_name=tuple(rs.image_name),
+        image_size=np.stack([rs.cameras.width, rs.cameras.height], axis=1)[rs.image_camera])
 
 
 def save_figure_data(path: Path, data: FigureData) -> None:
     """Write ``data`` as a numpy archive (no pickles)."""
     arrays = {f.name: np.asarray(getattr(data, f.name)) for f in fields(FigureData)}
     arrays["sensor_name"] = np.array(data.sensor_name, dtype=str)
+    arrays["image_name"] = np.array(data.image_name, dtype=str)
     np.savez_compressed(path, **arrays)
 
 
@@ -68,10 +81,15 @@ def load_figure_data(path: Path) -> FigureData:
     """Read a report_data.npz written by :func:`save_figure_data`."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            values = {f.name: z[f.name] for f in fields(FigureData)}
+            values = {f.name: z[f.name] for f in fields(FigureData)
+                      if f.name in z.files or (f.default is MISSING and f.default_factory is MISSING)}
     except (OSError, KeyError, ValueError) as exc:
         raise InputError(path, f"cannot read the report data ({exc}); was it written by colmap-rig refine?") from None
     values["sensor_name"] = tuple(str(x) for x in values["sensor_name"])
+    if "image_name" in values:
+        values["image_name"] = tuple(str(x) for x in values["image_name"])
+    if "outlier_threshold" in values:
+        values["outlier_threshold"] = float(values["outlier_threshold"])
     values["num_points"] = int(values["num_points"])
     values["has_offsets"] = bool(values["has_offsets"])
     return FigureData(**values)

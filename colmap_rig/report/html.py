@@ -558,13 +558,31 @@ def _figures_html(items) -> str:
     return "".join(_png_tag(*item) for item in items)
 
 
+def _thumbnails(thumbnails, scale: float, threshold: float) -> str:
+    """The residuals drawn on the images: one figure per thumbnail (imagetools.thumbnails.Thumbnail)."""
+    parts = ['<h2 id="image-residuals">Residuals on the images</h2>',
+             f'<p class="note">Residual vectors v = measured − projected at the measured points, ×{_e(_fmt(scale, "g"))} '
+             f"(one factor for every image). Green: passed the outlier test; red and circled: flagged "
+             f"(T &gt; {_e(_fmt(threshold, '.3g'))}); yellow: not tested (tests skipped or the point's redundancy too "
+             "small). RMS per coordinate of the image's points.</p>", '<div class="figrow">']
+    for t in thumbnails:
+        body = (f'<img alt="{_e(t.image_name)}" src="data:image/jpeg;base64,{base64.b64encode(t.jpeg).decode("ascii")}">'
+                if t.jpeg is not None else f'<p class="warn">{_e(t.note)}</p>')
+        parts.append(
+            f'<figure id="img-{_e(t.image_name)}"><h3>{_e(t.image_name)}</h3>{body}<figcaption>{_e(t.reason)} · '
+            f"RMS {_e(_fmt(t.rms_px, '.3f'))} px · {t.num_points} points · {t.num_flagged} flagged · "
+            f"{t.num_untested} untested</figcaption></figure>")
+    parts.append("</div>")
+    return "".join(parts)
+
+
 # ---------------------------------------------------------------- page
 
 
-def render_report_html(report: dict, data: FigureData, *, title: str | None = None) -> str:
+def render_report_html(report: dict, data: FigureData, *, title: str | None = None, thumbnails=None) -> str:
     """The report page of an adjustment as one self-contained HTML string, from its report dict and
     the arrays its figures are drawn from (``figure_data.figure_data(outcome)`` or a saved
-    report_data.npz)."""
+    report_data.npz); ``thumbnails``: (list of imagetools.thumbnails.Thumbnail, vector scale) to show."""
     title = title or f"colmap-rig adjustment report ({report['mode']})"
     warnings = _warnings(report)
     warn_html = ('<div class="warn" id="warnings"><strong>Warnings</strong><ul>'
@@ -593,10 +611,12 @@ def render_report_html(report: dict, data: FigureData, *, title: str | None = No
         _outliers(report),
         _compare(report),
         '<h2 id="figures">Figures</h2>', figs,
+        _thumbnails(*thumbnails, data.outlier_threshold) if thumbnails else "",
         "</body></html>\n",
     ])
 
 
-def write_report_html(path: Path, report: dict, data: FigureData, *, title: str | None = None) -> None:
+def write_report_html(path: Path, report: dict, data: FigureData, *, title: str | None = None,
+                      thumbnails=None) -> None:
     """Write :func:`render_report_html` to ``path`` (UTF-8)."""
-    Path(path).write_text(render_report_html(report, data, title=title), encoding="utf-8")
+    Path(path).write_text(render_report_html(report, data, title=title, thumbnails=thumbnails), encoding="utf-8")

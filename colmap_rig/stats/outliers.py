@@ -361,6 +361,13 @@ def outlier_report(outcome: Adjusted, *, alpha: float = 0.001, threshold: float 
                    max_rows: int = 100, dense_inverse_max: int = DENSE_INVERSE_MAX) -> dict:
     """The ``outliers`` section of report.json: test definition, counts, the redundancy sum check and
     the ``max_rows`` largest rows of :func:`outlier_table` above ``threshold`` (default chi2.ppf(1 − alpha, 2))."""
+    return outlier_report_and_tests(outcome, alpha=alpha, threshold=threshold, max_rows=max_rows,
+                                    dense_inverse_max=dense_inverse_max)[0]
+
+
+def outlier_report_and_tests(outcome: Adjusted, *, alpha: float = 0.001, threshold: float | None = None,
+                             max_rows: int = 100, dense_inverse_max: int = DENSE_INVERSE_MAX) -> tuple[dict, dict]:
+    """:func:`outlier_report` and the :func:`point_tests` arrays it was made from."""
     R, prior = _redundancy(outcome, dense_inverse_max)
     tests = point_tests(outcome, alpha=alpha, blocks=R)
     thr = tests["threshold"] if threshold is None else float(threshold)
@@ -376,7 +383,7 @@ def outlier_report(outcome: Adjusted, *, alpha: float = 0.001, threshold: float 
         "redundancy_sum": {"image": image, "prior": prior, "total": image + prior,
                            "counted": int(outcome.problem.counts["redundancy"])},
         "rows": rows[:max_rows],
-    }
+    }, tests
 
 
 def _check_blocks(blocks: np.ndarray) -> np.ndarray:
