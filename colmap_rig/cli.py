@@ -200,6 +200,17 @@ def cmd_undistort(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_marks_detect(args: argparse.Namespace) -> int:
+    from colmap_rig.imagetools.marks import detect_marks
+
+    doc = detect_marks(args.images, args.out, dict_name=args.dictionary, board=args.board, names=args.names,
+                       point=args.point, workers=args.workers)
+    shown = ", ".join(doc["points"][:12]) + (" ..." if len(doc["points"]) > 12 else "")
+    print(f"wrote {args.out}: {doc['marks']} marks of {len(doc['points'])} points ({shown}) in "
+          f"{doc['images_with_marks']} of {doc['images']} images")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from colmap_rig import demo
 
@@ -273,6 +284,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="threads remapping and writing images (default 2)")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_undistort)
+
+    from colmap_rig.imagetools.marks import POINTS
+
+    p = sub.add_parser("marks", help="image marks of coded targets (ArUco markers, ChArUco boards)")
+    marks_sub = p.add_subparsers(dest="marks_command", required=True)
+    p = marks_sub.add_parser("detect", help="detect ArUco markers / ChArUco corners: the marks CSV of refine --marks")
+    p.add_argument("images", type=Path, help="image folder (names relative to it, as in the COLMAP model)")
+    p.add_argument("--dictionary", default="DICT_4X4_50", help="OpenCV ArUco dictionary (default DICT_4X4_50)")
+    p.add_argument("--board", type=Path, help="ChArUco board YAML (squares: [x, y], square_length, marker_length)")
+    p.add_argument("--names", type=Path, help="CSV id,point_name: marker (or board corner) id → point name; ids not "
+                                              "listed are ignored (default: the id is the name)")
+    p.add_argument("--point", choices=POINTS, default="centre", help="which point of a marker is marked (default centre)")
+    p.add_argument("--workers", type=int, default=2, help="threads over the images (default 2)")
+    p.add_argument("--out", type=Path, required=True, help="marks CSV to write (image_name,point_name,u,v,sigma_px)")
+    p.set_defaults(func=cmd_marks_detect)
 
     p = sub.add_parser("demo", help="simulate the Maltese-cross block, refine it and compare with the truth")
     p.add_argument("out", type=Path, nargs="?", default=Path("colmap-rig-demo"),

@@ -28,7 +28,7 @@ _LOADED_AFTER_PYCOLMAP = "pycolmap" in sys.modules and "cv2" not in sys.modules
 
 import cv2  # noqa: E402  (after the import-order check)
 
-__all__ = ["JPEG_QUALITY", "cv2", "cv2_first", "encode_jpeg", "read_image", "write_image"]
+__all__ = ["JPEG_QUALITY", "as_8bit", "cv2", "cv2_first", "encode_jpeg", "read_image", "write_image"]
 
 logger = logging.getLogger(__name__)
 
@@ -94,6 +94,19 @@ def write_image(path: Path, image: np.ndarray, *, jpeg_quality: int = JPEG_QUALI
         ok = bool(cv2.imwrite(str(path), image, params))
     if not ok:
         raise ColmapRigError(f"{path}: could not be written (a {image.dtype} image of shape {image.shape})")
+
+
+def as_8bit(image: np.ndarray, *, gray: bool = False) -> np.ndarray:
+    """An 8-bit view of any image (alpha dropped): BGR (H, W, 3), or (H, W) if ``gray``; 16-bit and float
+    images are stretched between their 0.5 and 99.5 percentiles."""
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = image[:, :, :3]
+    if image.dtype != np.uint8:
+        lo, hi = np.percentile(image, [0.5, 99.5])
+        image = np.clip((image.astype(np.float32) - lo) * (255.0 / max(hi - lo, 1e-12)), 0, 255).astype(np.uint8)
+    if gray:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
 
 
 def encode_jpeg(image: np.ndarray, quality: int = 80) -> bytes:

@@ -20,7 +20,8 @@ from colmap_rig.geometry.averaging import AveragingResult, average_rig
 from colmap_rig.georeference import control_report, georeference
 from colmap_rig.io import colmap_model, rig_config
 from colmap_rig.io.grouping_sources import read_grouping_sources
-from colmap_rig.io.cameras_yaml import write_cameras_yaml, write_csv
+from colmap_rig.io.cameras_yaml import write_cameras_yaml
+from colmap_rig.io.control_files import write_csv
 from colmap_rig.io.output import output_folder
 from colmap_rig.jsonio import write_json
 from colmap_rig.problem import Problem, build_problem

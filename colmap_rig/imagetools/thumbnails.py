@@ -77,17 +77,6 @@ def vector_scale(lengths_px: np.ndarray, image_size: np.ndarray, max_side: int =
     return float(steps[steps <= want].max())
 
 
-def _as_bgr8(image: np.ndarray) -> np.ndarray:
-    """An 8-bit BGR view of any image: 16-bit and float stretched between their 0.5 and 99.5 percentiles."""
-    cv2 = imageio.cv2
-    if image.ndim == 3 and image.shape[2] == 4:
-        image = image[:, :, :3]
-    if image.dtype != np.uint8:
-        lo, hi = np.percentile(image, [0.5, 99.5])
-        image = np.clip((image.astype(np.float32) - lo) * (255.0 / max(hi - lo, 1e-12)), 0, 255).astype(np.uint8)
-    return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
-
-
 def draw_thumbnail(image: np.ndarray, camera_size: tuple[int, int], xy: np.ndarray, v_px: np.ndarray,
                    statistic: np.ndarray, threshold: float, scale: float, max_side: int = MAX_SIDE) -> bytes:
     """JPEG of ``image`` (any dtype, H × W[× C]) shrunk to ``max_side`` with the K residuals drawn: xy (K, 2)
@@ -96,7 +85,7 @@ def draw_thumbnail(image: np.ndarray, camera_size: tuple[int, int], xy: np.ndarr
     cv2 = imageio.cv2
     h, w = image.shape[:2]
     f = min(1.0, max_side / max(w, h))
-    thumb = cv2.resize(_as_bgr8(image), (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
+    thumb = cv2.resize(imageio.as_8bit(image), (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
     thumb = (thumb.astype(np.float32) * 0.8).astype(np.uint8)          # dimmed: the vectors stand out
     sx, sy = thumb.shape[1] / camera_size[0], thumb.shape[0] / camera_size[1]
     start = np.column_stack([xy[:, 0] * sx, xy[:, 1] * sy]) - 0.5

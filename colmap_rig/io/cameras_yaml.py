@@ -19,12 +19,3 @@ def write_cameras_yaml(path: Path, entries: list[dict]) -> None:
     text = yaml.safe_dump({"cameras": entries}, sort_keys=False, default_flow_style=None, width=110)
     Path(path).write_text(_HEADER + text)
 
-
-def write_csv(path: Path, rows: list[dict]) -> None:
-    """Write dict rows (equal keys, in order) as a CSV with a header."""
-    import csv
-
-    with Path(path).open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)

@@ -1,4 +1,5 @@
-"""Reading ground control points, image marks and exposure priors (CSV), and COLMAP database pose priors.
+"""Reading ground control points, image marks and exposure priors (CSV), and COLMAP database pose priors;
+writing CSV tables (marks detected on images, image groups).
 
 CSV files have a header line; columns may come in any order; cells are stripped of spaces;
 blank lines and lines starting with ``#`` are skipped. Every problem is an InputError naming the
@@ -333,3 +334,13 @@ def _frame_images(frames, rigs, key, camera: int) -> dict[tuple[int, int, int], 
         image_id = ref_cams[0][2] if ref_cams else min(c[2] for c in cams)
         out.update({o: image_id for o in others})
     return out
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    """Write dict rows (the same keys, in order) as a CSV with a header line (the format the readers read)."""
+    if not rows:
+        raise ValueError("no rows to write")
+    with Path(path).open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
