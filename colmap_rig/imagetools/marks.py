@@ -35,6 +35,7 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".pgm", ".pp
 MIN_SIGMA_PX = 0.01            # floor of the σ written (noise-free images would give ~0)
 _PROFILES = 32                 # edge profiles per side
 _SAMPLES = 25                  # samples per profile
+_HALF = 5                      # gradient samples each side of the peak in the centroid
 _MIN_VALID = 0.6               # fraction of a side's profiles that must give an edge point
 
 
@@ -118,16 +119,21 @@ def refine_by_edges(gray: np.ndarray, corners: np.ndarray, bits: int) -> dict:
     values = cv2.remap(gray, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR,
                        borderMode=cv2.BORDER_REPLICATE).reshape(K, 4, _PROFILES, _SAMPLES).astype(np.float64)
     grad = np.abs(np.diff(values, axis=3))                                # (K, 4, T, S − 1) at midpoints
-    k = np.clip(np.argmax(grad[..., 1:-1], axis=3) + 1, 1, _SAMPLES - 3)
-    g0, g1, g2 = (np.take_along_axis(grad, (k + d)[..., None], axis=3)[..., 0] for d in (-1, 0, 1))
-    denom = g0 - 2 * g1 + g2
-    frac = np.where(denom < 0, 0.5 * (g0 - g2) / np.where(denom < 0, denom, -1.0), 0.0)
+    # the edge point: the centroid of the gradient magnitude (above its profile's minimum) over ±HALF samples about
+    # the peak — a parabola through three samples locks onto the pixel grid (errors ~0.1 px periodic in the phase)
+    k = np.clip(np.argmax(grad, axis=3), _HALF, _SAMPLES - 2 - _HALF)
+    window = k[..., None] + np.arange(-_HALF, _HALF + 1)
+    gw = np.take_along_axis(grad, window, axis=3)
+    gw = np.maximum(gw - grad.min(axis=3, keepdims=True), 0.0)
+    g1 = np.take_along_axis(grad, k[..., None], axis=3)[..., 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = (gw * np.arange(-_HALF, _HALF + 1)).sum(3) / gw.sum(3)
     step = reach[:, None, None] * (s[1] - s[0])
     offset = (s[0] * reach[:, None, None] + (k + 0.5 + frac) * step)    # (K, 4, T) edge point across the side
     contrast = np.abs(values[..., -1] - values[..., 0])
     median_peak = np.median(g1, axis=2, keepdims=True)
     valid = (g1 > 0.5 * median_peak) & (contrast > 0.25 * np.median(contrast, axis=2, keepdims=True)) \
-        & (np.abs(frac) <= 0.5)
+        & (np.abs(frac) <= _HALF / 2)
     alpha, beta = np.zeros((K, 4)), np.zeros((K, 4))
     cov = np.full((K, 4, 2, 2), np.nan)
     rms = np.full((K, 4), np.nan)
@@ -256,11 +262,19 @@ def read_board(path: Path, default_dictionary: str) -> Board:
 def detect_charuco(image: np.ndarray, detector, board: Board) -> Marks:
     """The ChArUco corners of one image in COLMAP pixels; σ = RMS residual of the board homography."""
     cv2 = imageio.cv2
-    corners, ids, _, _ = detector.detectBoard(imageio.as_8bit(image, gray=True))
+    gray8 = imageio.as_8bit(image, gray=True)
+    corners, ids, _, _ = detector.detectBoard(gray8)
     if ids is None or len(ids) < 4:
         return Marks(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
     ids = ids.ravel().astype(np.int64)
-    uv = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    uv = np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2)
+    # the saddle points again, in a window inside the white gap between a square's corner and its marker
+    # (a tenth of the square as imaged; OpenCV's own window left 0.1–0.35 px errors on 50-px squares)
+    gap = np.linalg.norm(uv[:, None, 0] - uv[None, :, 0], axis=2)
+    np.fill_diagonal(gap, np.inf)
+    win = int(np.clip(np.median(gap.min(axis=1)) / 10, 2, 20))
+    cv2.cornerSubPix(gray8, uv, (win, win), (-1, -1), (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4))
+    uv = uv.reshape(-1, 2).astype(np.float64)
     nx = board.squares[0] - 1
     grid = np.column_stack([ids % nx, ids // nx]).astype(np.float64)
     sigma = np.full(len(ids), np.nan)
