@@ -4,7 +4,7 @@ The images shown are the worst by RMS residual and any the user names. Every vec
 the measured point and shows the residual v = measured − projected, exaggerated by one factor
 for all thumbnails (so they compare); its colour says the outlier test: passed, flagged (T above
 the report's threshold, also circled) or untested (no test run, or the point's redundancy too
-small). Thumbnails are ``max_side`` pixels at most and JPEG-encoded, so that a page with a dozen
+small). The image is shown in soft grey so that the colours read. Thumbnails are ``max_side`` pixels at most and JPEG-encoded, so that a page with a dozen
 of them stays well under a few MB.
 """
 
@@ -85,8 +85,9 @@ def draw_thumbnail(image: np.ndarray, camera_size: tuple[int, int], xy: np.ndarr
     cv2 = imageio.cv2
     h, w = image.shape[:2]
     f = min(1.0, max_side / max(w, h))
-    thumb = cv2.resize(imageio.as_8bit(image), (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
-    thumb = (thumb.astype(np.float32) * 0.8).astype(np.uint8)          # dimmed: the vectors stand out
+    gray = cv2.resize(imageio.as_8bit(image, gray=True), (max(1, round(w * f)), max(1, round(h * f))),
+                      interpolation=cv2.INTER_AREA)
+    thumb = cv2.cvtColor((gray.astype(np.float32) * 0.55 + 60).astype(np.uint8), cv2.COLOR_GRAY2BGR)  # grey, soft
     sx, sy = thumb.shape[1] / camera_size[0], thumb.shape[0] / camera_size[1]
     start = np.column_stack([xy[:, 0] * sx, xy[:, 1] * sy]) - 0.5
     end = start + np.column_stack([v_px[:, 0] * sx, v_px[:, 1] * sy]) * scale
@@ -98,8 +99,10 @@ def draw_thumbnail(image: np.ndarray, camera_size: tuple[int, int], xy: np.ndarr
     a, b = np.round(start * one).astype(np.int64), np.round(end * one).astype(np.int64)
     for k in order:
         c = tuple(int(x) for x in colour[k])
-        cv2.line(thumb, (int(a[k, 0]), int(a[k, 1])), (int(b[k, 0]), int(b[k, 1])), c, 1, cv2.LINE_AA, 4)
-        cv2.circle(thumb, (int(a[k, 0]), int(a[k, 1])), one, c, -1, cv2.LINE_AA, 4)
+        p, q = (int(a[k, 0]), int(a[k, 1])), (int(b[k, 0]), int(b[k, 1]))
+        cv2.line(thumb, p, q, (0, 0, 0), 4, cv2.LINE_AA, 4)              # a dark outline, then the colour
+        cv2.line(thumb, p, q, c, 2, cv2.LINE_AA, 4)
+        cv2.circle(thumb, p, 2 * one, c, -1, cv2.LINE_AA, 4)
         if flagged[k]:
             cv2.circle(thumb, (int(a[k, 0]), int(a[k, 1])), 6 * one, FLAGGED, 2, cv2.LINE_AA, 4)
     return imageio.encode_jpeg(thumb, JPEG_QUALITY)

@@ -44,6 +44,7 @@ figcaption{color:#444;font-size:.9em;max-width:60em}
 .figrow>figure{margin:.3em 0 1.5em;flex:1 1 360px;min-width:0;max-width:560px}
 tr.held td{color:#777}td.no{color:#a04000}
 .camera{border-top:1px solid #e3e6ea;margin-top:1.4em}
+.thumbs>figure{flex:0 1 370px}
 """
 
 
@@ -564,7 +565,7 @@ def _thumbnails(thumbnails, scale: float, threshold: float) -> str:
              f'<p class="note">Residual vectors v = measured − projected at the measured points, ×{_e(_fmt(scale, "g"))} '
              f"(one factor for every image). Green: passed the outlier test; red and circled: flagged "
              f"(T &gt; {_e(_fmt(threshold, '.3g'))}); yellow: not tested (tests skipped or the point's redundancy too "
-             "small). RMS per coordinate of the image's points.</p>", '<div class="figrow">']
+             "small). RMS per coordinate of the image's points.</p>", '<div class="figrow thumbs">']
     for t in thumbnails:
         body = (f'<img alt="{_e(t.image_name)}" src="data:image/jpeg;base64,{base64.b64encode(t.jpeg).decode("ascii")}">'
                 if t.jpeg is not None else f'<p class="warn">{_e(t.note)}</p>')
