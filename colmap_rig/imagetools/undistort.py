@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from colmap_rig import imageio
-from colmap_rig.camera.calibration import ColmapCalibration
+from colmap_rig.camera.calibration import ColmapCalibration, PhotogrammetricCalibration
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.se3 import Rigid
 from colmap_rig.imagetools.cameras import ImageCamera, image_cameras, nominal_pinhole
@@ -35,6 +35,8 @@ logger = logging.getLogger(__name__)
 MAX_SCALE = 2.0            # ``max`` keeps at most twice the nominal extent on each side (COLMAP's max_scale)
 PATCH_MATCH_SOURCES = 20   # COLMAP's default number of source images per reference image (``__auto__, 20``)
 _CHUNK = 1 << 16           # pixels per map chunk (bounds the Jacobian arrays of the chain)
+_COARSE = 8                # grid step [px] of the exact projections the maps interpolate
+_CHECK_PX = 1e-3           # largest interpolation error accepted at the grid cells' centres [px]
 
 
 class Scale(enum.StrEnum):
@@ -121,23 +123,68 @@ def undistorted_camera(camera: ImageCamera, scale: Scale | str = Scale.MAX) -> U
     return Undistorted(np.array([fx, fy, *principal]), int(size[0]), int(size[1]))
 
 
+def _project_pixels(camera: ImageCamera, target: Undistorted, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(N, 2) source pixels (COLMAP coordinates, NaN where undefined) of the pinhole pixels (x, y) (N,) each."""
+    fx, fy, cx, cy = target.params
+    out = np.empty((len(x), 2))
+    for start in range(0, len(x), _CHUNK):
+        sl = slice(start, start + _CHUNK)
+        rays = np.column_stack([(x[sl] - cx) / fx, (y[sl] - cy) / fy, np.ones(len(x[sl]))])
+        with np.errstate(all="ignore"):
+            out[sl] = camera.calibration.project(rays, camera.params)
+    out[~np.all(np.isfinite(out), axis=1)] = np.nan
+    return out
+
+
+def _interpolated(grid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(N, 2) cubic-spline interpolation (float64) at pixels (x, y) of values ``grid`` (h, w, 2) given at the
+    nodes (0.5 + _COARSE·i, 0.5 + _COARSE·j); NaN nodes take their nearest defined node's value first (the
+    cells about them fail the check of :func:`undistortion_maps`). cv2.remap would quantise the positions to
+    1/32 of a grid cell."""
+    from scipy.ndimage import distance_transform_edt, map_coordinates
+
+    filled = grid.copy()
+    bad = ~np.all(np.isfinite(grid), axis=2)
+    if bad.all():
+        filled[:] = 0.0
+    elif bad.any():
+        iy, ix = distance_transform_edt(bad, return_distances=False, return_indices=True)
+        filled = grid[iy, ix]
+    coords = np.stack([(y - 0.5) / _COARSE, (x - 0.5) / _COARSE])
+    return np.column_stack([map_coordinates(filled[..., k], coords, order=3, mode="nearest") for k in range(2)])
+
+
 def undistortion_maps(camera: ImageCamera, target: Undistorted) -> tuple[np.ndarray, np.ndarray]:
     """``cv2.remap`` maps (H', W') float32 each: for every pixel of the pinhole image ``target``, the source
     pixel (OpenCV coordinates: centres at integers) that the camera's calibration projects its ray to;
-    −1 where the ray has no source pixel (the camera's projection undefined there)."""
-    fx, fy, cx, cy = target.params
+    −1 where the ray has no source pixel (the camera's projection undefined there).
+
+    The calibration's ``project`` runs exactly on a grid every _COARSE pixels and at the centre of every
+    grid cell; the maps interpolate the grid bicubically where the cell centres agree with it to _CHECK_PX,
+    and are the exact projections in the cells (and their cubic neighbours) where they do not."""
     W, H = target.width, target.height
-    out = np.empty((H * W, 2), dtype=np.float32)
-    for start in range(0, H * W, _CHUNK):
-        idx = np.arange(start, min(start + _CHUNK, H * W))
-        x, y = idx % W + 0.5, idx // W + 0.5
-        rays = np.column_stack([(x - cx) / fx, (y - cy) / fy, np.ones(len(idx))])
-        with np.errstate(all="ignore"):
-            src = camera.calibration.project(rays, camera.params) - 0.5
-        bad = ~np.all(np.isfinite(src), axis=1)
-        src[bad] = -1.0
-        out[idx] = src
-    return out[:, 0].reshape(H, W), out[:, 1].reshape(H, W)
+    nx, ny = -(-W // _COARSE) + 1, -(-H // _COARSE) + 1
+    node_x, node_y = np.arange(nx) * _COARSE + 0.5, np.arange(ny) * _COARSE + 0.5
+    gx, gy = np.meshgrid(node_x, node_y)
+    grid = _project_pixels(camera, target, gx.ravel(), gy.ravel()).reshape(ny, nx, 2)
+    cx, cy = np.meshgrid(node_x[:-1] + _COARSE / 2, node_y[:-1] + _COARSE / 2)
+    exact = _project_pixels(camera, target, cx.ravel(), cy.ravel())
+    with np.errstate(invalid="ignore"):
+        err = np.max(np.abs(_interpolated(grid, cx.ravel(), cy.ravel()) - exact), axis=1)
+    bad = ~(err <= _CHECK_PX).reshape(ny - 1, nx - 1)
+    if bad.any():                                         # the cubic support reaches two cells further
+        bad = imageio.cv2.dilate(bad.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    idx = np.arange(H * W)
+    x, y = idx % W + 0.5, idx // W + 0.5
+    src = _interpolated(grid, x, y)
+    redo = bad[np.minimum((y // _COARSE).astype(int), ny - 2), np.minimum((x // _COARSE).astype(int), nx - 2)]
+    if redo.any():
+        logger.debug("%s: exact projection for %d of %d pixels", camera.key, int(redo.sum()), H * W)
+        src[redo] = _project_pixels(camera, target, x[redo], y[redo])
+    src = src - 0.5
+    src[~np.all(np.isfinite(src), axis=1)] = -1.0
+    src = src.astype(np.float32)
+    return src[:, 0].reshape(H, W), src[:, 1].reshape(H, W)
 
 
 def _interpolation_flag(interpolation: Interpolation) -> int:
