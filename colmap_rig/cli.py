@@ -110,6 +110,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from colmap_rig.simulate.forward_rig import simulate_forward_rig
     from colmap_rig.simulate.maltese import simulate_maltese
 
+    if args.images:
+        return _simulate_images(args)
+
     simulate_fn = {"maltese": simulate_maltese, "forward": simulate_forward_rig}[args.kind]
     block = simulate_fn(args.out, noise_px=args.noise_px, seed=args.seed, shared_camera=args.shared_camera,
                         overwrite=args.overwrite)
@@ -117,6 +120,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}: model/ ({obs.num_images} images, {len(obs.cameras)} cameras, "
           f"{len(obs.point_id)} points, {len(obs.obs_image)} image points, σ = {args.noise_px} px), "
           "rig_config.json, truth.json")
+    return 0
+
+
+def _simulate_images(args: argparse.Namespace) -> int:
+    from colmap_rig.simulate.render import RenderOptions, simulate_images
+
+    options = RenderOptions(noise_dn=args.image_noise, vignetting=args.vignetting, seed=args.seed)
+    truth = simulate_images(args.kind, args.out, num_exposures=args.exposures, width=args.width, height=args.height,
+                            num_heads=args.heads, distortion=args.distortion, num_markers=args.markers,
+                            marker_size_m=args.marker_size, gsd_m=args.gsd, options=options, seed=args.seed,
+                            overwrite=args.overwrite)
+    n_img = len(truth["cam_from_world"])
+    print(f"wrote {args.out}: images/ ({n_img} images, {len(truth['rig_from_world'])} exposures × "
+          f"{len(truth['sensor_from_rig'])} heads, {args.width}×{args.height}), rig_config.json, truth.json"
+          + (f" ({len(truth['markers'])} ArUco markers)" if truth["markers"] else ""))
     return 0
 
 
@@ -250,6 +268,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--shared-camera", action="store_true", help="one camera for all heads (as COLMAP's importer)")
     p.add_argument("--overwrite", action="store_true")
+    g = p.add_argument_group("rendered images (--images)")
+    g.add_argument("--images", action="store_true",
+                   help="render real images OUT/images/<sensor>/<frame>.png of a textured scene instead of a model")
+    g.add_argument("--exposures", type=int, default=25, help="number of exposures (default 25)")
+    g.add_argument("--width", type=int, default=1024)
+    g.add_argument("--height", type=int, default=768)
+    g.add_argument("--heads", type=int, default=5, choices=[4, 5, 6], help="forward rig: number of heads (default 5)")
+    g.add_argument("--distortion", type=float, default=0.0, metavar="K1",
+                   help="radial distortion k1 of the true cameras (RADIAL model, k2 = -k1/4; default 0: PINHOLE)")
+    g.add_argument("--markers", type=int, default=0, help="ArUco markers on the ground (default 0)")
+    g.add_argument("--marker-size", type=float, default=None, help="marker side in metres (default 40 GSD / 0.6 m)")
+    g.add_argument("--gsd", type=float, default=0.25, help="maltese: nadir ground sampling distance in metres")
+    g.add_argument("--image-noise", type=float, default=2.0, help="Gaussian noise σ in grey levels (default 2)")
+    g.add_argument("--vignetting", type=float, default=0.0, help="relative fall-off at the corners (default 0)")
     p.set_defaults(func=cmd_simulate)
     return parser
 

@@ -9,3 +9,6 @@ import os
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+
+# cv2 before pycolmap, whichever test module is collected first (see colmap_rig.imageio)
+import colmap_rig  # noqa: E402,F401

@@ -238,13 +238,13 @@ def single_rig_layout(sensor_name: tuple[str, ...], frame_name: tuple[str, ...],
         image_sensor=np.asarray(image_sensor, dtype=np.int64), image_frame=np.asarray(image_frame, dtype=np.int64))
 
 
-def full_rig_exposures(heads: tuple[str, ...], num_frames: int) -> tuple[RigLayout, tuple[str, ...]]:
+def full_rig_exposures(heads: tuple[str, ...], num_frames: int, ext: str = ".jpg") -> tuple[RigLayout, tuple[str, ...]]:
     """Every head in every exposure: the layout (sensor ``head/``, frame ``0001.jpg`` …, images
-    exposure-major) and the image names ``head/0001.jpg``."""
+    exposure-major) and the image names ``head/0001.jpg`` (suffix ``ext``)."""
     n_s = len(heads)
     image_frame = np.repeat(np.arange(num_frames), n_s)
     image_sensor = np.tile(np.arange(n_s), num_frames)
-    frame_name = tuple(f"{f + 1:04d}.jpg" for f in range(num_frames))
+    frame_name = tuple(f"{f + 1:04d}{ext}" for f in range(num_frames))
     image_name = tuple(f"{heads[s]}/{frame_name[f]}" for f, s in zip(image_frame, image_sensor))
     return single_rig_layout(tuple(f"{h}/" for h in heads), frame_name, image_sensor, image_frame), image_name
 

@@ -87,7 +87,8 @@ def forward_rig_block(*, noise_px: float = 0.5, seed: int = 0, shared_camera: bo
                       focal_px: float = 1000.0, max_range_m: float = 30.0, max_incidence_deg: float = 75.0,
                       points_per_image: float = 100.0, frame_sigma_m: float = 0.10, frame_sigma_deg: float = 0.1,
                       relative_sigma_m: float = 0.02, relative_sigma_deg: float = 0.1,
-                      image_jitter_m: float = 0.01, image_jitter_deg: float = 0.01) -> SimulatedBlock:
+                      image_jitter_m: float = 0.01, image_jitter_deg: float = 0.01,
+                      image_ext: str = ".jpg") -> SimulatedBlock:
     """A street block: ``num_exposures`` exposures every ``spacing_m`` with ``num_heads`` PINHOLE heads.
 
     Initial values: frame poses perturbed by ``frame_sigma_*``, relative orientations by
@@ -111,7 +112,7 @@ def forward_rig_block(*, noise_px: float = 0.5, seed: int = 0, shared_camera: bo
     rig_from_world = Rigid.concatenate([rig_from_vehicle] * num_exposures).compose(world_from_vehicle.inverse())
 
     n_s = len(names)
-    layout, image_name = full_rig_exposures(tuple(names), num_exposures)
+    layout, image_name = full_rig_exposures(tuple(names), num_exposures, image_ext)
     image_sensor = layout.image_sensor
 
     def table(n: int) -> CameraTable:

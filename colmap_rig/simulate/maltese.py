@@ -63,8 +63,12 @@ def maltese_block(*, noise_px: float = 0.5, seed: int = 0, shared_camera: bool =
                   offset_m: float = 0.20, relief_m: float = 40.0, attitude_sigma_deg: float = 1.0,
                   points_per_image: float = 30.0, nadir_sigma_m: float = 0.20, nadir_sigma_deg: float = 0.2,
                   relative_sigma_m: float = 0.05, relative_sigma_deg: float = 0.05,
-                  image_jitter_m: float = 0.005, image_jitter_deg: float = 0.005) -> SimulatedBlock:
+                  image_jitter_m: float = 0.005, image_jitter_deg: float = 0.005, width: int = WIDTH,
+                  height: int = HEIGHT, focal_px: float = FOCAL_PX, image_ext: str = ".jpg") -> SimulatedBlock:
     """The paper's Maltese-cross block (defaults: 4 strips × 20 exposures = 400 images).
+
+    ``width``, ``height``, ``focal_px``: another sensor (the renderer's smaller images); the flight
+    plan follows from them and ``gsd_m`` as for the paper's camera.
 
     The true attitude varies by ``attitude_sigma_deg`` per axis about the ideal flight plan.
     Initial values: nadir (frame) poses perturbed by ``nadir_sigma_*``, the relative orientations
@@ -73,9 +77,9 @@ def maltese_block(*, noise_px: float = 0.5, seed: int = 0, shared_camera: bool =
     ``shared_camera``) and its points are triangulated from the perturbed poses.
     """
     rng = np.random.default_rng(seed)
-    flying_height = FOCAL_PX * gsd_m
-    base = (1 - forward_overlap) * HEIGHT * gsd_m
-    spacing = (1 - side_overlap) * WIDTH * gsd_m
+    flying_height = focal_px * gsd_m
+    base = (1 - forward_overlap) * height * gsd_m
+    spacing = (1 - side_overlap) * width * gsd_m
     strip = np.repeat(np.arange(num_strips), exposures_per_strip)
     step = np.tile(np.arange(exposures_per_strip), num_strips)
     reverse = strip % 2 == 1
@@ -89,28 +93,28 @@ def maltese_block(*, noise_px: float = 0.5, seed: int = 0, shared_camera: bool =
     sensor_from_rig = maltese_rig(tilt_deg, offset_m)
 
     n_s = len(SENSORS)
-    layout, image_name = full_rig_exposures(tuple(SENSORS), len(strip))
+    layout, image_name = full_rig_exposures(tuple(SENSORS), len(strip), image_ext)
     image_sensor = layout.image_sensor
 
     def table(n: int) -> CameraTable:
-        return pinhole_cameras(n, FOCAL_PX, WIDTH, HEIGHT)
+        return pinhole_cameras(n, focal_px, width, height)
 
     # candidate tie points over the union of all footprints (obliques reach ≈ H·tan(52°) out)
-    reach = flying_height * np.tan(np.deg2rad(tilt_deg) + np.arctan(0.5 * WIDTH / FOCAL_PX)) + 100.0
+    reach = flying_height * np.tan(np.deg2rad(tilt_deg) + np.arctan(0.5 * width / focal_px)) + 100.0
     lo = centres[:, :2].min(0) - reach
     hi = centres[:, :2].max(0) + reach
     # candidate density: about 4× the target in a nadir footprint
-    n_cand = int(np.prod(hi - lo) / (WIDTH * gsd_m * HEIGHT * gsd_m) * 4 * points_per_image)
+    n_cand = int(np.prod(hi - lo) / (width * gsd_m * height * gsd_m) * 4 * points_per_image)
     xy = rng.uniform(lo, hi, (n_cand, 2))
-    height = _terrain(rng, relief_m)
-    candidates = np.column_stack([xy, height(xy)])
+    terrain_height = _terrain(rng, relief_m)
+    candidates = np.column_stack([xy, terrain_height(xy)])
 
     settings = dict(block="maltese", seed=seed, shared_camera=shared_camera, num_strips=num_strips,
                     exposures_per_strip=exposures_per_strip, gsd_m=gsd_m, flying_height_m=flying_height,
                     base_m=base, strip_spacing_m=spacing, forward_overlap=forward_overlap,
                     side_overlap=side_overlap, tilt_deg=tilt_deg, offset_m=offset_m, relief_m=relief_m,
                     attitude_sigma_deg=attitude_sigma_deg, points_per_image_target=points_per_image,
-                    focal_px=FOCAL_PX, width=WIDTH, height=HEIGHT)
+                    focal_px=focal_px, width=width, height=height)
     return assemble_block(
         cameras_truth=table(n_s), cameras_observed=table(1 if shared_camera else n_s),
         image_camera_observed=np.zeros(len(image_sensor), dtype=np.int64) if shared_camera else image_sensor,

@@ -1,0 +1,76 @@
+"""Rendered images: geometry against the truth (ArUco corners, ray hits on the surface), the CLI."""
+
+import json
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_rig.camera.models import get_model
+from colmap_rig.cli import main
+from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.imageio import cv2, read_image
+from colmap_rig.simulate.render import simulate_images
+from colmap_rig.simulate.scene_surface import GROUND, ROOF, WALL, aerial_surface, distance_to_surface
+
+
+@pytest.fixture(scope="module")
+def aerial(tmp_path_factory):
+    out = tmp_path_factory.mktemp("render") / "aerial"
+    truth = simulate_images("maltese", out, num_exposures=2, width=320, height=240, num_markers=4, progress=False)
+    return out, truth
+
+
+def test_aruco_corners_detected_where_the_truth_projects_them(aerial):
+    out, truth = aerial
+    corners_3d = {m["id"]: np.asarray(m["corners"]) for m in truth["markers"]}
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_250), params)
+    errors = []
+    for name, pose in truth["cam_from_world"].items():
+        found, ids, _ = detector.detectMarkers(read_image(out / "images" / name, gray=True))
+        if ids is None:
+            continue
+        cam = truth["cameras"][name.split("/")[0] + "/"]
+        cam_from_world = Rigid.from_quat_wxyz(np.array([pose["quat_wxyz"]]), np.array([pose["translation"]]))
+        for c, i in zip(found, np.ravel(ids)):
+            X = corners_3d[int(i)]
+            uv = get_model(cam["model"]).project(X @ cam_from_world.rotation[0].T + cam_from_world.translation[0],
+                                                 np.array(cam["params"]))[0]
+            errors.append(np.reshape(c, (4, 2)) + 0.5 - uv)       # OpenCV's pixel centres are at integers
+    errors = np.concatenate(errors)
+    assert len(errors) >= 8
+    assert np.median(np.linalg.norm(errors, axis=1)) < 0.5
+
+
+def test_images_have_texture_for_sift(aerial):
+    out, truth = aerial
+    sift = cv2.SIFT_create()
+    counts = [len(sift.detect(read_image(out / "images" / name, gray=True))) for name in truth["cam_from_world"]]
+    assert min(counts) > 300                     # 320×240: thousands at 1024×768
+
+
+def test_ray_hits_lie_on_the_surface():
+    rng = np.random.default_rng(3)
+    surface = aerial_surface(rng, np.array([0.0, 0.0]), np.array([300.0, 300.0]), texel=0.5)
+    centre = np.array([150.0, 150.0, 200.0])
+    direction = np.column_stack([rng.uniform(-0.6, 0.6, (5000, 2)), -np.ones(5000)]).astype(np.float32)
+    hits = surface.intersect(centre, direction)
+    assert set(np.unique(hits.material)) >= {GROUND, ROOF, WALL}
+    d = distance_to_surface(surface.to_json(), hits.point.astype(np.float64))
+    assert np.percentile(d, 99) < 0.02 and d.max() < 0.05   # terrain bilinear on a 1 m grid; float32 rays
+
+
+def test_cli_simulate_images_writes_images_truth_and_colmap_rig_config(tmp_path, capsys):
+    out = tmp_path / "street"
+    assert main(["simulate", "forward", str(out), "--images", "--exposures", "2", "--heads", "4",
+                 "--width", "160", "--height", "120", "--distortion", "-0.03", "--markers", "1"]) == 0
+    assert "8 images, 2 exposures × 4 heads" in capsys.readouterr().out
+    names = sorted(p.relative_to(out / "images").as_posix() for p in (out / "images").rglob("*.png"))
+    assert names == sorted(f"{h}/{f:04d}.png" for h in ("front", "left", "right", "back") for f in (1, 2))
+    rigs = pycolmap.read_rig_config(str(out / "rig_config.json"))
+    assert len(rigs) == 1 and len(rigs[0].cameras) == 4
+    truth = json.loads((out / "truth.json").read_text())
+    assert truth["cameras"]["front/"]["model"] == "RADIAL" and len(truth["markers"]) == 1
+    assert main(["simulate", "forward", str(out), "--images", "--exposures", "2"]) == 2     # exists: refused
