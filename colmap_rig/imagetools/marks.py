@@ -115,9 +115,10 @@ def refine_by_edges(gray: np.ndarray, corners: np.ndarray, bits: int) -> dict:
     across = s[None, :] * reach[:, None]                                 # (K, S)
     pts = (base[:, :, None, None, :] + along[..., None, None] * u[:, :, None, None, :]
            + across[:, None, None, :, None] * n[:, :, None, None, :])   # (K, 4, T, S, 2)
-    flat = pts.reshape(1, -1, 2).astype(np.float32)
-    values = cv2.remap(gray, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_REPLICATE).reshape(K, 4, _PROFILES, _SAMPLES).astype(np.float64)
+    flat = pts.reshape(-1, _SAMPLES, 2).astype(np.float32)            # one row per profile (cv2: < 32767 rows)
+    values = cv2.remap(gray, np.ascontiguousarray(flat[..., 0]), np.ascontiguousarray(flat[..., 1]),
+                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    values = values.reshape(K, 4, _PROFILES, _SAMPLES).astype(np.float64)
     grad = np.abs(np.diff(values, axis=3))                                # (K, 4, T, S − 1) at midpoints
     # the edge point: the centroid of the gradient magnitude (above its profile's minimum) over ±HALF samples about
     # the peak — a parabola through three samples locks onto the pixel grid (errors ~0.1 px periodic in the phase)
