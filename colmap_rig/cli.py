@@ -288,6 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_image_residuals(p)
     p.set_defaults(func=cmd_report)
 
+    from colmap_rig.imageio import JPEG_QUALITY
     from colmap_rig.imagetools.undistort import Interpolation, Scale
 
     p = sub.add_parser("undistort", help="pinhole images of the adjusted cameras + PINHOLE model: COLMAP's dense workspace")
@@ -298,7 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="max: every source pixel kept (blank borders, default); min: no blank pixel (cropped); "
                         "1: the source size and focal length")
     p.add_argument("--interpolation", type=Interpolation, choices=list(Interpolation), default=Interpolation.LINEAR)
-    p.add_argument("--jpeg-quality", type=int, default=95, help="quality of JPEGs written (default 95)")
+    p.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY,
+                   help=f"quality of the JPEGs written (default {JPEG_QUALITY})")
     p.add_argument("--workers", type=int, default=2, help="threads remapping and writing images (default 2)")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_undistort)

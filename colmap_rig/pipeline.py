@@ -238,6 +238,8 @@ def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: b
     folder) adds the residuals drawn on the ``worst_images`` worst images and on ``show_images``."""
     if images is not None and not Path(images).is_dir():
         raise InputError(images, "image folder not found")
+    if images is not None and not html:
+        log.warning("--images is ignored without report.html (--no-html)")
     scene = colmap_model.read_model(model)
     outcome = refine_scene(scene, options, source=model, progress=progress)
     outcome.report.update({"input": str(model), "output": str(out)})

@@ -5,6 +5,7 @@ background, and marks detect → refine --control-points … --marks … end to 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -13,10 +14,13 @@ import pytest
 
 from colmap_rig.camera.models import get_model
 from colmap_rig.cli import main
-from colmap_rig.imagetools import marks
+from colmap_rig.config import RefineOptions, StatisticsOptions
+from colmap_rig.io.colmap_model import read_model
 from colmap_rig.io.control_files import read_marks
+from colmap_rig.pipeline import refine_scene
 from colmap_rig.simulate.block import write_block
 from colmap_rig.simulate.render import RenderOptions, render_block, rendered_block
+from colmap_rig.stats.points import point_precision_report
 
 DICTIONARY = "DICT_4X4_250"              # the renderer's markers
 CONTROL = ("0", "2", "6", "8", "4")      # corners and middle of the 3 × 3 marker grid
@@ -112,12 +116,6 @@ def test_detected_marks_define_the_datum_and_check_points_agree(rendered, tmp_pa
     lines = (tmp_path / "gcp.csv").read_text().splitlines()
     loose = [ln.rsplit(",", 3)[0] + ",1000,1000,1000" for ln in (tmp_path / "chk.csv").read_text().splitlines()[1:]]
     (tmp_path / "loose.csv").write_text("\n".join(lines + loose) + "\n")
-    from colmap_rig.config import RefineOptions, StatisticsOptions
-    from colmap_rig.io.colmap_model import read_model
-    from colmap_rig.pipeline import refine_scene
-    from colmap_rig.stats.points import point_precision_report
-    import dataclasses
-
     options = dataclasses.replace(
         RefineOptions(), image_sigma_px=0.5, control_points=tmp_path / "loose.csv", marks=out / "marks.csv",
         grouping=dataclasses.replace(RefineOptions().grouping, rig_config=out / "rig_config.json"),

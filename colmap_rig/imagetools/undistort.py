@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from colmap_rig import imageio
-from colmap_rig.camera.calibration import ColmapCalibration, PhotogrammetricCalibration
+from colmap_rig.camera.calibration import ColmapCalibration
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.se3 import Rigid
 from colmap_rig.imagetools.cameras import ImageCamera, image_cameras, nominal_pinhole
