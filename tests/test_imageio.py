@@ -40,7 +40,7 @@ def test_missing_image_is_an_input_error(tmp_path):
 
 
 def test_png_written_after_pycolmap_was_imported_first(tmp_path):
-    """pycolmap before cv2 aborts cv2.imwrite of a PNG; through imageio it is written (by a worker)."""
+    """pycolmap before cv2 aborts cv2.imwrite of a PNG; through imageio it is written (by a child process)."""
     code = ("import pycolmap, numpy as np, sys\n"
             "from colmap_rig import imageio\n"
             "assert not imageio.cv2_first()\n"
@@ -54,9 +54,10 @@ def test_png_written_after_pycolmap_was_imported_first(tmp_path):
     assert run.stdout.strip() == "ok"
 
 
-def test_png_written_after_colmap_rig_then_pycolmap(tmp_path):
+def test_colmap_rig_loads_cv2_before_pycolmap_and_writes_pngs(tmp_path):
     code = ("import colmap_rig, pycolmap, numpy as np\n"
-            "from colmap_rig.imageio import read_image, write_image\n"
+            "from colmap_rig.imageio import cv2_first, read_image, write_image\n"
+            "assert cv2_first()\n"
             "write_image('a/b.png', np.arange(64, dtype=np.uint8).reshape(8, 8))\n"
             "assert read_image('a/b.png', gray=True)[7, 7] == 63\n"
             "print('ok')\n")
@@ -64,11 +65,3 @@ def test_png_written_after_colmap_rig_then_pycolmap(tmp_path):
                          env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
     assert run.returncode == 0, run.stderr[-2000:]
     assert run.stdout.strip() == "ok"
-
-
-def test_colmap_rig_loads_cv2_before_pycolmap():
-    code = "import colmap_rig, colmap_rig.imageio as io; print(io.cv2_first())"
-    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
-                         env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
-    assert run.returncode == 0, run.stderr[-2000:]
-    assert run.stdout.strip() == "True"

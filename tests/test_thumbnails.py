@@ -13,6 +13,8 @@ from colmap_rig import imageio
 from colmap_rig.cli import main
 from colmap_rig.imagetools.thumbnails import (FLAGGED, chosen_images, draw_thumbnail, image_rms, vector_scale)
 from colmap_rig.report.figure_data import load_figure_data
+from colmap_rig.simulate.block import write_block
+from colmap_rig.simulate.maltese import maltese_block
 
 
 def test_image_rms_and_choice():
@@ -52,11 +54,13 @@ def test_flagged_point_is_circled_in_red():
 
 @pytest.fixture(scope="module")
 def refined(tmp_path_factory):
-    """A refined maltese block (outlier tests on) whose first image is in an image folder (at ⅛ size)."""
+    """A refined small Maltese block (2 strips × 6 exposures; outlier tests on) whose first image is in an image
+    folder (at ⅛ size)."""
+    import pycolmap
+
     tmp = tmp_path_factory.mktemp("thumbs")
     sim = tmp / "sim"
-    assert main(["-q", "simulate", "maltese", str(sim)]) == 0
-    import pycolmap
+    write_block(maltese_block(num_strips=2, exposures_per_strip=6), sim)
 
     rec = pycolmap.Reconstruction(str(sim / "model"))
     images = tmp / "images"
