@@ -33,7 +33,8 @@ def refine(reconstruction, *, rig_config: str | Path | list | None = None, frame
            ref_sensor: str | None = None, options: RefineOptions = RefineOptions(), progress=None) -> RefineResult:
     """Group, average and adjust ``reconstruction`` (a pycolmap.Reconstruction).
 
-    rig_config: path to a COLMAP rig config JSON or its parsed list; frame_pattern / ref_sensor as the
+    rig_config: path to a COLMAP rig config JSON, its parsed list, or ``pycolmap.read_rig_config(path)``'s
+    list of ``pycolmap.RigConfig``; frame_pattern / ref_sensor as the
     CLI's ``--frame-pattern`` / ``--ref-sensor``; both override ``options.grouping``.
     """
     grouping = options.grouping

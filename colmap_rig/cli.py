@@ -41,6 +41,8 @@ def _add_adjustment(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-iterations", type=int, help="Levenberg–Marquardt iterations at most (default 100)")
     g.add_argument("--reject-outliers", type=float, metavar="K",
                    help="remove image points whose χ²₂ test statistic exceeds K and re-adjust")
+    g.add_argument("--variance-components", action="store_true", default=None,
+                   help="estimate the image σ per sensor from the data (Förstner) and re-adjust with it")
     c = p.add_argument_group("control and navigation (define the datum; the output is in the control frame)")
     c.add_argument("--control-points", type=Path, help="CSV point3D_id|name,x,y,z,sx,sy,sz (σ 0 fixed, empty free)")
     c.add_argument("--check-points", type=Path, help="CSV as --control-points, reported, not used")
@@ -66,6 +68,7 @@ def _options(args: argparse.Namespace):
                       ("solver.max_iterations", "max_iterations"), ("solver.loss", "loss"),
                       ("solver.loss_scale_px", "loss_scale"), ("statistics.reject_outliers", "reject_outliers"),
                       ("statistics.outlier_tests", "outlier_tests"),
+                      ("statistics.variance_components", "variance_components"),
                       ("statistics.point_covariances", "point_covariances"), ("control_points", "control_points"),
                       ("check_points", "check_points"), ("marks", "marks"), ("exposure_priors", "exposure_priors"),
                       ("database", "database")):
@@ -177,6 +180,41 @@ def cmd_refine(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sfm(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from colmap_rig import pipeline
+    from colmap_rig.io.sfm import SfmOptions
+    from colmap_rig.report import summary
+
+    sfm = SfmOptions(camera_model=args.camera_model, matcher=args.matcher, max_features=args.max_features,
+                     use_rigs=not args.no_rigs, num_threads=args.threads, seed=args.seed)
+    mapping = tqdm(desc="mapping: registrations", unit="step", disable=args.quiet)
+
+    def stage(name: str) -> None:
+        log.info("stage: %s", name)
+
+    bar, update = _progress_bar()
+    try:
+        report = pipeline.sfm_images(args.images, args.out, _options(args), sfm, overwrite=args.overwrite,
+                                     all_models=args.all_models, text=args.text, html=not args.no_html,
+                                     compare_colmap=args.compare_colmap, progress=update, stage=stage,
+                                     on_image=lambda: mapping.update(1))
+    finally:
+        mapping.close()
+        bar.close()
+    print(summary.sfm_summary(report))
+    for entry in report["refined"]:
+        print()
+        print(summary.refine_summary(entry["report"]))
+        if args.compare_colmap:
+            print()
+            print(summary.compare_summary({"model": entry["report"]["input"], "mode": entry["report"]["mode"],
+                                           "counts": entry["report"]["counts"], **entry["report"]["compare_colmap"]}))
+    print(f"wrote {args.out} (database.db, sparse/, refined/, sfm.json)")
+    return 0
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from colmap_rig import pipeline
     from colmap_rig.report import summary
@@ -240,6 +278,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare-colmap", action="store_true",
                    help="also adjust with COLMAP's rig bundle adjustment and report both side by side")
     p.set_defaults(func=cmd_refine)
+
+    p = sub.add_parser("sfm", help="images → pycolmap SfM (with COLMAP's rig workflow) → colmap-rig's final adjustment")
+    p.add_argument("images", type=Path, help="image folder: one sub-folder per sensor (<sensor>/<frame>.png)")
+    p.add_argument("out", type=Path, help="new folder: database.db, sparse/<k>/, refined/, sfm.json")
+    s = p.add_argument_group("structure from motion (pycolmap)")
+    s.add_argument("--camera-model", default="SIMPLE_RADIAL", help="COLMAP camera model per sensor (default SIMPLE_RADIAL)")
+    s.add_argument("--matcher", choices=["exhaustive", "sequential", "spatial"], default="exhaustive")
+    s.add_argument("--max-features", type=int, default=8192, help="SIFT features per image at most (default 8192)")
+    s.add_argument("--no-rigs", action="store_true",
+                   help="SfM without COLMAP's rig configuration (colmap-rig still adjusts with the grouping)")
+    s.add_argument("--threads", type=int, default=2, help="pycolmap threads (default 2)")
+    s.add_argument("--seed", type=int, default=0, help="the mapper's random seed")
+    s.add_argument("--all-models", action="store_true", help="refine every model the mapper made, not only the largest")
+    _add_grouping(p)
+    _add_adjustment(p)
+    p.add_argument("--compare-colmap", action="store_true", help="also run COLMAP's rig BA on the same model")
+    p.add_argument("--text", action="store_true", help="write the refined model as text")
+    p.add_argument("--no-html", action="store_true", help="no report.html")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_sfm)
 
     p = sub.add_parser("compare", help="colmap-rig and COLMAP's rig bundle adjustment on the same input, side by side")
     p.add_argument("input", type=Path, help="COLMAP model folder")

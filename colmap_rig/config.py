@@ -202,6 +202,7 @@ class StatisticsOptions:
     point_covariances: bool = False       # the 3×3 covariance of every point (report: precision summary)
     alpha: float = 0.001                  # significance of the test per image point
     reject_outliers: float | None = None  # remove image points whose statistic exceeds this, re-adjust
+    variance_components: bool = False     # estimate the image σ per sensor from the data, re-adjust with it
     max_rejection_rounds: int = 5
 
     def __post_init__(self) -> None:

@@ -7,6 +7,7 @@ Every CLI subcommand is one function here; the Python API (``colmap_rig.refine``
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import time
 from dataclasses import dataclass
@@ -21,7 +22,7 @@ from colmap_rig.georeference import control_report, georeference
 from colmap_rig.io import colmap_model, rig_config
 from colmap_rig.io.grouping_sources import read_grouping_sources
 from colmap_rig.io.cameras_yaml import write_cameras_yaml
-from colmap_rig.io.output import output_folder
+from colmap_rig.io.output import check_output_folder, output_folder
 from colmap_rig.jsonio import write_json
 from colmap_rig.problem import Problem, build_problem
 from colmap_rig.report.figure_data import figure_data, load_figure_data, save_figure_data
@@ -82,6 +83,14 @@ def group_scene(scene: Scene, options: RefineOptions, *, source: Path | None = N
         "scale": averaging.scale,
         "timing_s": {"grouping": t1 - t0, "averaging": t2 - t1},
     }
+    lay = grouping.layout
+    if (all(v is None for v in sources.values()) and lay.num_frames == len(lay.image_frame)
+            and Mode(options.mode) != Mode.UNCONSTRAINED):
+        warning = (f"no rigs: the model has none and no grouping was given (--rig-config, --frame-pattern or "
+                   f"--frame-map), so the {options.mode} adjustment runs on {lay.num_frames} one-image exposures "
+                   "and equals an unconstrained one")
+        log.warning(warning)
+        report["warnings"] = [warning]
     log.info("grouped %d images into %d rigs, %d sensors, %d exposures",
              scene.num_images, len(grouping.layout.rig_id), grouping.layout.num_sensors, grouping.layout.num_frames)
     return GroupedScene(scene=grouped, grouping=grouping, averaging=averaging, report=report)
@@ -147,11 +156,45 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
                  stats.reject_outliers)
         scene = scene.with_changes(obs_image=scene.obs_image[keep], obs_point=scene.obs_point[keep],
                                    obs_keypoint=scene.obs_keypoint[keep], obs_xy=scene.obs_xy[keep])
+    if stats.variance_components:
+        outcome = _with_variance_components(outcome, scene, options, source=source,
+                                            parsed_rig_config=parsed_rig_config, progress=progress)
     if stats.outlier_tests or stats.reject_outliers is not None:
         outcome.report["outliers"] = outlier_report(outcome, alpha=stats.alpha, threshold=stats.reject_outliers)
         outcome.report["outliers"]["removed"] = removed
     if stats.point_covariances:
         outcome.report["points"], _ = point_precision_report(outcome)
+    return outcome
+
+
+def _with_variance_components(outcome: RefineOutcome, scene: Scene, options: RefineOptions, *, source,
+                              parsed_rig_config, progress, rounds: int = 4, tolerance: float = 0.02) -> RefineOutcome:
+    """Re-adjust with each sensor's image σ set to its variance-component estimate until every factor
+    is within ``tolerance`` of 1 (at most ``rounds`` re-adjustments); the report gains
+    ``variance_components`` (the estimates of every round) and its σ0 / covariances use the final σ's."""
+    from colmap_rig.config import SensorOptions
+    from colmap_rig.stats.variance_components import sensor_variance_components
+
+    history = []
+    for _ in range(rounds):
+        components = sensor_variance_components(outcome)
+        history.append(components)
+        if all(abs(c["factor"] - 1.0) <= tolerance for c in components if np.isfinite(c["factor"])):
+            break
+        sensors = dict(options.sensors)
+        for c in components:
+            if np.isfinite(c["factor"]) and c["factor"] > 0:
+                base = sensors.get(c["name"], SensorOptions())
+                sensors[c["name"]] = dataclasses.replace(base, image_sigma_px=c["sigma_px"])
+        options = dataclasses.replace(options, sensors=sensors)
+        log.info("variance components: image σ per sensor %s px; re-adjusting",
+                 ", ".join(f"{c['name']} {c['sigma_px']:.3f}" for c in components))
+        outcome = _adjust(scene, options, source=source, parsed_rig_config=parsed_rig_config, progress=progress)
+    outcome.report["variance_components"] = {
+        "definition": "per sensor ŝ² = Ω/r (Förstner): Ω = Σ w (v/σ)² over its image coordinates, r = Σ of their "
+                      "redundancy numbers; σ̂ = ŝ·σ; re-adjusted with σ̂ until every ŝ is within "
+                      f"{tolerance:.0%} of 1; σ0 and the covariances of this report use the final σ's",
+        "rounds": history, "sensors": history[-1]}
     return outcome
 
 
@@ -193,7 +236,9 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
     else:
         rig_scene = refined
     report = refine_report(rig_scene, problem, solution, options, initial_image_residual=initial_image)
-    report.update({k: v for k, v in grouped.report.items() if k != "timing_s"})
+    report.update({k: v for k, v in grouped.report.items() if k not in ("timing_s", "warnings")})
+    if grouped.report.get("warnings"):
+        report["warnings"] = grouped.report["warnings"] + (report.get("warnings") or [])
     if geo.report:
         report["control"] = control_report(geo, refined, solution.state, problem)
     cams = refined.cameras
@@ -230,24 +275,31 @@ def refine_model(model: Path, out: Path, options: RefineOptions, *, overwrite: b
     """``colmap-rig refine``: read, refine, write the COLMAP model, ``rig_config.json``, ``report.json``
     and (``html``) the self-contained ``report.html`` with its figures; ``compare_colmap`` adds the
     side-by-side comparison with COLMAP's rig bundle adjustment to the report."""
+    check_output_folder(out, overwrite=overwrite, inputs=[model])     # before any work, not after it
     scene = colmap_model.read_model(model)
     outcome = refine_scene(scene, options, source=model, progress=progress)
     outcome.report.update({"input": str(model), "output": str(out)})
     if compare_colmap:
         outcome.report["compare_colmap"] = compare_with_colmap(outcome, options)
     with output_folder(out, overwrite=overwrite, inputs=[model]) as tmp:
-        colmap_model.write_model_files(outcome.scene, tmp, text=text)
-        rs = outcome.rig_scene
-        rig_config.write_rig_config(tmp / "rig_config.json", rs.layout, rs.cameras, rs.sensor_from_rig)
-        write_json(tmp / "report.json", outcome.report)
-        if "cameras" in outcome.report:
-            write_cameras_yaml(tmp / "cameras.yaml", calibration_entries(
-                outcome.problem.intrinsics, outcome.solution.state, outcome.grouped.scene.cameras))
-        data = figure_data(outcome)
-        save_figure_data(tmp / REPORT_DATA, data)
-        if html:
-            write_report_html(tmp / "report.html", outcome.report, data)
+        write_refined(outcome, tmp, text=text, html=html)
     return outcome
+
+
+def write_refined(outcome: RefineOutcome, folder: Path, *, text: bool = False, html: bool = True) -> None:
+    """The refined COLMAP model, rig_config.json, report.json (+ cameras.yaml, report.html) into ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    colmap_model.write_model_files(outcome.scene, folder, text=text)
+    rs = outcome.rig_scene
+    rig_config.write_rig_config(folder / "rig_config.json", rs.layout, rs.cameras, rs.sensor_from_rig)
+    write_json(folder / "report.json", outcome.report)
+    if "cameras" in outcome.report:
+        write_cameras_yaml(folder / "cameras.yaml", calibration_entries(
+            outcome.problem.intrinsics, outcome.solution.state, outcome.grouped.scene.cameras))
+    data = figure_data(outcome)
+    save_figure_data(folder / REPORT_DATA, data)
+    if html:
+        write_report_html(folder / "report.html", outcome.report, data)
 
 
 REPORT_DATA = "report_data.npz"   # the arrays report.html is drawn from, beside report.json
@@ -360,3 +412,112 @@ def compare_model(model: Path, options: RefineOptions) -> dict:
     outcome = refine_scene(scene, options, source=model)
     return {"model": str(model), "mode": str(options.mode), "counts": outcome.report["counts"],
             **compare_with_colmap(outcome, options)}
+
+
+# ---------------------------------------------------------------- images → SfM → refined rig model
+
+
+def _sfm_camera_options(options: RefineOptions, reconstruction) -> RefineOptions:
+    """The mapper estimated the intrinsics: refine focal length and extra parameters by default, as
+    COLMAP's own final BA does (a ``cameras`` section given in the config is used as it says)."""
+    if options.cameras:
+        return options
+    from colmap_rig.config import CameraOptions
+
+    extra = any(cam.extra_params_idxs() for cam in reconstruction.cameras.values())
+    return dataclasses.replace(options, cameras=(CameraOptions(camera_id="all",
+                                                               refine=("focal", "extra") if extra else ("focal",)),))
+
+
+def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrite: bool = False,
+               all_models: bool = False, text: bool = False, html: bool = True, compare_colmap: bool = False,
+               progress=None, stage=None, on_image=None) -> dict:
+    """``colmap-rig sfm``: pycolmap's SfM on ``images`` (``sfm``: :class:`colmap_rig.io.sfm.SfmOptions`),
+    then colmap-rig's adjustment in place of the final one. Writes OUT/database.db, OUT/sparse/<k>
+    (pycolmap's models), OUT/refined/ (the largest model refined; ``all_models``: OUT/refined/<k>/ for
+    each) and OUT/sfm.json; returns that report. ``stage(name)`` is called as each stage starts,
+    ``on_image()`` after each image the mapper registers, ``progress`` per LM iteration."""
+    import pycolmap
+
+    from colmap_rig.io import sfm as sfm_io
+
+    stage = stage or (lambda name: None)
+    images = Path(images)
+    if not images.is_dir():
+        raise InputError(images, "not a folder of images")
+    names = sfm_io.image_names(images)
+    grouping = options.grouping
+    if grouping.rig_config is not None:
+        rig_config.read_rig_config(grouping.rig_config)             # our strict check: one clear line
+        configs = pycolmap.read_rig_config(str(grouping.rig_config))
+    else:
+        configs = sfm_io.folder_rig_config(names, grouping.ref_sensor)
+    clock = sfm_io.Stopwatch()
+    report: dict = {"images": str(images), "output": str(out), "num_images": len(names), "sfm": vars(sfm).copy()}
+    with output_folder(out, overwrite=overwrite, inputs=[images]) as tmp:
+        database, sparse = tmp / "database.db", tmp / "sparse"
+        if grouping.rig_config is None and grouping.frame_pattern is None and grouping.frame_map is None:
+            # the folder layout is the grouping of the refinement too (the model may come without rigs)
+            folders = tmp / "rig_config_folders.json"
+            folders.write_text(json.dumps([{"cameras": [
+                {"image_prefix": c.image_prefix, **({"ref_sensor": True} if c.ref_sensor else {})}
+                for c in configs[0].cameras]}], indent=1))
+            report["grouping_from"] = "image folders (one sensor per folder, frames by file name)"
+            options = dataclasses.replace(options, grouping=dataclasses.replace(grouping, rig_config=folders))
+        stage("feature extraction")
+        clock.run("extraction", sfm_io.extract_features, database, images, names, sfm)
+        if sfm.use_rigs and not sfm_io.has_all_poses(configs):
+            # COLMAP's workflow for unknown rig extrinsics: map without rigs, derive them, map again
+            stage("matching (for the rig extrinsics)")
+            clock.run("matching_without_rigs", sfm_io.match, database, sfm)
+            stage("mapping (for the rig extrinsics)")
+            first = clock.run("mapping_without_rigs", sfm_io.incremental_mapping, database, images,
+                              tmp / "sparse_without_rigs", sfm)
+            if not first:
+                raise InputError(images, "the mapper reconstructed nothing (too few matches?)")
+            largest = max(first.values(), key=lambda r: r.num_reg_images())
+            clock.run("rig_config", sfm_io.apply_rigs, database, configs, largest)
+            report["rig_extrinsics"] = "derived from a first model without rigs (COLMAP's rig workflow)"
+        elif sfm.use_rigs:
+            clock.run("rig_config", sfm_io.apply_rigs, database, configs)
+            report["rig_extrinsics"] = "from the rig config"
+        if "matching_without_rigs" not in clock.times:      # the first pass's matches stay valid
+            stage("matching")
+            clock.run("matching", sfm_io.match, database, sfm)
+        report["database"] = sfm_io.database_counts(database)
+        stage("mapping")
+        models = clock.run("mapping", sfm_io.incremental_mapping, database, images, sparse, sfm, on_image)
+        if not models:
+            raise InputError(images, f"the mapper reconstructed nothing ({report['database']['verified_pairs']} "
+                                     "verified image pairs)")
+        order = sorted(models, key=lambda k: -models[k].num_reg_images())
+        report["models"] = [sfm_io.model_summary(int(k), models[k]) for k in order]
+        report["mapper_final_ba"] = ("kept: pycolmap's incremental_mapping always ends with its global BA "
+                                     + ("with rigs" if sfm.use_rigs else "without rigs")
+                                     + "; colmap-rig's adjustment starts from its result")
+        chosen = order if all_models else order[:1]
+        if len(order) > 1:
+            log.warning("the mapper made %d models (%s registered images); %s", len(order),
+                        ", ".join(str(models[k].num_reg_images()) for k in order),
+                        "refining each" if all_models else "refining the largest (--all-models: each)")
+        report["refined"] = []
+        for k in chosen:
+            stage(f"adjustment of model {k}")
+            rec = models[k]
+            scene = colmap_model.scene_from_reconstruction(rec)
+            model_options = _sfm_camera_options(options, rec)
+            t0 = time.perf_counter()
+            outcome = refine_scene(scene, model_options, source=sparse / str(k), progress=progress)
+            clock.times[f"adjustment_{k}"] = time.perf_counter() - t0
+            outcome.report.update({"input": str(out / "sparse" / str(k)), "sfm_model": int(k)})
+            if compare_colmap:
+                outcome.report["compare_colmap"] = compare_with_colmap(outcome, model_options)
+            folder = tmp / "refined" / (str(k) if all_models else "")
+            stage(f"report of model {k}")
+            write_refined(outcome, folder, text=text, html=html)
+            report["refined"].append({"model": int(k), "folder": str(out / folder.relative_to(tmp)),
+                                      "report": outcome.report})
+        report["timing_s"] = clock.times
+        write_json(tmp / "sfm.json", {k: v for k, v in report.items() if k != "refined"}
+                   | {"refined": [{"model": r["model"], "folder": r["folder"]} for r in report["refined"]]})
+    return report

@@ -337,7 +337,8 @@ def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayo
             }
         sensors_out.append(entry)
     report = {
-        "units": "model" if scale is None else "rig (model × scale)",
+        "units": "model" if scale is None else "rig (model × scale)",   # of the lever arms and sensor_from_rig
+        "dispersion_units": "model",     # the centre dispersions: measured in the model, before any scale
         "scale": scale,
         "outlier_probability": options.outlier_probability,
         "min_exposures": options.min_exposures,

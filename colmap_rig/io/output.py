@@ -27,6 +27,19 @@ def _check_not_input(out_dir: Path, inputs: Sequence[Path]) -> None:
             raise InputError(out_dir, f"output folder is inside the input {inp}; choose a new folder")
 
 
+def check_output_folder(out_dir: Path, *, overwrite: bool, inputs: Sequence[Path] = ()) -> Path:
+    """Refuse ``out_dir`` now (before any work) where :func:`output_folder` would refuse it later;
+    returns it resolved."""
+    out_dir = Path(out_dir).resolve()
+    _check_not_input(out_dir, inputs)
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise InputError(out_dir, "output path exists and is not a folder")
+        if any(out_dir.iterdir()) and not overwrite:
+            raise InputError(out_dir, "output folder exists and is not empty; use --overwrite to replace it")
+    return out_dir
+
+
 @contextmanager
 def output_folder(out_dir: Path, *, overwrite: bool, inputs: Sequence[Path] = ()) -> Iterator[Path]:
     """Yield a temporary sibling folder of ``out_dir``; on success it becomes ``out_dir``.
@@ -35,13 +48,7 @@ def output_folder(out_dir: Path, *, overwrite: bool, inputs: Sequence[Path] = ()
     after the new folder is complete). On an exception the temporary folder is removed and
     ``out_dir`` is left as it was. ``inputs`` (files or folders) are never written to.
     """
-    out_dir = Path(out_dir).resolve()
-    _check_not_input(out_dir, inputs)
-    if out_dir.exists():
-        if not out_dir.is_dir():
-            raise InputError(out_dir, "output path exists and is not a folder")
-        if any(out_dir.iterdir()) and not overwrite:
-            raise InputError(out_dir, "output folder exists and is not empty; use --overwrite to replace it")
+    out_dir = check_output_folder(out_dir, overwrite=overwrite, inputs=inputs)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
     umask = os.umask(0)

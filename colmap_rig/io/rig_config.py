@@ -93,15 +93,38 @@ def _parse_camera(data, where: str, path) -> RigConfigCamera:
                            camera_params=params)
 
 
+def rig_config_dict(rig) -> dict:
+    """One rig of ``pycolmap.read_rig_config`` (a ``pycolmap.RigConfig``) as the JSON object COLMAP's
+    file holds: image_prefix, ref_sensor, cam_from_rig ([w, x, y, z], translation), camera."""
+    if not hasattr(rig, "cameras"):
+        raise InputError("rig config", f"a rig must be an object with key 'cameras' or a pycolmap.RigConfig, "
+                                       f"not {type(rig).__name__}")
+    cameras = []
+    for cam in rig.cameras:
+        entry: dict = {"image_prefix": cam.image_prefix}
+        if cam.ref_sensor:
+            entry["ref_sensor"] = True
+        if cam.cam_from_rig is not None:
+            x, y, z, w = (float(v) for v in cam.cam_from_rig.rotation.quat)     # pycolmap: [x, y, z, w]
+            entry["cam_from_rig_rotation"] = [w, x, y, z]
+            entry["cam_from_rig_translation"] = [float(v) for v in cam.cam_from_rig.translation]
+        if cam.camera is not None:
+            entry["camera_model_name"] = cam.camera.model.name
+            entry["camera_params"] = [float(v) for v in cam.camera.params]
+        cameras.append(entry)
+    return {"cameras": cameras}
+
+
 def read_rig_config(path_or_list: str | Path | list) -> list[RigConfigRig]:
-    """Read and validate a rig config (a JSON file, or its already-parsed list of rigs).
+    """Read and validate a rig config (a JSON file, or its already-parsed list of rigs: JSON objects
+    or the ``pycolmap.RigConfig`` objects of ``pycolmap.read_rig_config``).
 
     Errors (InputError naming the file, rig and camera index): JSON syntax, wrong types,
     unknown keys, not exactly one ref_sensor per rig, rotation without translation (or the
     reverse), intrinsics of the wrong length, an image_prefix used twice.
     """
-    if isinstance(path_or_list, list):
-        path, data = "rig config", path_or_list
+    if isinstance(path_or_list, (list, tuple)):
+        path, data = "rig config", [rig if isinstance(rig, dict) else rig_config_dict(rig) for rig in path_or_list]
     else:
         path = Path(path_or_list)
         try:

@@ -333,7 +333,8 @@ def _averaging(report: dict) -> str:
                     'rot. disp. kept med / max ["]', 'rot. disp. all med / max ["]', "centre disp. kept med / max",
                     "centre disp. all med / max", "averaged lever arm"], rows, "wide")
     head = _kv([
-        ("units", _e(a.get("units")), None),
+        ("units of the lever arms", _e(a.get("units")), None),
+        ("units of the centre dispersions", _e(a.get("dispersion_units", "model")), None),
         ("model → rig scale", _e(_fmt(a.get("scale"), ".6g")), None),
         ("outlier probability · min exposures for the test",
          _e(f"{_fmt(a.get('outlier_probability'), 'g')} · {a.get('min_exposures')}"), None),

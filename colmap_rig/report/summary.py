@@ -41,7 +41,7 @@ def grouping_summary(report: dict) -> str:
     if report.get("scale") is not None:
         lines.append(f"model → rig scale {report['scale']:.6g} (from the rig config's lever arms)")
     if a.get("units"):
-        lines.append(f"centre dispersion in {a['units']} units")
+        lines.append(f"centre dispersion in {a.get('dispersion_units', 'model')} units, lever arms in {a['units']} units")
     rows = []
     for gs, s in zip(g["sensors"], a["sensors"]):
         rot, ctr = s.get("rotation_dispersion_arcsec") or {}, s.get("centre_dispersion") or {}
@@ -108,6 +108,10 @@ def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
         if entry:
             lines.append(f"point σ x/y/z median ({label}): {_fmt(entry['std_x']['median'], '.3g')} / "
                          f"{_fmt(entry['std_y']['median'], '.3g')} / {_fmt(entry['std_z']['median'], '.3g')}")
+    vc = report.get("variance_components")
+    if vc:
+        lines.append(f"image σ per sensor from variance components ({len(vc['rounds'])} rounds): "
+                     + ", ".join(f"{c['name']} {c['sigma_px']:.3f} px" for c in vc["sensors"]))
     lines += [f"warning: {w}" for w in report.get("warnings") or []]
     return "\n".join(lines)
 
@@ -176,4 +180,21 @@ def compare_summary(doc: dict) -> str:
                         [[s["name"], "*" if s["is_reference"] else "", f"{s['rotation_difference_arcsec']:.4f}",
                           f"{s['lever_arm_difference']:.3e}"] for s in doc["sensors"]]),
              "", doc["definition"]]
+    return "\n".join(lines)
+
+
+def sfm_summary(report: dict) -> str:
+    """The SfM stages of ``colmap-rig sfm``: database, the mapper's models, stage times."""
+    db = report.get("database", {})
+    lines = [f"SfM of {report['num_images']} images ({report['images']}): {db.get('cameras', '-')} cameras, "
+             f"{db.get('rigs', '-')} rigs, {db.get('frames', '-')} frames, {db.get('verified_pairs', '-')} verified pairs"
+             + (f"; rig extrinsics {report['rig_extrinsics']}" if "rig_extrinsics" in report else "; no rigs in the database")]
+    rows = [[str(m["index"]), f"{m['registered_images']}/{report['num_images']}", str(m["frames"]), str(m["points3D"]),
+             _fmt(m["mean_reprojection_error_px"], ".3f"),
+             "refined" if any(r["model"] == m["index"] for r in report.get("refined", [])) else "-"]
+            for m in report.get("models", [])]
+    lines += ["", _table(["model", "registered", "frames", "points", "mean reproj. error px", ""], rows)]
+    lines.append(f"mapper's final global BA: {report.get('mapper_final_ba', '-')}")
+    times = report.get("timing_s", {})
+    lines.append("time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
     return "\n".join(lines)
