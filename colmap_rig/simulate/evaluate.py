@@ -26,16 +26,16 @@ def _true_poses(entries: dict, names) -> Rigid:
     return Rigid.from_quat_wxyz(q, t)
 
 
-def relative_orientations(scene: Scene) -> dict[str, Rigid]:
-    """sensor folder ('nadir/') → ``sensor_from_ref`` (1,) implied by each posed exposure of the scene,
-    averaged per sensor: the rotation by the chordal mean, the lever arm (centre of the sensor in the
-    reference camera's frame) by the median (a rig model gives its ``sensor_from_rig``)."""
+def relative_orientations(scene: Scene, ref_folder: str) -> dict[str, Rigid]:
+    """sensor folder ('nadir/') → ``sensor_from_ref`` (1,) relative to the images of ``ref_folder``, implied
+    by each posed exposure of the scene and averaged per sensor: the rotation by the chordal mean, the
+    lever arm (centre of the sensor in the reference camera's frame) by the median (for a rig model
+    whose reference is ``ref_folder`` that is its ``sensor_from_rig``)."""
     cam_from_world = scene.cam_from_world()
     names = np.asarray(scene.image_name)
     folder = np.array([n.rsplit("/", 1)[0] + "/" for n in names])
     frame = np.array([n.rsplit("/", 1)[1] for n in names])
     posed = scene.image_posed
-    ref_folder = _reference_folder(scene)
     ref_index = {f: i for i, (fo, f) in enumerate(zip(folder, frame)) if fo == ref_folder and posed[i]}
     out = {}
     for sensor in sorted(set(folder)):
@@ -50,15 +50,6 @@ def relative_orientations(scene: Scene) -> dict[str, Rigid]:
     return out
 
 
-def _reference_folder(scene: Scene) -> str:
-    lay = scene.layout
-    ref_sensor = int(lay.rig_ref_sensor[0])
-    first = np.flatnonzero(lay.image_sensor == ref_sensor)
-    if len(lay.rig_id) == 1 and first.size and lay.num_sensors > 1:
-        return scene.image_name[first[0]].rsplit("/", 1)[0] + "/"
-    return sorted({n.rsplit("/", 1)[0] + "/" for n in scene.image_name})[0]
-
-
 def errors_against_truth(scene: Scene, truth: dict) -> dict:
     """Exposure-centre Helmert RMS (world units), per sensor: rotation error (arcsec), lever-arm direction
     error (deg) and length error (world units, after the similarity's scale); points' distance to the
@@ -70,7 +61,8 @@ def errors_against_truth(scene: Scene, truth: dict) -> dict:
     rms, similarity = helmert_rms(centres, true_centres)
     sensors = []
     true_rig = truth["sensor_from_rig"]
-    for sensor, rel in relative_orientations(scene).items():
+    ref_folder = next(name for name, entry in true_rig.items() if entry["ref_sensor"])
+    for sensor, rel in relative_orientations(scene, ref_folder).items():
         if sensor not in true_rig:
             continue
         t = _true_poses(true_rig, [sensor])

@@ -108,32 +108,70 @@ def render_image(surface: SceneSurface, cameras: CameraTable, camera: int, cam_f
     return np.clip(np.rint(value), 0, 255).astype(np.uint8).reshape(height, width)
 
 
+_JOB: dict = {}     # what the forked render workers read (the parent's textures, shared copy-on-write)
+
+
+def _render_one(i: int) -> Path:
+    job = _JOB
+    cameras, truth, options = job["cameras"], job["truth"], job["options"]
+    c = int(truth.image_camera[i])
+    cache = job["rays"]
+    if c not in cache:
+        w, h = int(cameras.width[c]), int(cameras.height[c])
+        uv = pixel_grid(w, h)
+        rays = rays_in_cam(cameras, np.full(len(uv), c), uv).astype(np.float32)
+        r2 = np.sum(((uv - [w / 2, h / 2]) / np.hypot(w / 2, h / 2)) ** 2, axis=1)
+        cache[c] = (rays, (1.0 - options.vignetting * r2).astype(np.float32))
+    rng = np.random.default_rng([options.seed, i])                 # per image: any worker split, same noise
+    image = render_image(job["surface"], cameras, c, job["cam_from_world"][i], *cache[c], options, rng)
+    path = Path(job["images_dir"]) / Path(truth.image_name[i]).with_suffix(".png")
+    write_image(path, image)
+    return path
+
+
+def _worker_init() -> None:
+    from colmap_rig.imageio import cv2
+
+    cv2.setNumThreads(1)
+
+
 def render_block(block: SimulatedBlock, surface: SceneSurface, images_dir: Path, *,
                  cameras: CameraTable | None = None, options: RenderOptions = RenderOptions(),
-                 progress: bool = True) -> list[Path]:
+                 progress: bool = True, workers: int | None = None) -> list[Path]:
     """Render every image of ``block`` (true poses, true ``cameras`` (or the block's)) to
-    ``images_dir/<image name with .png>``; returns the paths written."""
+    ``images_dir/<image name with .png>``; returns the paths written. ``workers``: forked processes
+    (default: the CPU count, at most 2; 1: in this process); the images do not depend on it."""
+    import multiprocessing
+    import os
+
     truth = block.truth
     cameras = truth.cameras if cameras is None else cameras
     cam_from_world = truth.cam_from_world()
     origin = np.asarray(truth.origin, dtype=float)
     cam_from_world = Rigid(cam_from_world.rotation, cam_from_world.translation
                            - np.einsum("nij,j->ni", cam_from_world.rotation, origin))
-    rng = np.random.default_rng(options.seed)
-    cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    paths = []
-    for i in tqdm(range(truth.num_images), desc="rendering", unit="image", disable=not progress):
-        c = int(truth.image_camera[i])
-        if c not in cache:
-            w, h = int(cameras.width[c]), int(cameras.height[c])
-            uv = pixel_grid(w, h)
-            rays = rays_in_cam(cameras, np.full(len(uv), c), uv).astype(np.float32)
-            r2 = np.sum(((uv - [w / 2, h / 2]) / np.hypot(w / 2, h / 2)) ** 2, axis=1)
-            cache[c] = (rays, (1.0 - options.vignetting * r2).astype(np.float32))
-        image = render_image(surface, cameras, c, cam_from_world[i], *cache[c], options, rng)
-        path = Path(images_dir) / Path(truth.image_name[i]).with_suffix(".png")
-        write_image(path, image)
-        paths.append(path)
+    _JOB.update(cameras=cameras, truth=truth, options=options, surface=surface, cam_from_world=cam_from_world,
+                images_dir=images_dir, rays={})
+    workers = min(2, os.cpu_count() or 1) if workers is None else workers
+    order = range(truth.num_images)
+    bar = tqdm(total=truth.num_images, desc="rendering", unit="image", disable=not progress)
+    try:
+        if workers > 1 and truth.num_images > 1 and "fork" in multiprocessing.get_all_start_methods():
+            _render_one(0)                           # compiles the ray caster once, before the fork
+            bar.update(1)
+            with multiprocessing.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
+                paths = [Path(images_dir) / Path(truth.image_name[0]).with_suffix(".png")]
+                for path in pool.imap(_render_one, order[1:], chunksize=2):
+                    paths.append(path)
+                    bar.update(1)
+        else:
+            paths = []
+            for i in order:
+                paths.append(_render_one(i))
+                bar.update(1)
+    finally:
+        bar.close()
+        _JOB.clear()
     return paths
 
 
