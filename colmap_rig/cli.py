@@ -189,7 +189,12 @@ def cmd_sfm(args: argparse.Namespace) -> int:
 
     sfm = SfmOptions(camera_model=args.camera_model, matcher=args.matcher, max_features=args.max_features,
                      use_rigs=not args.no_rigs, num_threads=args.threads, seed=args.seed)
-    mapping = tqdm(desc="mapping: registrations", unit="step", disable=args.quiet)
+    mapping = []                          # the bar, made when the mapper registers its first frame
+
+    def on_image() -> None:
+        if not mapping:
+            mapping.append(tqdm(desc="mapping: registrations", unit="step", disable=args.quiet))
+        mapping[0].update(1)
 
     def stage(name: str) -> None:
         log.info("stage: %s", name)
@@ -199,9 +204,10 @@ def cmd_sfm(args: argparse.Namespace) -> int:
         report = pipeline.sfm_images(args.images, args.out, _options(args), sfm, overwrite=args.overwrite,
                                      all_models=args.all_models, text=args.text, html=not args.no_html,
                                      compare_colmap=args.compare_colmap, progress=update, stage=stage,
-                                     on_image=lambda: mapping.update(1))
+                                     on_image=on_image)
     finally:
-        mapping.close()
+        for b in mapping:
+            b.close()
         bar.close()
     print(summary.sfm_summary(report))
     for entry in report["refined"]:

@@ -443,6 +443,7 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
 
     stage = stage or (lambda name: None)
     images = Path(images)
+    check_output_folder(out, overwrite=overwrite, inputs=[images])      # before any work
     if not images.is_dir():
         raise InputError(images, "not a folder of images")
     names = sfm_io.image_names(images)

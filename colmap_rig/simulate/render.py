@@ -159,11 +159,15 @@ def render_block(block: SimulatedBlock, surface: SceneSurface, images_dir: Path,
         if workers > 1 and truth.num_images > 1 and "fork" in multiprocessing.get_all_start_methods():
             _render_one(0)                           # compiles the ray caster once, before the fork
             bar.update(1)
-            with multiprocessing.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
+            pool = multiprocessing.get_context("fork").Pool(workers, initializer=_worker_init)
+            try:
                 paths = [Path(images_dir) / Path(truth.image_name[0]).with_suffix(".png")]
                 for path in pool.imap(_render_one, order[1:], chunksize=2):
                     paths.append(path)
                     bar.update(1)
+            finally:                                 # let the workers exit (terminating them makes
+                pool.close()                         # pycolmap's signal handler print a stack trace)
+                pool.join()
         else:
             paths = []
             for i in order:
