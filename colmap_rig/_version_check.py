@@ -8,7 +8,11 @@ from __future__ import annotations
 import zlib  # noqa: F401
 # (the same early zlib keeps cv2's PNG and TIFF writes safe when pycolmap was loaded first)
 import signal
+import sys
 import threading
+
+# True when this module, and so the zlib above, was loaded before pycolmap (colmap_rig.imageio reads it)
+ZLIB_BEFORE_PYCOLMAP = "pycolmap" not in sys.modules
 
 SUPPORTED = ((4, 2), (4, 3))  # [min, max)
 

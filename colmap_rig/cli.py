@@ -91,6 +91,8 @@ def _add_adjustment(p: argparse.ArgumentParser) -> None:
     g.add_argument("--retriangulate", action="store_true", default=None,
                    help="triangulate every point robustly from the model's poses first (stale points, or points "
                         "made with other intrinsics)")
+    g.add_argument("--variance-components", action="store_true", default=None,
+                   help="estimate the image σ per sensor from the data (Förstner) and re-adjust with it")
     c = p.add_argument_group("control and navigation (define the datum; the output is in the control frame)")
     c.add_argument("--control-points", type=Path, help="CSV point3D_id|name,x,y,z,sx,sy,sz (σ 0 fixed, empty free)")
     c.add_argument("--check-points", type=Path, help="CSV as --control-points, reported, not used")
@@ -99,6 +101,14 @@ def _add_adjustment(p: argparse.ArgumentParser) -> None:
     c.add_argument("--database", type=Path, help="COLMAP database whose pose priors are exposure priors")
     c.add_argument("--antenna-lever-arm", type=finite_float, nargs=3, metavar=("X", "Y", "Z"),
                    help="GNSS antenna in the rig frame, control units")
+
+
+def _add_image_residuals(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("residuals on the images (report.html)")
+    g.add_argument("--images", type=Path, help="image folder (paths as the image names): draw the residuals on "
+                                                "the worst images and on --show-images")
+    g.add_argument("--show-images", nargs="+", default=[], metavar="NAME", help="images to show besides the worst")
+    g.add_argument("--worst-images", type=int, default=6, metavar="N", help="how many worst images by RMS (default 6)")
 
 
 def _options(args: argparse.Namespace):
@@ -116,6 +126,7 @@ def _options(args: argparse.Namespace):
                       ("solver.max_iterations", "max_iterations"), ("solver.loss", "loss"),
                       ("solver.loss_scale_px", "loss_scale"), ("statistics.reject_outliers", "reject_outliers"),
                       ("statistics.outlier_tests", "outlier_tests"),
+                      ("statistics.variance_components", "variance_components"),
                       ("statistics.point_covariances", "point_covariances"), ("control_points", "control_points"),
                       ("check_points", "check_points"), ("marks", "marks"), ("exposure_priors", "exposure_priors"),
                       ("database", "database"), ("retriangulate", "retriangulate")):
@@ -160,6 +171,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from colmap_rig.simulate.forward_rig import simulate_forward_rig
     from colmap_rig.simulate.maltese import simulate_maltese
 
+    if args.images:
+        return _simulate_images(args)
+
     simulate_fn = {"maltese": simulate_maltese, "forward": simulate_forward_rig}[args.kind]
     block = simulate_fn(args.out, noise_px=args.noise_px, seed=args.seed, shared_camera=args.shared_camera,
                         overwrite=args.overwrite)
@@ -167,6 +181,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}: model/ ({obs.num_images} images, {len(obs.cameras)} cameras, "
           f"{len(obs.point_id)} points, {len(obs.obs_image)} image points, σ = {args.noise_px} px), "
           "rig_config.json, truth.json")
+    return 0
+
+
+def _simulate_images(args: argparse.Namespace) -> int:
+    from colmap_rig.simulate.render import RenderOptions, simulate_images
+
+    options = RenderOptions(noise_dn=args.image_noise, vignetting=args.vignetting, seed=args.seed)
+    truth = simulate_images(args.kind, args.out, num_exposures=args.exposures, width=args.width, height=args.height,
+                            num_heads=args.heads, distortion=args.distortion, num_markers=args.markers,
+                            marker_size_m=args.marker_size, gsd_m=args.gsd, options=options, seed=args.seed,
+                            overwrite=args.overwrite)
+    n_img = len(truth["cam_from_world"])
+    print(f"wrote {args.out}: images/ ({n_img} images, {len(truth['rig_from_world'])} exposures × "
+          f"{len(truth['sensor_from_rig'])} heads, {args.width}×{args.height}), rig_config.json, truth.json"
+          + (f" ({len(truth['markers'])} ArUco markers)" if truth["markers"] else ""))
     return 0
 
 
@@ -191,7 +220,8 @@ def cmd_refine(args: argparse.Namespace) -> int:
     try:
         outcome = pipeline.refine_model(args.input, args.output, _options(args), overwrite=args.overwrite,
                                         text=args.text, html=not args.no_html,
-                                        compare_colmap=args.compare_colmap, progress=update)
+                                        compare_colmap=args.compare_colmap, progress=update, images=args.images,
+                                        show_images=tuple(args.show_images), worst_images=args.worst_images)
     finally:
         bar.close()
     print(summary.refine_summary(outcome.report))
@@ -206,6 +236,47 @@ def cmd_refine(args: argparse.Namespace) -> int:
         log.error("the adjustment failed (%s): %s holds the best state found", outcome.solution.summary.message,
                   args.output)
         return EXIT_ADJUSTMENT_FAILED
+    return 0
+
+
+def cmd_sfm(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from colmap_rig import pipeline
+    from colmap_rig.io.sfm import SfmOptions
+    from colmap_rig.report import summary
+
+    sfm = SfmOptions(camera_model=args.camera_model, matcher=args.matcher, max_features=args.max_features,
+                     use_rigs=not args.no_rigs, num_threads=args.threads, seed=args.seed)
+    mapping = []                          # the bar, made when the mapper registers its first frame
+
+    def on_image() -> None:
+        if not mapping:
+            mapping.append(tqdm(desc="mapping: registrations", unit="step", disable=args.quiet))
+        mapping[0].update(1)
+
+    def stage(name: str) -> None:
+        log.info("stage: %s", name)
+
+    bar, update = _progress_bar()
+    try:
+        report = pipeline.sfm_images(args.images, args.out, _options(args), sfm, overwrite=args.overwrite,
+                                     all_models=args.all_models, text=args.text, html=not args.no_html,
+                                     compare_colmap=args.compare_colmap, progress=update, stage=stage,
+                                     on_image=on_image)
+    finally:
+        for b in mapping:
+            b.close()
+        bar.close()
+    print(summary.sfm_summary(report))
+    for entry in report["refined"]:
+        print()
+        print(summary.refine_summary(entry["report"]))
+        if args.compare_colmap:
+            print()
+            print(summary.compare_summary({"model": entry["report"]["input"], "mode": entry["report"]["mode"],
+                                           "counts": entry["report"]["counts"], **entry["report"]["compare_colmap"]}))
+    print(f"wrote {args.out} (database.db, sparse/, refined/, sfm.json)")
     return 0
 
 
@@ -224,8 +295,31 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from colmap_rig import pipeline
 
-    pipeline.regenerate_report(args.output_dir, args.out, overwrite=args.overwrite)
+    pipeline.regenerate_report(args.output_dir, args.out, overwrite=args.overwrite, images=args.images,
+                               show_images=tuple(args.show_images), worst_images=args.worst_images)
     print(f"wrote {args.out} (report.json, report.html)")
+    return 0
+
+
+def cmd_undistort(args: argparse.Namespace) -> int:
+    from colmap_rig.imagetools.undistort import undistort_workspace
+
+    doc = undistort_workspace(args.refined, args.images, args.out, scale=args.scale, interpolation=args.interpolation,
+                              jpeg_quality=args.jpeg_quality, workers=args.workers, overwrite=args.overwrite)
+    sizes = ", ".join(f"{c['key']}: {c['width']}x{c['height']}" for c in doc["cameras"][:8])
+    more = f" (+{len(doc['cameras']) - 8} more)" if len(doc["cameras"]) > 8 else ""
+    print(f"wrote {args.out}: images/ ({doc['images']} undistorted), sparse/ (PINHOLE: {sizes}{more}), stereo/")
+    return 0
+
+
+def cmd_marks_detect(args: argparse.Namespace) -> int:
+    from colmap_rig.imagetools.marks import detect_marks
+
+    doc = detect_marks(args.images, args.out, dict_name=args.dictionary, board=args.board, names=args.names,
+                       point=args.point, workers=args.workers)
+    shown = ", ".join(doc["points"][:12]) + (" ..." if len(doc["points"]) > 12 else "")
+    print(f"wrote {args.out}: {doc['marks']} marks of {len(doc['points'])} points ({shown}) in "
+          f"{doc['images_with_marks']} of {doc['images']} images")
     return 0
 
 
@@ -272,7 +366,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the 3×3 covariance of every point (faster)")
     p.add_argument("--compare-colmap", action="store_true",
                    help="also adjust with COLMAP's rig bundle adjustment and report both side by side")
+    _add_image_residuals(p)
     p.set_defaults(func=cmd_refine)
+
+    p = sub.add_parser("sfm", help="images → pycolmap SfM (with COLMAP's rig workflow) → colmap-rig's final adjustment")
+    p.add_argument("images", type=Path, help="image folder: one sub-folder per sensor (<sensor>/<frame>.png)")
+    p.add_argument("out", type=Path, help="new folder: database.db, sparse/<k>/, refined/, sfm.json")
+    s = p.add_argument_group("structure from motion (pycolmap)")
+    s.add_argument("--camera-model", default="SIMPLE_RADIAL", help="COLMAP camera model per sensor (default SIMPLE_RADIAL)")
+    s.add_argument("--matcher", choices=["exhaustive", "sequential", "spatial"], default="exhaustive")
+    s.add_argument("--max-features", type=int, default=8192, help="SIFT features per image at most (default 8192)")
+    s.add_argument("--no-rigs", action="store_true",
+                   help="SfM without COLMAP's rig configuration (colmap-rig still adjusts with the grouping)")
+    s.add_argument("--threads", type=int, default=2, help="pycolmap threads (default 2)")
+    s.add_argument("--seed", type=int, default=0, help="the mapper's random seed")
+    s.add_argument("--all-models", action="store_true", help="refine every model the mapper made, not only the largest")
+    _add_grouping(p)
+    _add_adjustment(p)
+    p.add_argument("--compare-colmap", action="store_true", help="also run COLMAP's rig BA on the same model")
+    p.add_argument("--text", action="store_true", help="write the refined model as text")
+    p.add_argument("--no-html", action="store_true", help="no report.html")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_sfm)
 
     p = sub.add_parser("compare", help="colmap-rig and COLMAP's rig bundle adjustment on the same input, side by side")
     p.add_argument("input", type=Path, help="COLMAP model folder")
@@ -285,7 +400,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("output_dir", type=Path, help="a colmap-rig refine output folder")
     p.add_argument("--out", type=Path, required=True, help="new folder for report.json and report.html")
     p.add_argument("--overwrite", action="store_true")
+    _add_image_residuals(p)
     p.set_defaults(func=cmd_report)
+
+    from colmap_rig.config import JPEG_QUALITY, MARK_POINTS, Interpolation, UndistortScale as Scale
+
+    p = sub.add_parser("undistort", help="pinhole images of the adjusted cameras + PINHOLE model: COLMAP's dense workspace")
+    p.add_argument("refined", type=Path, help="a colmap-rig refine output folder (cameras.yaml: the exact cameras)")
+    p.add_argument("images", type=Path, help="folder of the input images (paths as the image names)")
+    p.add_argument("out", type=Path, help="new workspace folder: images/, sparse/, stereo/")
+    p.add_argument("--scale", type=Scale, choices=list(Scale), default=Scale.MAX,
+                   help="max: every source pixel kept (blank borders, default); min: no blank pixel (cropped); "
+                        "1: the source size and focal length")
+    p.add_argument("--interpolation", type=Interpolation, choices=list(Interpolation), default=Interpolation.LINEAR)
+    p.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY,
+                   help=f"quality of the JPEGs written (default {JPEG_QUALITY})")
+    p.add_argument("--workers", type=int, default=2, help="threads remapping and writing images (default 2)")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_undistort)
+
+    p = sub.add_parser("marks", help="image marks of coded targets (ArUco markers, ChArUco boards)")
+    marks_sub = p.add_subparsers(dest="marks_command", required=True)
+    p = marks_sub.add_parser("detect", help="detect ArUco markers / ChArUco corners: the marks CSV of refine --marks")
+    p.add_argument("images", type=Path, help="image folder (names relative to it, as in the COLMAP model)")
+    p.add_argument("--dictionary", default="DICT_4X4_50", help="OpenCV ArUco dictionary (default DICT_4X4_50)")
+    p.add_argument("--board", type=Path, help="ChArUco board YAML (squares: [x, y], square_length, marker_length)")
+    p.add_argument("--names", type=Path, help="CSV id,point_name: marker (or board corner) id → point name; ids not "
+                                              "listed are ignored (default: the id is the name)")
+    p.add_argument("--point", choices=MARK_POINTS, default="centre", help="which point of a marker is marked (default centre)")
+    p.add_argument("--workers", type=int, default=2, help="threads over the images (default 2)")
+    p.add_argument("--out", type=Path, required=True, help="marks CSV to write (image_name,point_name,u,v,sigma_px)")
+    p.set_defaults(func=cmd_marks_detect)
 
     p = sub.add_parser("demo", help="simulate the Maltese-cross block, refine it and compare with the truth")
     p.add_argument("out", type=Path, nargs="?", default=Path("colmap-rig-demo"),
@@ -301,6 +446,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--shared-camera", action="store_true", help="one camera for all heads (as COLMAP's importer)")
     p.add_argument("--overwrite", action="store_true")
+    g = p.add_argument_group("rendered images (--images)")
+    g.add_argument("--images", action="store_true",
+                   help="render real images OUT/images/<sensor>/<frame>.png of a textured scene instead of a model")
+    g.add_argument("--exposures", type=int, default=25, help="number of exposures (default 25)")
+    g.add_argument("--width", type=int, default=1024)
+    g.add_argument("--height", type=int, default=768)
+    g.add_argument("--heads", type=int, default=5, choices=[4, 5, 6], help="forward rig: number of heads (default 5)")
+    g.add_argument("--distortion", type=float, default=0.0, metavar="K1",
+                   help="radial distortion k1 of the true cameras (RADIAL model, k2 = -k1/4; default 0: PINHOLE)")
+    g.add_argument("--markers", type=int, default=0, help="ArUco markers on the ground (default 0)")
+    g.add_argument("--marker-size", type=float, default=None, help="marker side in metres (default 40 GSD / 0.6 m)")
+    g.add_argument("--gsd", type=float, default=0.25, help="maltese: nadir ground sampling distance in metres")
+    g.add_argument("--image-noise", type=float, default=2.0, help="Gaussian noise σ in grey levels (default 2)")
+    g.add_argument("--vignetting", type=float, default=0.0, help="relative fall-off at the corners (default 0)")
     p.set_defaults(func=cmd_simulate)
     return parser
 

@@ -113,6 +113,28 @@ class SensorOptions:
                  " finite")
 
 
+class UndistortScale(enum.StrEnum):
+    """Size of the pinhole image: ``max`` every source pixel kept (blank borders), ``min`` only pixels
+    that have a source pixel (cropped), ``1`` the source's size and nominal focal length and principal point."""
+
+    MAX = "max"
+    MIN = "min"
+    ONE = "1"
+
+
+class Interpolation(enum.StrEnum):
+    """cv2.remap's kernel. ``linear`` (COLMAP's choice) measured closest to the true values on smooth images
+    (tests/test_undistort.py); OpenCV's cubic (a = −0.75) and Lanczos sharpen, at a larger error there."""
+
+    LINEAR = "linear"
+    CUBIC = "cubic"
+    LANCZOS = "lanczos"
+
+
+MARK_POINTS = ("centre", "corner0", "corner1", "corner2", "corner3")   # cv2's corner order: clockwise from top-left
+JPEG_QUALITY = 95      # default quality of the JPEGs written (undistorted images)
+
+
 class CameraModelKind(enum.StrEnum):
     """How a camera is modelled in the adjustment (docs/camera_models.md)."""
 
@@ -230,6 +252,7 @@ class StatisticsOptions:
     point_covariances: bool = False       # the 3×3 covariance of every point (report: precision summary)
     alpha: float = 0.001                  # significance of the test per image point
     reject_outliers: float | None = None  # remove image points whose statistic exceeds this, re-adjust
+    variance_components: bool = False     # estimate the image σ per sensor from the data, re-adjust with it
     max_rejection_rounds: int = 5
 
     def __post_init__(self) -> None:

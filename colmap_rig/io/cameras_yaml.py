@@ -18,3 +18,4 @@ def write_cameras_yaml(path: Path, entries: list[dict]) -> None:
 
     text = yaml.safe_dump({"cameras": entries}, sort_keys=False, default_flow_style=None, width=110)
     Path(path).write_text(_HEADER + text)
+

@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +32,12 @@ class FigureData:
     offset_centre: np.ndarray        # (N, 3)
     has_offsets: bool                # False: the input images' poses were not at hand
     cost_history: np.ndarray         # (K,)
+    # per image point and image, for the residuals drawn on the images (absent from older report_data.npz)
+    obs_image: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))   # (M,) image of each point
+    obs_statistic: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (M,) outlier test T, NaN untested
+    outlier_threshold: float = float("nan")                                  # T above it: flagged
+    image_name: tuple[str, ...] = ()                                         # (I,)
+    image_size: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))  # (I, 2) width, height
 
 
 def figure_data(outcome) -> FigureData:
@@ -39,6 +45,9 @@ def figure_data(outcome) -> FigureData:
     rs, problem = outcome.rig_scene, outcome.problem
     lay = rs.layout
     image_r, _ = problem.residuals(outcome.solution.state)
+    tests = getattr(outcome, "observation_tests", None)
+    statistic = np.full(len(problem.obs_image), np.nan) if tests is None else np.asarray(tests["statistic"])
+    threshold = (outcome.report.get("outliers") or {}).get("threshold", float("nan"))
     inp = outcome.input_scene
     if inp is not None:
         if inp.num_images != rs.num_images:
@@ -54,7 +63,10 @@ def figure_data(outcome) -> FigureData:
         obs_sensor=lay.image_sensor[problem.obs_image], obs_xy=problem.obs_xy,
         v_px=-image_r * problem.obs_sigma_px[:, None], scene_obs_image=rs.obs_image, scene_obs_point=rs.obs_point,
         num_points=len(rs.point_id), offset_sensor=sensor, offset_rotation_arcsec=rot, offset_centre=ctr,
-        has_offsets=inp is not None, cost_history=np.asarray(outcome.solution.summary.cost_history))
+        has_offsets=inp is not None, cost_history=np.asarray(outcome.solution.summary.cost_history),
+        obs_image=problem.obs_image, obs_statistic=statistic, outlier_threshold=float(threshold),
+        image_name=tuple(rs.image_name),
+        image_size=np.stack([rs.cameras.width, rs.cameras.height], axis=1)[rs.image_camera])
 
 
 def save_figure_data(path: Path, data: FigureData) -> None:
@@ -62,6 +74,7 @@ def save_figure_data(path: Path, data: FigureData) -> None:
     real 740k-observation ``refine`` for about half its size."""
     arrays = {f.name: np.asarray(getattr(data, f.name)) for f in fields(FigureData)}
     arrays["sensor_name"] = np.array(data.sensor_name, dtype=str)
+    arrays["image_name"] = np.array(data.image_name, dtype=str)
     np.savez(path, **arrays)
 
 
@@ -92,6 +105,16 @@ def _check_arrays(values: dict[str, np.ndarray]) -> str | None:
         if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
             return f"{name} holds non-finite values"
     sizes["num_points"] = int(values["num_points"])
+    # the optional arrays of the residuals drawn on the images: absent, empty, or sized like the rest
+    for name, shape, kinds in (("obs_image", ("M",), "iu"), ("obs_statistic", ("M",), "f"),
+                               ("image_size", ("I", 2), "iu")):
+        a = values.get(name)
+        if a is not None and a.size and (a.dtype.kind not in kinds or a.shape != tuple(
+                n if isinstance(n, int) else sizes[n] for n in shape)):
+            return f"{name} has shape {a.shape} ({a.dtype}), inconsistent with the other arrays"
+    a = values.get("obs_image")
+    if a is not None and a.size and (a.min() < 0 or a.max() >= sizes["I"]):
+        return f"obs_image holds indices outside 0..{sizes['I'] - 1}"
     for name, bound in _INDEXES.items():
         a = values[name]
         if a.size and (a.min() < 0 or a.max() >= sizes[bound]):
@@ -107,7 +130,8 @@ def load_figure_data(path: Path) -> FigureData:
         if not isinstance(loaded, np.lib.npyio.NpzFile):
             raise InputError(path, f"is a single numpy array, not the report data archive; {hint}")
         with loaded as z:
-            values = {f.name: z[f.name] for f in fields(FigureData)}
+            values = {f.name: z[f.name] for f in fields(FigureData)
+                      if f.name in z.files or (f.default is MISSING and f.default_factory is MISSING)}
     except InputError:
         raise
     except Exception as exc:   # numpy reading a damaged archive: BadZipFile, zlib.error, EOFError, TokenError, ...
@@ -117,6 +141,10 @@ def load_figure_data(path: Path) -> FigureData:
     if problem is not None:
         raise InputError(path, f"not the report data colmap-rig writes: {problem}; {hint}")
     values["sensor_name"] = tuple(str(x) for x in values["sensor_name"])
+    if "image_name" in values:
+        values["image_name"] = tuple(str(x) for x in values["image_name"])
+    if "outlier_threshold" in values:
+        values["outlier_threshold"] = float(values["outlier_threshold"])
     values["num_points"] = int(values["num_points"])
     values["has_offsets"] = bool(values["has_offsets"])
     return FigureData(**values)
