@@ -39,9 +39,10 @@ import colmap_rig  # noqa: F401  (cv2 before pycolmap)
 import numpy as np
 import pycolmap
 
-from colmap_rig.config import CameraOptions, Mode, RefineOptions
+from colmap_rig.config import Mode, RefineOptions
 from colmap_rig.io import sfm as sfm_io
 from colmap_rig.io.colmap_model import scene_from_reconstruction
+from colmap_rig.pipeline import _sfm_camera_options
 from colmap_rig.simulate.evaluate import errors_against_truth, image_figures
 from colmap_rig.simulate.render import simulate_images
 
@@ -111,8 +112,10 @@ def main() -> None:
         t = time.perf_counter()
         maps = sfm_io.incremental_mapping(database, images, out, sfm)
         models[key] = (max(maps.values(), key=lambda r: r.num_reg_images()), time.perf_counter() - t)
-    intr = 2                                            # SIMPLE_RADIAL: f and k refined
-    cams = (CameraOptions(camera_id="all", refine=("focal", "extra")),)
+        clock.times[f"mapping_{key}"] = models[key][1]
+    rec0 = models["rigs"][0]
+    cam0 = next(iter(rec0.cameras.values()))
+    intr = len(cam0.focal_length_idxs()) + len(cam0.extra_params_idxs())      # refined per camera (focal, extra)
     rows = [_row("pycolmap SfM without rigs", models["without"][1], models["without"][0], truth, rig=False, intrinsics=intr),
             _row("COLMAP's rig workflow", models["rigs"][1], models["rigs"][0], truth, rig=True, intrinsics=intr)]
     folders = sfm_io.folder_rig_config(names)
@@ -120,8 +123,8 @@ def main() -> None:
             ("colmap-rig constrained ← rig workflow", "rigs", Mode.CONSTRAINED, None),
             ("colmap-rig unconstrained ← SfM without rigs", "without", Mode.UNCONSTRAINED, folders))
     for name, key, mode, rig_config in runs:
-        options = RefineOptions(mode=mode, cameras=cams)
         rec = pycolmap.Reconstruction(models[key][0])
+        options = _sfm_camera_options(RefineOptions(mode=mode), rec)   # focal (+ extra), as colmap-rig sfm
         t = time.perf_counter()
         result = colmap_rig.refine(rec, rig_config=rig_config, options=options)
         rows.append(_row(name, time.perf_counter() - t, result.reconstruction, truth, rig=mode != Mode.UNCONSTRAINED,
