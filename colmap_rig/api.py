@@ -52,3 +52,25 @@ def refine(reconstruction, *, rig_config: str | Path | list | None = None, frame
     outcome = pipeline.refine_scene(scene, options, parsed_rig_config=parsed, progress=progress)
     return RefineResult(reconstruction=colmap_model.updated_reconstruction(reconstruction, scene, outcome.scene),
                         summary=outcome.solution.summary, report=outcome.report, outcome=outcome)
+
+
+def sfm(images: str | Path, out: str | Path, *, rig_config: str | Path | None = None, ref_sensor: str | None = None,
+        sfm_options=None, options: RefineOptions = RefineOptions(), all_models: bool = False,
+        overwrite: bool = False, html: bool = True, progress=None) -> dict:
+    """Images → pycolmap SfM (COLMAP's rig workflow) → colmap-rig's final adjustment, as ``colmap-rig sfm``.
+
+    ``images``: one folder per sensor (``<sensor>/<frame>``); ``rig_config``: COLMAP's rig config
+    (default: one rig whose sensors are the folders, reference ``ref_sensor`` or the first);
+    ``sfm_options``: :class:`colmap_rig.io.sfm.SfmOptions`. Writes ``out`` (database.db, sparse/,
+    refined/, sfm.json) and returns the sfm report (its ``refined`` entries hold the adjustment reports).
+    """
+    from colmap_rig.io.sfm import SfmOptions
+
+    grouping = options.grouping
+    if rig_config is not None:
+        grouping = dataclasses.replace(grouping, rig_config=Path(rig_config))
+    if ref_sensor is not None:
+        grouping = dataclasses.replace(grouping, ref_sensor=ref_sensor)
+    return pipeline.sfm_images(Path(images), Path(out), dataclasses.replace(options, grouping=grouping),
+                               sfm_options or SfmOptions(), overwrite=overwrite, all_models=all_models, html=html,
+                               progress=progress)

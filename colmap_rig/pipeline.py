@@ -417,7 +417,7 @@ def compare_model(model: Path, options: RefineOptions) -> dict:
 # ---------------------------------------------------------------- images → SfM → refined rig model
 
 
-def _sfm_camera_options(options: RefineOptions, reconstruction) -> RefineOptions:
+def sfm_camera_options(options: RefineOptions, reconstruction) -> RefineOptions:
     """The mapper estimated the intrinsics: refine focal length and extra parameters by default, as
     COLMAP's own final BA does (a ``cameras`` section given in the config is used as it says)."""
     if options.cameras:
@@ -506,7 +506,7 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
             stage(f"adjustment of model {k}")
             rec = models[k]
             scene = colmap_model.scene_from_reconstruction(rec)
-            model_options = _sfm_camera_options(options, rec)
+            model_options = sfm_camera_options(options, rec)
             t0 = time.perf_counter()
             outcome = refine_scene(scene, model_options, source=sparse / str(k), progress=progress)
             clock.times[f"adjustment_{k}"] = time.perf_counter() - t0

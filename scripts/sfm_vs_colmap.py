@@ -42,7 +42,7 @@ import pycolmap
 from colmap_rig.config import Mode, RefineOptions
 from colmap_rig.io import sfm as sfm_io
 from colmap_rig.io.colmap_model import scene_from_reconstruction
-from colmap_rig.pipeline import _sfm_camera_options
+from colmap_rig.pipeline import sfm_camera_options
 from colmap_rig.simulate.evaluate import errors_against_truth, image_figures
 from colmap_rig.simulate.render import simulate_images
 
@@ -124,7 +124,7 @@ def main() -> None:
             ("colmap-rig unconstrained ← SfM without rigs", "without", Mode.UNCONSTRAINED, folders))
     for name, key, mode, rig_config in runs:
         rec = pycolmap.Reconstruction(models[key][0])
-        options = _sfm_camera_options(RefineOptions(mode=mode), rec)   # focal (+ extra), as colmap-rig sfm
+        options = sfm_camera_options(RefineOptions(mode=mode), rec)   # focal (+ extra), as colmap-rig sfm
         t = time.perf_counter()
         result = colmap_rig.refine(rec, rig_config=rig_config, options=options)
         rows.append(_row(name, time.perf_counter() - t, result.reconstruction, truth, rig=mode != Mode.UNCONSTRAINED,

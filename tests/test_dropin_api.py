@@ -83,3 +83,10 @@ def test_sfm_refuses_a_flat_image_folder_and_an_existing_output_at_once(tmp_path
     t0 = time.perf_counter()
     assert main(["sfm", str(tmp_path / "flat"), str(tmp_path / "o2")]) == 2
     assert "output folder exists" in capsys.readouterr().err and time.perf_counter() - t0 < 60
+
+
+def test_python_sfm_refuses_an_existing_output_before_any_work(tmp_path):
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "x").write_text("x")
+    with pytest.raises(InputError, match="output folder exists"):
+        colmap_rig.sfm(tmp_path / "images", tmp_path / "out")
