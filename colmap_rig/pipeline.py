@@ -417,14 +417,17 @@ def compare_model(model: Path, options: RefineOptions) -> dict:
 # ---------------------------------------------------------------- images → SfM → refined rig model
 
 
-def sfm_camera_options(options: RefineOptions, reconstruction) -> RefineOptions:
-    """The mapper estimated the intrinsics: refine focal length and extra parameters by default, as
-    COLMAP's own final BA does (a ``cameras`` section given in the config is used as it says)."""
+def sfm_camera_options(options: RefineOptions, cameras) -> RefineOptions:
+    """The mapper estimated the intrinsics of ``cameras`` (a CameraTable): refine focal length and extra
+    parameters by default, as COLMAP's own final BA does (a ``cameras`` section given in the config
+    is used as it says)."""
     if options.cameras:
         return options
+    from colmap_rig.camera.models import get_model
     from colmap_rig.config import CameraOptions
 
-    extra = any(cam.extra_params_idxs() for cam in reconstruction.cameras.values())
+    basic = {"f", "fx", "fy", "cx", "cy"}
+    extra = any(set(get_model(m).param_names) - basic for m in cameras.model)
     return dataclasses.replace(options, cameras=(CameraOptions(camera_id="all",
                                                                refine=("focal", "extra") if extra else ("focal",)),))
 
@@ -437,8 +440,6 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
     (pycolmap's models), OUT/refined/ (the largest model refined; ``all_models``: OUT/refined/<k>/ for
     each) and OUT/sfm.json; returns that report. ``stage(name)`` is called as each stage starts,
     ``on_image()`` after each image the mapper registers, ``progress`` per LM iteration."""
-    import pycolmap
-
     from colmap_rig.io import sfm as sfm_io
 
     stage = stage or (lambda name: None)
@@ -450,7 +451,7 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
     grouping = options.grouping
     if grouping.rig_config is not None:
         rig_config.read_rig_config(grouping.rig_config)             # our strict check: one clear line
-        configs = pycolmap.read_rig_config(str(grouping.rig_config))
+        configs = sfm_io.read_rig_configs(grouping.rig_config)
     else:
         configs = sfm_io.folder_rig_config(names, grouping.ref_sensor)
     clock = sfm_io.Stopwatch()
@@ -506,7 +507,7 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
             stage(f"adjustment of model {k}")
             rec = models[k]
             scene = colmap_model.scene_from_reconstruction(rec)
-            model_options = sfm_camera_options(options, rec)
+            model_options = sfm_camera_options(options, scene.cameras)
             t0 = time.perf_counter()
             outcome = refine_scene(scene, model_options, source=sparse / str(k), progress=progress)
             clock.times[f"adjustment_{k}"] = time.perf_counter() - t0

@@ -34,7 +34,8 @@ def main() -> None:
     rec = pycolmap.Reconstruction(str(args.model))
     rows = {}
     for label, vc in (("a-priori σ", False), ("variance components", True)):
-        options = sfm_camera_options(RefineOptions(statistics=StatisticsOptions(variance_components=vc)), rec)
+        options = sfm_camera_options(RefineOptions(statistics=StatisticsOptions(variance_components=vc)),
+                                     scene_from_reconstruction(rec).cameras)
         result = colmap_rig.refine(pycolmap.Reconstruction(rec), options=options)
         err = {e["sensor"]: e for e in errors_against_truth(scene_from_reconstruction(result.reconstruction),
                                                             truth)["sensors"]}

@@ -124,7 +124,7 @@ def main() -> None:
             ("colmap-rig unconstrained ← SfM without rigs", "without", Mode.UNCONSTRAINED, folders))
     for name, key, mode, rig_config in runs:
         rec = pycolmap.Reconstruction(models[key][0])
-        options = sfm_camera_options(RefineOptions(mode=mode), rec)   # focal (+ extra), as colmap-rig sfm
+        options = sfm_camera_options(RefineOptions(mode=mode), scene_from_reconstruction(rec).cameras)   # focal (+ extra), as colmap-rig sfm
         t = time.perf_counter()
         result = colmap_rig.refine(rec, rig_config=rig_config, options=options)
         rows.append(_row(name, time.perf_counter() - t, result.reconstruction, truth, rig=mode != Mode.UNCONSTRAINED,

@@ -77,6 +77,11 @@ def folder_rig_config(names: list[str], ref_sensor: str | None = None) -> list:
     return [config]
 
 
+def read_rig_configs(path: Path) -> list:
+    """COLMAP's rig config file as pycolmap's RigConfig objects (what ``apply_rig_config`` takes)."""
+    return pycolmap.read_rig_config(str(path))
+
+
 def has_all_poses(configs: list) -> bool:
     """Every non-reference sensor of every rig has a ``cam_from_rig``."""
     return all(cam.ref_sensor or cam.cam_from_rig is not None for config in configs for cam in config.cameras)
