@@ -137,12 +137,13 @@ def _worker_init() -> None:
 
 def render_block(block: SimulatedBlock, surface: SceneSurface, images_dir: Path, *,
                  cameras: CameraTable | None = None, options: RenderOptions = RenderOptions(),
-                 progress: bool = True, workers: int | None = None) -> list[Path]:
+                 progress: bool = True, workers: int = 1) -> list[Path]:
     """Render every image of ``block`` (true poses, true ``cameras`` (or the block's)) to
-    ``images_dir/<image name with .png>``; returns the paths written. ``workers``: forked processes
-    (default: the CPU count, at most 2; 1: in this process); the images do not depend on it."""
+    ``images_dir/<image name with .png>``; returns the paths written. ``workers`` > 1: forked processes
+    (the images do not depend on it). Forking is only safe from a process whose thread pools (cv2,
+    OpenMP) are still idle — a fresh CLI run —: forked from a long-lived process (a test session) the
+    workers hung, so the default is 1 (in this process)."""
     import multiprocessing
-    import os
 
     truth = block.truth
     cameras = truth.cameras if cameras is None else cameras
@@ -152,7 +153,6 @@ def render_block(block: SimulatedBlock, surface: SceneSurface, images_dir: Path,
                            - np.einsum("nij,j->ni", cam_from_world.rotation, origin))
     _JOB.update(cameras=cameras, truth=truth, options=options, surface=surface, cam_from_world=cam_from_world,
                 images_dir=images_dir, rays={})
-    workers = min(2, os.cpu_count() or 1) if workers is None else workers
     order = range(truth.num_images)
     bar = tqdm(total=truth.num_images, desc="rendering", unit="image", disable=not progress)
     try:
@@ -260,7 +260,7 @@ def rendered_block(kind: str, *, num_exposures: int = 25, width: int = 1024, hei
 def simulate_images(kind: str, out_dir: Path, *, num_exposures: int = 25, width: int = 1024, height: int = 768,
                     num_heads: int = 5, distortion: float = 0.0, num_markers: int = 0,
                     marker_size_m: float | None = None, gsd_m: float = 0.25, options: RenderOptions = RenderOptions(),
-                    seed: int = 0, overwrite: bool = False, progress: bool = True) -> dict:
+                    seed: int = 0, overwrite: bool = False, progress: bool = True, workers: int = 1) -> dict:
     """Render a block to ``out_dir``: images/<sensor>/<frame>.png, rig_config.json (COLMAP's format:
     the true cameras, the initial relative orientations as the other simulators write them) and
     truth.json (true poses, cameras, the surface and the markers' 3-D corners). Returns the truth."""
@@ -282,7 +282,8 @@ def simulate_images(kind: str, out_dir: Path, *, num_exposures: int = 25, width:
     truth["render"] = dict(vars(options), kind=kind, num_exposures=num_exposures, width=width, height=height,
                            distortion=distortion, gsd_m=gsd_m)
     with output_folder(Path(out_dir), overwrite=overwrite) as tmp:
-        render_block(block, surface, tmp / "images", cameras=cameras, options=options, progress=progress)
+        render_block(block, surface, tmp / "images", cameras=cameras, options=options, progress=progress,
+                     workers=workers)
         write_rig_config(tmp / "rig_config.json", block.layout_truth, cameras, block.sensor_from_rig_initial,
                          with_poses=True)
         write_json(tmp / "truth.json", truth, indent=1)
