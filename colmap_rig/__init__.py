@@ -11,13 +11,13 @@ import importlib
 __version__ = "0.1.0"
 
 _PUBLIC = {
-    "RefineResult": "colmap_rig.api", "refine": "colmap_rig.api",
+    "RefineResult": "colmap_rig.api", "refine": "colmap_rig.api", "sfm": "colmap_rig.api",
     "RefineOptions": "colmap_rig.config", "load_options": "colmap_rig.config",
     "read_model": "colmap_rig.io.colmap_model", "write_model": "colmap_rig.io.colmap_model",
     "PYCOLMAP_VERSION": "colmap_rig.io",
 }
 
-__all__ = ["RefineOptions", "RefineResult", "__version__", "load_options", "read_model", "refine", "write_model"]
+__all__ = ["RefineOptions", "RefineResult", "__version__", "load_options", "read_model", "refine", "sfm", "write_model"]
 
 
 def __getattr__(name: str):
