@@ -133,7 +133,7 @@ def _simulate_images(args: argparse.Namespace) -> int:
     truth = simulate_images(args.kind, args.out, num_exposures=args.exposures, width=args.width, height=args.height,
                             num_heads=args.heads, distortion=args.distortion, num_markers=args.markers,
                             marker_size_m=args.marker_size, gsd_m=args.gsd, options=options, seed=args.seed,
-                            overwrite=args.overwrite, workers=args.workers)
+                            overwrite=args.overwrite)
     n_img = len(truth["cam_from_world"])
     print(f"wrote {args.out}: images/ ({n_img} images, {len(truth['rig_from_world'])} exposures × "
           f"{len(truth['sensor_from_rig'])} heads, {args.width}×{args.height}), rig_config.json, truth.json"
@@ -346,7 +346,6 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--gsd", type=float, default=0.25, help="maltese: nadir ground sampling distance in metres")
     g.add_argument("--image-noise", type=float, default=2.0, help="Gaussian noise σ in grey levels (default 2)")
     g.add_argument("--vignetting", type=float, default=0.0, help="relative fall-off at the corners (default 0)")
-    g.add_argument("--workers", type=int, default=2, help="rendering processes, forked (default 2; 1: none)")
     p.set_defaults(func=cmd_simulate)
     return parser
 

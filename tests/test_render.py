@@ -65,7 +65,7 @@ def test_ray_hits_lie_on_the_surface():
 def test_cli_simulate_images_writes_images_truth_and_colmap_rig_config(tmp_path, capsys):
     out = tmp_path / "street"
     assert main(["simulate", "forward", str(out), "--images", "--exposures", "2", "--heads", "4",
-                 "--width", "160", "--height", "120", "--distortion", "-0.03", "--markers", "1", "--workers", "1"]) == 0
+                 "--width", "160", "--height", "120", "--distortion", "-0.03", "--markers", "1"]) == 0
     assert "8 images, 2 exposures × 4 heads" in capsys.readouterr().out
     names = sorted(p.relative_to(out / "images").as_posix() for p in (out / "images").rglob("*.png"))
     assert names == sorted(f"{h}/{f:04d}.png" for h in ("front", "left", "right", "back") for f in (1, 2))

@@ -108,7 +108,7 @@ def render_image(surface: SceneSurface, cameras: CameraTable, camera: int, cam_f
     return np.clip(np.rint(value), 0, 255).astype(np.uint8).reshape(height, width)
 
 
-_JOB: dict = {}     # what the forked render workers read (the parent's textures, shared copy-on-write)
+_JOB: dict = {}     # the block being rendered: cameras, poses, surface, the rays per camera
 
 
 def _render_one(i: int) -> Path:
@@ -122,29 +122,19 @@ def _render_one(i: int) -> Path:
         rays = rays_in_cam(cameras, np.full(len(uv), c), uv).astype(np.float32)
         r2 = np.sum(((uv - [w / 2, h / 2]) / np.hypot(w / 2, h / 2)) ** 2, axis=1)
         cache[c] = (rays, (1.0 - options.vignetting * r2).astype(np.float32))
-    rng = np.random.default_rng([options.seed, i])                 # per image: any worker split, same noise
+    rng = np.random.default_rng([options.seed, i])                 # per image: any subset renders alike
     image = render_image(job["surface"], cameras, c, job["cam_from_world"][i], *cache[c], options, rng)
     path = Path(job["images_dir"]) / Path(truth.image_name[i]).with_suffix(".png")
     write_image(path, image)
     return path
 
 
-def _worker_init() -> None:
-    from colmap_rig.imageio import cv2
-
-    cv2.setNumThreads(1)
-
-
 def render_block(block: SimulatedBlock, surface: SceneSurface, images_dir: Path, *,
                  cameras: CameraTable | None = None, options: RenderOptions = RenderOptions(),
-                 progress: bool = True, workers: int = 1) -> list[Path]:
+                 progress: bool = True) -> list[Path]:
     """Render every image of ``block`` (true poses, true ``cameras`` (or the block's)) to
-    ``images_dir/<image name with .png>``; returns the paths written. ``workers`` > 1: forked processes
-    (the images do not depend on it). Forking is only safe from a process whose thread pools (cv2,
-    OpenMP) are still idle — a fresh CLI run —: forked from a long-lived process (a test session) the
-    workers hung, so the default is 1 (in this process)."""
-    import multiprocessing
-
+    ``images_dir/<image name with .png>``; returns the paths written. (Forked workers were tried:
+    forked after pycolmap/cv2/numba had started their thread pools they hung.)"""
     truth = block.truth
     cameras = truth.cameras if cameras is None else cameras
     cam_from_world = truth.cam_from_world()
@@ -153,30 +143,11 @@ def render_block(block: SimulatedBlock, surface: SceneSurface, images_dir: Path,
                            - np.einsum("nij,j->ni", cam_from_world.rotation, origin))
     _JOB.update(cameras=cameras, truth=truth, options=options, surface=surface, cam_from_world=cam_from_world,
                 images_dir=images_dir, rays={})
-    order = range(truth.num_images)
-    bar = tqdm(total=truth.num_images, desc="rendering", unit="image", disable=not progress)
     try:
-        if workers > 1 and truth.num_images > 1 and "fork" in multiprocessing.get_all_start_methods():
-            _render_one(0)                           # compiles the ray caster once, before the fork
-            bar.update(1)
-            pool = multiprocessing.get_context("fork").Pool(workers, initializer=_worker_init)
-            try:
-                paths = [Path(images_dir) / Path(truth.image_name[0]).with_suffix(".png")]
-                for path in pool.imap(_render_one, order[1:], chunksize=2):
-                    paths.append(path)
-                    bar.update(1)
-            finally:                                 # let the workers exit (terminating them makes
-                pool.close()                         # pycolmap's signal handler print a stack trace)
-                pool.join()
-        else:
-            paths = []
-            for i in order:
-                paths.append(_render_one(i))
-                bar.update(1)
+        return [_render_one(i) for i in tqdm(range(truth.num_images), desc="rendering", unit="image",
+                                             disable=not progress)]
     finally:
-        bar.close()
         _JOB.clear()
-    return paths
 
 
 # ---------------------------------------------------------------- blocks with images
@@ -260,7 +231,7 @@ def rendered_block(kind: str, *, num_exposures: int = 25, width: int = 1024, hei
 def simulate_images(kind: str, out_dir: Path, *, num_exposures: int = 25, width: int = 1024, height: int = 768,
                     num_heads: int = 5, distortion: float = 0.0, num_markers: int = 0,
                     marker_size_m: float | None = None, gsd_m: float = 0.25, options: RenderOptions = RenderOptions(),
-                    seed: int = 0, overwrite: bool = False, progress: bool = True, workers: int = 1) -> dict:
+                    seed: int = 0, overwrite: bool = False, progress: bool = True) -> dict:
     """Render a block to ``out_dir``: images/<sensor>/<frame>.png, rig_config.json (COLMAP's format:
     the true cameras, the initial relative orientations as the other simulators write them) and
     truth.json (true poses, cameras, the surface and the markers' 3-D corners). Returns the truth."""
@@ -282,8 +253,7 @@ def simulate_images(kind: str, out_dir: Path, *, num_exposures: int = 25, width:
     truth["render"] = dict(vars(options), kind=kind, num_exposures=num_exposures, width=width, height=height,
                            distortion=distortion, gsd_m=gsd_m)
     with output_folder(Path(out_dir), overwrite=overwrite) as tmp:
-        render_block(block, surface, tmp / "images", cameras=cameras, options=options, progress=progress,
-                     workers=workers)
+        render_block(block, surface, tmp / "images", cameras=cameras, options=options, progress=progress)
         write_rig_config(tmp / "rig_config.json", block.layout_truth, cameras, block.sensor_from_rig_initial,
                          with_poses=True)
         write_json(tmp / "truth.json", truth, indent=1)
