@@ -8,6 +8,7 @@
  */
 
 #include <stdint.h>
+#include <math.h>
 #include <stdlib.h>
 
 typedef int64_t i64;
@@ -319,5 +320,77 @@ void min_cosine(const double *rays, const i64 *starts, const i64 *counts, i64 nu
                     best = c;
             }
         out[p] = best;
+    }
+}
+
+/* ---- ray casting of the renderer (simulate/raycast.py) ---------------------------------------- */
+
+static void bilinear3(const float *grid, i64 h, i64 w, double gx, double gy, double out[3])
+{
+    gx = gx < 0.0 ? 0.0 : (gx > w - 1.000001 ? w - 1.000001 : gx);
+    gy = gy < 0.0 ? 0.0 : (gy > h - 1.000001 ? h - 1.000001 : gy);
+    const i64 i = (i64)gy, j = (i64)gx;
+    const double fy = gy - i, fx = gx - j;
+    const double w00 = (1 - fy) * (1 - fx), w01 = (1 - fy) * fx, w10 = fy * (1 - fx), w11 = fy * fx;
+    const float *a = grid + 3 * (i * w + j), *b = grid + 3 * ((i + 1) * w + j);
+    for (int c = 0; c < 3; ++c)
+        out[c] = w00 * a[c] + w01 * a[3 + c] + w10 * b[c] + w11 * b[3 + c];
+}
+
+void cast_terrain(const double *origin, const float *direction, i64 n, const float *field, i64 h, i64 w,
+                  const double *lo, const double *step_base, int iterations, float *t, int threads)
+{
+    const double step = step_base[0], base = step_base[1];
+    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+    for (i64 k = 0; k < n; ++k) {
+        const double dx = direction[3 * k], dy = direction[3 * k + 1], dz = direction[3 * k + 2];
+        t[k] = (float)INFINITY;
+        if (dz >= -1e-9)
+            continue;
+        double tt = (base - origin[2]) / dz, z[3];
+        for (int it = 0; it < iterations; ++it) {
+            bilinear3(field, h, w, (origin[0] + tt * dx - lo[0]) / step, (origin[1] + tt * dy - lo[1]) / step, z);
+            tt -= (origin[2] + tt * dz - z[0]) / (dz - z[1] * dx - z[2] * dy);
+        }
+        if (tt > 0)
+            t[k] = (float)tt;
+    }
+}
+
+void cast_boxes(const double *origin, const float *direction, i64 width, const double *box_lo, const double *box_hi,
+                const i64 *box_ids, const i64 *rect, i64 num_boxes, float *t, i64 *box, i64 *axis)
+{
+    for (i64 q = 0; q < num_boxes; ++q) {
+        const i64 b = box_ids[q];
+        for (i64 r = rect[4 * q + 2]; r < rect[4 * q + 3]; ++r)
+            for (i64 c = rect[4 * q]; c < rect[4 * q + 1]; ++c) {
+                const i64 k = r * width + c;
+                double t_near = -INFINITY, t_far = INFINITY;
+                i64 ax = 0;
+                for (int a = 0; a < 3; ++a) {
+                    const double d = direction[3 * k + a];
+                    const double l = box_lo[3 * b + a] - origin[a], u = box_hi[3 * b + a] - origin[a];
+                    if (d == 0.0) {
+                        if (l > 0.0 || u < 0.0)
+                            t_near = INFINITY;
+                        continue;
+                    }
+                    double t0 = l / d, t1 = u / d;
+                    if (t0 > t1) {
+                        const double s = t0; t0 = t1; t1 = s;
+                    }
+                    if (t0 > t_near) {
+                        t_near = t0;
+                        ax = a;
+                    }
+                    if (t1 < t_far)
+                        t_far = t1;
+                }
+                if (t_near <= t_far && t_near > 0.0 && t_near < t[k]) {
+                    t[k] = (float)t_near;
+                    box[k] = b;
+                    axis[k] = ax;
+                }
+            }
     }
 }

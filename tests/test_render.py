@@ -74,3 +74,41 @@ def test_cli_simulate_images_writes_images_truth_and_colmap_rig_config(tmp_path,
     truth = json.loads((out / "truth.json").read_text())
     assert truth["cameras"]["front/"]["model"] == "RADIAL" and len(truth["markers"]) == 1
     assert main(["simulate", "forward", str(out), "--images", "--exposures", "2"]) == 2     # exists: refused
+
+
+def test_compiled_box_slab_test_matches_a_numpy_reference():
+    """cast_boxes (C) against the slab test written out in numpy, over random rays and boxes."""
+    from colmap_rig.simulate.raycast import cast_boxes
+
+    rng = np.random.default_rng(3)
+    width, rows = 40, 30
+    direction = rng.normal(size=(width * rows, 3)).astype(np.float32)
+    direction[::7, 0] = 0.0                                  # rays parallel to a slab
+    origin = np.array([0.5, -0.2, 0.1])
+    lo = rng.uniform(-6, 2, size=(5, 3))
+    hi = lo + rng.uniform(0.5, 4, size=(5, 3))
+    rect = np.array([[0, width, 0, rows], [3, 20, 5, 25], [10, 40, 0, 12], [0, 15, 10, 30], [5, 35, 2, 28]])
+    t = np.full(len(direction), np.inf, np.float32)
+    box = np.full(len(direction), -1, np.int64)
+    axis = np.full(len(direction), 2, np.int64)
+    cast_boxes(origin, direction, width, lo, hi, np.arange(5), rect, t, box, axis)
+
+    d = direction.astype(np.float64)
+    t_ref = np.full(len(d), np.inf)
+    box_ref = np.full(len(d), -1)
+    for b, (c0, c1, r0, r1) in enumerate(rect):
+        k = (np.arange(r0, r1)[:, None] * width + np.arange(c0, c1)[None, :]).ravel()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0 = (lo[b] - origin) / d[k]
+            t1 = (hi[b] - origin) / d[k]
+        parallel = d[k] == 0
+        outside = parallel & (((lo[b] - origin) > 0) | ((hi[b] - origin) < 0))
+        near = np.where(parallel, -np.inf, np.minimum(t0, t1)).max(axis=1)
+        far = np.where(parallel, np.inf, np.maximum(t0, t1)).min(axis=1)
+        near[outside.any(axis=1)] = np.inf
+        hit = (near <= far) & (near > 0) & (near < t_ref[k].astype(np.float32))
+        t_ref[k[hit]] = near[hit]
+        box_ref[k[hit]] = b
+    assert np.array_equal(box, box_ref)
+    assert np.allclose(t[box >= 0], t_ref[box >= 0], rtol=1e-6)
+    assert (box >= 0).sum() > 50

@@ -107,11 +107,14 @@ def _check_arrays(values: dict[str, np.ndarray]) -> str | None:
     sizes["num_points"] = int(values["num_points"])
     # the optional arrays of the residuals drawn on the images: absent, empty, or sized like the rest
     for name, shape, kinds in (("obs_image", ("M",), "iu"), ("obs_statistic", ("M",), "f"),
-                               ("image_size", ("I", 2), "iu")):
+                               ("image_size", ("I", 2), "iu"), ("image_name", ("I",), "U")):
         a = values.get(name)
         if a is not None and a.size and (a.dtype.kind not in kinds or a.shape != tuple(
                 n if isinstance(n, int) else sizes[n] for n in shape)):
             return f"{name} has shape {a.shape} ({a.dtype}), inconsistent with the other arrays"
+    a = values.get("outlier_threshold")
+    if a is not None and (a.shape != () or a.dtype.kind not in "iuf"):
+        return f"outlier_threshold is a {a.ndim}-d {a.dtype} array, not a number"
     a = values.get("obs_image")
     if a is not None and a.size and (a.min() < 0 or a.max() >= sizes["I"]):
         return f"obs_image holds indices outside 0..{sizes['I'] - 1}"

@@ -134,7 +134,7 @@ def render_block(block: SimulatedBlock, surface: SceneSurface, images_dir: Path,
                  progress: bool = True) -> list[Path]:
     """Render every image of ``block`` (true poses, true ``cameras`` (or the block's)) to
     ``images_dir/<image name with .png>``; returns the paths written. (Forked workers were tried:
-    forked after pycolmap/cv2/numba had started their thread pools they hung.)"""
+    forked after pycolmap/cv2/OpenMP had started their thread pools they hung.)"""
     truth = block.truth
     cameras = truth.cameras if cameras is None else cameras
     cam_from_world = truth.cam_from_world()
