@@ -15,7 +15,7 @@ import threading
 from pathlib import Path
 
 from colmap_rig import __version__
-from colmap_rig.errors import ColmapRigError
+from colmap_rig.errors import AdjustmentError, ColmapRigError
 
 log = logging.getLogger(__name__)
 
@@ -508,6 +508,8 @@ def _one_line(exc: BaseException) -> tuple[int, str]:
         return 128 + signal.SIGINT, f"interrupted (SIGINT): {unchanged}"
     if isinstance(exc, Terminated):
         return 128 + signal.SIGTERM, f"terminated (SIGTERM): {unchanged}"
+    if isinstance(exc, AdjustmentError):
+        return EXIT_ADJUSTMENT_FAILED, f"adjustment failed: {exc}"
     if isinstance(exc, ColmapRigError):
         return EXIT_BAD_INPUT, f"error: {exc}"
     if isinstance(exc, OSError):     # a file the command reads or writes: the OS said no

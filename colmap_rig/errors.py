@@ -16,3 +16,7 @@ class InputError(ColmapRigError):
         self.path = None if path is None else Path(path)
         self.problem = problem
         super().__init__(problem if path is None else f"{path}: {problem}")
+
+
+class AdjustmentError(ColmapRigError):
+    """The adjustment ended where no model can be written (e.g. a degenerate calibration): exit 3."""

@@ -17,7 +17,7 @@ import numpy as np
 
 from colmap_rig.config import Mode, RefineOptions
 from colmap_rig.convergence import converge, false_alarms, inconsistent_rays, input_rows, subset_observations
-from colmap_rig.errors import InputError
+from colmap_rig.errors import AdjustmentError, InputError
 from colmap_rig.geometry.averaging import AveragingResult, average_rig
 from colmap_rig.georeference import control_report, georeference
 from colmap_rig.io import colmap_model, rig_config
@@ -94,17 +94,22 @@ def group_scene(scene: Scene, options: RefineOptions, *, source: Path | None = N
         warning = (f"no rigs: the model has none and no grouping was given (--rig-config, --frame-pattern or "
                    f"--frame-map), so the {options.mode} adjustment runs on {lay.num_frames} one-image exposures "
                    "and equals an unconstrained one")
-        log.warning(warning)
-        report["warnings"] = [warning]
+        report["warnings"] = [warning]      # logged once by the caller (refinement rounds group again)
     log.info("grouped %d images into %d rigs, %d sensors, %d exposures",
              scene.num_images, len(grouping.layout.rig_id), grouping.layout.num_sensors, grouping.layout.num_frames)
     return GroupedScene(scene=grouped, grouping=grouping, averaging=averaging, report=report)
+
+
+def _log_warnings(report: dict) -> None:
+    for warning in report.get("warnings", []):
+        log.warning(warning)
 
 
 def inspect_model(model: Path, options: RefineOptions) -> dict:
     """``colmap-rig inspect``: counts, grouping and averaging report of a model folder."""
     scene = colmap_model.read_model(model)
     grouped = group_scene(scene, options, source=model)
+    _log_warnings(grouped.report)
     return {"model": str(model), "counts": _counts(grouped.scene), **grouped.report}
 
 
@@ -113,6 +118,7 @@ def group_model(model: Path, out: Path, options: RefineOptions, *, overwrite: bo
     plus ``rig_config.json``."""
     scene = colmap_model.read_model(model)
     grouped = group_scene(scene, options, source=model)
+    _log_warnings(grouped.report)
     with output_folder(out, overwrite=overwrite, inputs=[model]) as tmp:
         colmap_model.write_model_files(grouped.scene, tmp, text=text)
         rig_config.write_rig_config(tmp / "rig_config.json", grouped.scene.layout, grouped.scene.cameras,
@@ -192,6 +198,7 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
         return outcome, round_ + 1
 
     outcome = adjust_kept(None)
+    _log_warnings(outcome.grouped.report)
     if stats.reject_outliers is not None:
         outcome, rounds = rejection_rounds(outcome, 0)
         if tested_out.size:    # false alarms: removed by a test, plausible at the solution without them
@@ -306,8 +313,13 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
     solution = solve(problem, start, options.solver, progress=progress)
     t3 = time.perf_counter()
     calibrated = problem.intrinsics.adjusted or problem.intrinsics.converted
-    cameras, camera_fits = write_back_cameras(problem.intrinsics, solution.state, grouped.scene.cameras) \
-        if calibrated else (grouped.scene.cameras, [])
+    try:
+        cameras, camera_fits = write_back_cameras(problem.intrinsics, solution.state, grouped.scene.cameras) \
+            if calibrated else (grouped.scene.cameras, [])
+    except ValueError as exc:        # the camera chain cannot be fitted: the calibration has degenerated
+        raise AdjustmentError(f"the adjusted calibration is degenerate ({exc}) after {solution.summary.iterations} "
+                              f"iterations ({solution.summary.status.value}): nothing written; start from better "
+                              "intrinsics or hold them (refine: [])") from None
     refined = problem.to_scene(solution.state, grouped.scene, cameras=cameras)
     if Mode(options.mode) == Mode.UNCONSTRAINED:
         implied = average_rig(refined.cam_from_world(), refined.image_posed, grouped.scene.layout, None,

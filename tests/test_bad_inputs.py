@@ -371,3 +371,23 @@ def test_control_point_id_beyond_int64_is_refused(tmp_path):
     csv.write_text(f"point3D_id,x,y,z,sx,sy,sz\n{2 ** 64},1,2,3,0.1,0.1,0.1\n")
     with pytest.raises(InputError, match="line 2: point3D_id 18446744073709551616 is out of range"):
         read_control_points(csv)
+
+
+def test_degenerate_calibration_ends_in_exit_3(maltese, tmp_path, monkeypatch, capsys):
+    """A calibration no COLMAP camera can hold (the write-back fit fails) ends the refinement with exit 3
+    and one line, nothing written."""
+    from colmap_rig import pipeline
+
+    def degenerate(*args, **kwargs):
+        raise ValueError("photogrammetric: only 3 grid pixels unproject to rays")
+
+    monkeypatch.setattr(pipeline, "write_back_cameras", degenerate)
+    config = tmp_path / "calib.yaml"
+    config.write_text("cameras:\n  - camera_id: all\n    model: colmap\n    refine: [focal]\n")
+    out = tmp_path / "out"
+    code = main(["-q", "refine", str(maltese / "model"), str(out), "--rig-config", str(maltese / "rig_config.json"),
+                 "--config", str(config)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 3, err
+    assert err[-1].startswith("colmap-rig: adjustment failed: the adjusted calibration is degenerate"), err
+    assert "Traceback" not in "\n".join(err) and not out.exists()
