@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
-import importlib.util
 import os
 import subprocess
 import sysconfig
@@ -80,11 +79,12 @@ def cache_folder() -> Path | None:
 
 
 def _installed_library() -> Path | None:
-    """The library ``pip install`` built into the package, if it is not older than its source."""
-    spec = importlib.util.find_spec("colmap_rig._kernels")
-    if spec is None or spec.origin is None:
+    """The library ``pip install`` built into the package folder (an editable install builds it in
+    place), if it is not older than its source. Only this folder: another checkout's library, which
+    an editable install's import hook would also find, is not this source's."""
+    built = SOURCE.with_name(f"_kernels{sysconfig.get_config_var('EXT_SUFFIX')}")
+    if not built.exists():
         return None
-    built = Path(spec.origin)
     if SOURCE.exists() and built.stat().st_mtime < SOURCE.stat().st_mtime:
         return None
     return built
