@@ -19,19 +19,20 @@ def _shift(t):
     return np.array([[1, 0, t], [0, 1, t], [0, 0, 1.0]])
 
 
-def plate_image(plates, size=(1024, 768), noise=2.0, seed=0):
+def plate_image(plates, size=(1024, 768), noise=2.0, seed=0, ss=SS):
     """An 8-bit image of ``plates`` [(plate (h, w) uint8, homography plate px → image px, both COLMAP corner
-    coordinates)] on a smooth textured background, rendered at SS× and area-averaged (anti-aliased)."""
+    coordinates)] on a smooth textured background, rendered at ``ss``× and area-averaged (anti-aliased;
+    an edge parallel to the pixel grid is then exact to about 0.2/ss px)."""
     rng = np.random.default_rng(seed)
     W, H = size
-    big = cv2.resize(rng.uniform(40, 200, (24, 32)).astype(np.float32), (W * SS, H * SS),
+    big = cv2.resize(rng.uniform(40, 200, (24, 32)).astype(np.float32), (W * ss, H * ss),
                      interpolation=cv2.INTER_CUBIC)
-    big += cv2.resize(rng.uniform(-40, 40, (192, 256)).astype(np.float32), (W * SS, H * SS),
+    big += cv2.resize(rng.uniform(-40, 40, (192, 256)).astype(np.float32), (W * ss, H * ss),
                       interpolation=cv2.INTER_CUBIC)
     for plate, H_img in plates:
-        M = _shift(-0.5) @ np.diag([SS, SS, 1.0]) @ H_img @ _shift(0.5)      # OpenCV centre convention
-        warped = cv2.warpPerspective(plate.astype(np.float32), M, (W * SS, H * SS), flags=cv2.INTER_LINEAR)
-        cover = cv2.warpPerspective(np.ones(plate.shape, np.float32), M, (W * SS, H * SS), flags=cv2.INTER_LINEAR)
+        M = _shift(-0.5) @ np.diag([ss, ss, 1.0]) @ H_img @ _shift(0.5)      # OpenCV centre convention
+        warped = cv2.warpPerspective(plate.astype(np.float32), M, (W * ss, H * ss), flags=cv2.INTER_LINEAR)
+        cover = cv2.warpPerspective(np.ones(plate.shape, np.float32), M, (W * ss, H * ss), flags=cv2.INTER_LINEAR)
         big = big * (1 - cover) + warped
     img = cv2.resize(big, (W, H), interpolation=cv2.INTER_AREA) + rng.normal(0, noise, (H, W))
     return np.clip(img, 0, 255).astype(np.uint8)
@@ -59,6 +60,26 @@ def homography(centre, side, angle, tilt=(0.05, 0.1)):
 
 MARKERS = [(0, (200, 200), 30, 0.3), (1, (500, 300), 45, 1.0), (2, (800, 600), 60, -0.4), (7, (300, 600), 34, 2.0),
            (9, (850, 180), 32, -2.5)]
+
+
+def test_markers_parallel_to_the_pixel_grid_do_not_lock_onto_it():
+    """Markers with their sides along the pixel rows and columns (GCP plates laid square to a flight line,
+    seen by a nadir head) at sub-pixel phases: within 0.1 px, like any other orientation (the peak of the
+    gradient locked onto the grid here: errors up to 0.5 px on 32 px markers)."""
+    plates, truth = [], {}
+    for k, (angle, phase) in enumerate([(0.0, 0.125), (0.0, 0.375), (0.003, 0.6), (np.pi / 2, 0.875),
+                                        (-0.002, 0.3), (np.pi, 0.55)]):
+        plate, unit = marker_plate(k)
+        centre = (60 + 110 * (k % 4) + phase, 70 + 150 * (k // 4) + 0.7 * phase)
+        H = homography(centre, 32 + 3 * k, angle, tilt=(0.0, 0.0))
+        plates.append((plate, H @ np.linalg.inv(unit)))
+        p = H @ np.array([0.5, 0.5, 1.0])
+        truth[k] = p[:2] / p[2]
+    image = plate_image(plates, size=(480, 300), ss=16)
+    found = marks.detect_markers(image, marks.marker_detector("DICT_4X4_50"))
+    assert sorted(found.point_id) == list(range(6))
+    err = np.array([np.linalg.norm(uv - truth[int(i)]) for i, uv in zip(found.point_id, found.uv)])
+    assert err.max() < 0.1, err
 
 
 @pytest.fixture(scope="module")

@@ -55,9 +55,9 @@ def _projected_truth(block, cameras, surface, name: str, marker: dict) -> tuple[
 
 
 def test_marks_against_the_projected_truth(rendered):
-    """Every detection is a true marker; the centres of markers ≥ 30 px lie within a few tenths of a pixel
-    of the projected truth (the renderer's own geometry is the limit here: the same detector is within
-    0.01 px on exactly rendered plates, tests/test_marks.py)."""
+    """Every detection is a true marker; the centres of markers ≥ 30 px lie within 0.1 px of the projected
+    truth (the issue's figure), in every head: the markers here are near-parallel to the pixel grid in the
+    nadir and side heads, where an edge locator that locks onto the grid was 0.3 px off."""
     out, block, cameras, surface = rendered
     found = read_marks(out / "marks.csv")
     markers = {str(m["id"]): m for m in surface.markers}
@@ -71,8 +71,7 @@ def test_marks_against_the_projected_truth(rendered):
     err, sides, nadir = np.array(err), np.array(sides), np.array(nadir)
     big = sides >= 30
     assert big.sum() >= 30
-    assert np.median(err[big]) < 0.1
-    assert np.max(err[big & nadir]) < 0.2 and np.max(err[big]) < 0.5
+    assert np.max(err[big]) < 0.1, f"max {np.max(err[big]):.3f} px (nadir {np.max(err[big & nadir]):.3f} px)"
 
 
 def test_every_marker_in_view_is_found(rendered):

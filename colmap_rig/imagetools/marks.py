@@ -3,7 +3,7 @@ the marks CSV that ``refine --marks`` reads (``image_name,point_name,u,v,sigma_p
 
 Markers are found by ``cv2.aruco.ArucoDetector`` (corners refined to sub-pixel by OpenCV), then
 each marker's four outer edges are measured again: along every side, intensity profiles across the
-edge give one sub-pixel edge point per profile (the peak of the gradient), a straight line is
+edge give one sub-pixel edge point per profile (where a step of equal area would be), a straight line is
 fitted to them, and the corners are the intersections of adjacent lines — the marker centre the
 intersection of the diagonals (the projective centre of the square). The scatter of the edge points
 about their lines is the measurement's own noise: propagated through the intersections it gives
@@ -32,10 +32,10 @@ from colmap_rig.errors import InputError
 logger = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".pgm", ".ppm")
-MIN_SIGMA_PX = 0.01            # floor of the σ written (noise-free images would give ~0)
+MIN_SIGMA_PX = 0.03            # floor of the σ written: what the edge locator reaches on exact and rendered plates
 _PROFILES = 32                 # edge profiles per side
-_SAMPLES = 25                  # samples per profile
-_HALF = 5                      # gradient samples each side of the peak in the centroid
+_SAMPLES = 33                  # samples per profile
+_PLATEAU = 5                   # samples at each end of a profile that measure its two plateaus
 _MIN_VALID = 0.6               # fraction of a side's profiles that must give an edge point
 
 
@@ -94,13 +94,50 @@ def _corners_and_centre(base, u, n, alpha, beta):
     return corners, centre
 
 
-def refine_by_edges(gray: np.ndarray, corners: np.ndarray, bits: int) -> dict:
+def _edge_offsets(values: np.ndarray, across: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel edge position (K, 4, T) across each profile, and whether it is usable (K, 4, T) bool, from
+    the profiles ``values`` (K, 4, T, S) sampled at ``across`` (K, S) (px, equally spaced, centred on the
+    side's current line).
+
+    The edge is where a step between the profile's two plateaus would hold the same area: with f the
+    profile normalised from its first to its last plateau (0 → 1), the edge lies at s_end − ∫ f ds. The
+    integral is invariant to any symmetric blur (optics, pixel area, bilinear magnification) and, unlike
+    the peak of the gradient, does not lock onto the pixel grid along edges parallel to it (the peak's
+    errors reach 0.5 px on axis-aligned 32 px markers, the integral's stay at a few hundredths).
+    """
+    first = values[..., :_PLATEAU].mean(axis=3)
+    last = values[..., -_PLATEAU:].mean(axis=3)
+    contrast = last - first
+    step = (across[:, 1] - across[:, 0])[:, None, None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f = (values - first[..., None]) / contrast[..., None]
+        area = step * (f.sum(axis=3) - 0.5 * (f[..., 0] + f[..., -1]))
+    offset = across[:, -1][:, None, None] - area
+    span = step * (_PLATEAU - 1)
+    inside = (offset > across[:, 0][:, None, None] + span) & (offset < across[:, -1][:, None, None] - span)
+    # the plateaus must be flat: their scatter small against the step between them
+    flat = np.maximum(values[..., :_PLATEAU].std(axis=3), values[..., -_PLATEAU:].std(axis=3))
+    clear = np.abs(contrast) > 0.25 * np.median(np.abs(contrast), axis=2, keepdims=True)
+    return offset, inside & clear & (flat < 0.25 * np.abs(contrast))
+
+
+def refine_by_edges(gray: np.ndarray, corners: np.ndarray, bits: int, passes: int = 2) -> dict:
     """Edge-line refinement of K quadrilateral markers with corners (K, 4, 2) in OpenCV pixels on a float32
-    image; ``bits``: the marker's bits per side (its black border is 1/(bits + 2) of the side).
+    image; ``bits``: the marker's bits per side (its black border is 1/(bits + 2) of the side). Each pass
+    after the first measures again across the lines of the one before (profiles centred on the edges and
+    square to them).
 
     Returns ``corners`` (K, 4, 2), ``centre`` (K, 2) (OpenCV pixels), their covariances ``corner_cov``
     (K, 4, 2, 2) and ``centre_cov`` (K, 2, 2), ``edge_rms`` (K,) and ``ok`` (K,) bool.
     """
+    fit = _fit_edges(gray, corners, bits)
+    for _ in range(passes - 1):
+        fit = _fit_edges(gray, np.where(fit["ok"][:, None, None], fit["corners"], corners), bits)
+    return fit
+
+
+def _fit_edges(gray: np.ndarray, corners: np.ndarray, bits: int) -> dict:
+    """One pass of :func:`refine_by_edges` from the corners (K, 4, 2)."""
     cv2 = imageio.cv2
     K = len(corners)
     c0, c1 = corners, np.roll(corners, -1, axis=1)                       # side k from corner k to k + 1
@@ -108,7 +145,7 @@ def refine_by_edges(gray: np.ndarray, corners: np.ndarray, bits: int) -> dict:
     u = (c1 - c0) / length[..., None]
     n = np.stack([-u[..., 1], u[..., 0]], axis=-1)
     base = (c0 + c1) / 2.0
-    reach = np.clip(0.4 * length.min(axis=1) / (bits + 2), 0.75, 3.0)   # profile half-length, inside the border
+    reach = np.clip(0.6 * length.min(axis=1) / (bits + 2), 0.75, 5.0)   # profile half-length, inside the border
     t = np.linspace(-0.4, 0.4, _PROFILES)                                # along the side, × length, avoiding corners
     s = np.linspace(-1.0, 1.0, _SAMPLES)                                 # across, × reach
     along = t[None, None, :] * length[..., None]                         # (K, 4, T)
@@ -119,22 +156,7 @@ def refine_by_edges(gray: np.ndarray, corners: np.ndarray, bits: int) -> dict:
     values = cv2.remap(gray, np.ascontiguousarray(flat[..., 0]), np.ascontiguousarray(flat[..., 1]),
                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     values = values.reshape(K, 4, _PROFILES, _SAMPLES).astype(np.float64)
-    grad = np.abs(np.diff(values, axis=3))                                # (K, 4, T, S − 1) at midpoints
-    # the edge point: the centroid of the gradient magnitude (above its profile's minimum) over ±HALF samples about
-    # the peak — a parabola through three samples locks onto the pixel grid (errors ~0.1 px periodic in the phase)
-    k = np.clip(np.argmax(grad, axis=3), _HALF, _SAMPLES - 2 - _HALF)
-    window = k[..., None] + np.arange(-_HALF, _HALF + 1)
-    gw = np.take_along_axis(grad, window, axis=3)
-    gw = np.maximum(gw - grad.min(axis=3, keepdims=True), 0.0)
-    g1 = np.take_along_axis(grad, k[..., None], axis=3)[..., 0]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        frac = (gw * np.arange(-_HALF, _HALF + 1)).sum(3) / gw.sum(3)
-    step = reach[:, None, None] * (s[1] - s[0])
-    offset = (s[0] * reach[:, None, None] + (k + 0.5 + frac) * step)    # (K, 4, T) edge point across the side
-    contrast = np.abs(values[..., -1] - values[..., 0])
-    median_peak = np.median(g1, axis=2, keepdims=True)
-    valid = (g1 > 0.5 * median_peak) & (contrast > 0.25 * np.median(contrast, axis=2, keepdims=True)) \
-        & (np.abs(frac) <= _HALF / 2)
+    offset, valid = _edge_offsets(values, across)
     alpha, beta = np.zeros((K, 4)), np.zeros((K, 4))
     cov = np.full((K, 4, 2, 2), np.nan)
     rms = np.full((K, 4), np.nan)

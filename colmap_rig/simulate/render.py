@@ -29,7 +29,7 @@ from colmap_rig.io.rig_config import write_rig_config
 from colmap_rig.jsonio import write_json
 from colmap_rig.scene.types import CameraTable
 from colmap_rig.simulate.block import SimulatedBlock, rays_in_cam, truth_dict
-from colmap_rig.simulate.scene_surface import SKY, SUN, SceneSurface, aerial_surface, street_surface
+from colmap_rig.simulate.scene_surface import GROUND, SKY, SUN, Hits, SceneSurface, aerial_surface, street_surface
 
 logger = logging.getLogger(__name__)
 
@@ -42,6 +42,7 @@ class RenderOptions:
     vignetting: float = 0.0          # relative fall-off at the image corners (0: none)
     ambient: float = 0.35            # share of the light that does not depend on the surface normal
     gain: float = 1.0                # exposure: grey level = 255 · gain · albedo · shading
+    marker_supersampling: int = 3    # rays per pixel side on and about the markers (1: point samples)
     seed: int = 0
 
 
@@ -82,27 +83,67 @@ def _focal_px(cameras: CameraTable, camera: int) -> float:
     return float(0.5 * (J[0, 0, 0] + J[0, 1, 1]))
 
 
-def render_image(surface: SceneSurface, cameras: CameraTable, camera: int, cam_from_world: Rigid,
-                 rays: np.ndarray, vignette: np.ndarray, options: RenderOptions,
-                 rng: np.random.Generator) -> np.ndarray:
-    """One grey image (H, W) uint8 of camera ``camera`` at ``cam_from_world`` (1,); ``rays`` (H·W, 3)
-    the camera's pixel rays (z = 1), ``vignette`` (H·W,) its fall-off factors."""
-    width, height = int(cameras.width[camera]), int(cameras.height[camera])
+def _radiance(surface: SceneSurface, cameras: CameraTable, camera: int, cam_from_world: Rigid, rays: np.ndarray,
+              box_rects: np.ndarray | None, width: int | None, options: RenderOptions,
+              footprint_scale: float = 1.0) -> tuple[np.ndarray, Hits]:
+    """Grey level (N,) float32 before vignetting and noise, and the hits, of the rays (N, 3) of camera
+    ``camera`` at ``cam_from_world`` (1,) (``box_rects``/``width``: see :meth:`SceneSurface.intersect`);
+    ``footprint_scale``: the share of a pixel each ray stands for (the texture level follows)."""
     R, t = cam_from_world.rotation[0], cam_from_world.translation[0]
     centre = -R.T @ t
     direction = rays @ R.astype(np.float32)                # Rᵀ·ray per row
-    hits = surface.intersect(centre, direction, _box_rects(surface, cameras, camera, cam_from_world, width, height),
-                             width)
+    hits = surface.intersect(centre, direction, box_rects, width)
     norm = np.linalg.norm(direction, axis=1)
     cos_inc = np.abs(np.sum(hits.normal * direction, axis=1)) / norm
-    focal = _focal_px(cameras, camera)
+    focal = _focal_px(cameras, camera) / footprint_scale
     footprint = np.where(np.isfinite(hits.t), hits.t, 0.0) / (focal * norm) / np.sqrt(np.maximum(cos_inc, 0.05))
     albedo = surface.albedo(hits, footprint)
     shading = options.ambient + (1.0 - options.ambient) * np.maximum(hits.normal @ SUN.astype(np.float32), 0.0)
     value = albedo * shading
     sky = hits.material == SKY
     value[sky] = 0.72 + 0.2 * direction[sky, 2] / norm[sky]            # a plain sky: no features
-    value = np.float32(255.0 * options.gain) * value * vignette
+    return np.float32(255.0 * options.gain) * value, hits
+
+
+def _on_markers(surface: SceneSurface, hits: Hits, margin_m: float) -> np.ndarray:
+    """Rows (K,) of the ground hits within ``margin_m`` of a marker plate's rectangle."""
+    if not surface.markers:
+        return np.zeros(0, np.int64)
+    corners = np.array([m["corners"] for m in surface.markers])[..., :2]          # (M, 4, 2)
+    lo, hi = corners.min(axis=1) - margin_m, corners.max(axis=1) + margin_m
+    ground = np.flatnonzero(hits.material == GROUND)
+    xy = hits.point[ground, :2]
+    near = np.zeros(len(ground), bool)
+    for a, b in zip(lo, hi):                               # a few markers: a loop over them, vectorised over pixels
+        near |= np.all((xy >= a) & (xy <= b), axis=1)
+    return ground[near]
+
+
+def render_image(surface: SceneSurface, cameras: CameraTable, camera: int, cam_from_world: Rigid,
+                 rays: np.ndarray, vignette: np.ndarray, options: RenderOptions,
+                 rng: np.random.Generator) -> np.ndarray:
+    """One grey image (H, W) uint8 of camera ``camera`` at ``cam_from_world`` (1,); ``rays`` (H·W, 3)
+    the camera's pixel rays (z = 1), ``vignette`` (H·W,) its fall-off factors.
+
+    Pixels are point samples of the scene except on and about the markers, where each pixel is the
+    mean of ``options.marker_supersampling``² rays spread over its area, as a sensor integrates the
+    light: point samples of an edge lock onto the pixel grid (edges parallel to it move by up to
+    a tenth of a pixel), which the coded-target measurements would inherit."""
+    width, height = int(cameras.width[camera]), int(cameras.height[camera])
+    value, hits = _radiance(surface, cameras, camera, cam_from_world, rays,
+                            _box_rects(surface, cameras, camera, cam_from_world, width, height), width, options)
+    s = options.marker_supersampling
+    rows = _on_markers(surface, hits, margin_m=1.0) if s > 1 else np.zeros(0, np.int64)
+    if rows.size:
+        offsets = (np.arange(s) + 0.5) / s - 0.5
+        du, dv = (a.ravel() for a in np.meshgrid(offsets, offsets))
+        uv = np.column_stack([rows % width + 0.5, rows // width + 0.5])
+        sub = (uv[:, None, :] + np.column_stack([du, dv])[None]).reshape(-1, 2)
+        sub_rays = rays_in_cam(cameras, np.full(len(sub), camera), sub).astype(np.float32)
+        sub_value, _ = _radiance(surface, cameras, camera, cam_from_world, sub_rays, None, None, options,
+                                 footprint_scale=1.0 / s)
+        value[rows] = sub_value.reshape(len(rows), s * s).mean(axis=1)
+    value = value * vignette
     if options.noise_dn > 0:
         value = value + np.float32(options.noise_dn) * rng.standard_normal(value.shape, dtype=np.float32)
     return np.clip(np.rint(value), 0, 255).astype(np.uint8).reshape(height, width)
