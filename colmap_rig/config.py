@@ -423,6 +423,8 @@ def load_options(path: str | Path, overrides: dict | None = None) -> RefineOptio
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise InputError(path, f"invalid YAML: {where}{' '.join(str(problem).split())}") from None
     options = dataclasses.replace(_build(RefineOptions, data, "", path, path.parent.resolve()), source=path)
+    if options.solver.max_iterations < 1:      # 0 is the API's "statistics at the given state", not an adjustment
+        raise InputError(path, f"solver.max_iterations={options.solver.max_iterations} must be >= 1")
     return apply_overrides(options, overrides or {})
 
 

@@ -42,6 +42,7 @@ sensors:
     ("mode: constrained\nmode: fixed-rig\n", "duplicate key 'mode'"),
     ("mode: rigid", "mode: 'rigid' is not one of"),
     ("solver: {max_iterations: many}", "solver.max_iterations must be a number"),
+    ("solver: {max_iterations: 0}", "solver.max_iterations=0 must be >= 1"),
     ("solver: {loss_scale_px: -1}", "loss_scale_px=-1.0 must be > 0"),
     ("grouping: {rig_config: a.json, frame_pattern: x}", "give at most one of"),
     ("sensors: {a: {prior_rotation_sigma_deg: [1, 2]}}", "must be a list of 3 values"),
