@@ -290,7 +290,8 @@ def test_image_variant_focal_per_group_is_written_to_cameras_yaml(sim, tmp_path)
     assert set(values) == {g["group"] for g in groups}
     assert values["3"]["fx"] == pytest.approx(cam["values"]["fx"] + groups[3]["delta"]["fx"], rel=1e-12)
     # image_groups.csv says which image is in which group: undistort gives every image its group's camera
-    from colmap_rig.imagetools.cameras import image_cameras, read_image_groups
+    from colmap_rig.csvtable import read_image_groups
+    from colmap_rig.imagetools.cameras import image_cameras
     from colmap_rig.io.colmap_model import read_model
 
     scene = read_model(out)

@@ -8,7 +8,6 @@ image is in). :func:`image_cameras` puts them together: the camera an image was 
 
 from __future__ import annotations
 
-import csv
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +16,7 @@ import numpy as np
 
 from colmap_rig.camera.calibration import Calibration, ColmapCalibration, PhotogrammetricCalibration
 from colmap_rig.config import CameraModelKind, load_options
+from colmap_rig.csvtable import read_image_groups
 from colmap_rig.errors import InputError
 from colmap_rig.scene.types import Scene
 
@@ -46,18 +46,6 @@ def nominal_pinhole(calibration: Calibration, params: np.ndarray) -> np.ndarray:
     f = [p[names.index(n)] for n in ("f", "fx", "fy") if n in names]
     fx, fy = (f[0], f[0]) if len(f) == 1 else (f[0], f[1])
     return np.array([fx, fy, p[names.index("cx")], p[names.index("cy")]])
-
-
-def read_image_groups(path: Path) -> dict[str, str]:
-    """{image_name: group} of an ``image_groups.csv`` (columns image_name,group[,camera_id])."""
-    try:
-        with Path(path).open(newline="") as fh:
-            rows = list(csv.DictReader(fh))
-    except OSError as exc:
-        raise InputError(path, f"cannot read the image groups: {exc.strerror}") from None
-    if rows and not {"image_name", "group"} <= set(rows[0]):
-        raise InputError(path, "image groups CSV needs the columns image_name,group")
-    return {r["image_name"]: r["group"] for r in rows}
 
 
 def image_cameras(scene: Scene, refined: Path) -> list[ImageCamera]:

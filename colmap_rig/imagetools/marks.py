@@ -17,7 +17,6 @@ by OpenCV); their σ is the RMS residual of a homography fitted to the board's c
 
 from __future__ import annotations
 
-import csv
 import logging
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ import numpy as np
 
 from colmap_rig import imageio
 from colmap_rig.config import MARK_POINTS as POINTS
+from colmap_rig.csvtable import CsvTable
 from colmap_rig.errors import InputError
 
 logger = logging.getLogger(__name__)
@@ -323,20 +323,13 @@ def image_files(images: Path) -> list[str]:
 
 def read_point_names(path: Path) -> dict[int, str]:
     """{id: point name} of a CSV with the columns ``id,point_name``."""
-    path = Path(path)
-    try:
-        with path.open(newline="") as fh:
-            rows = list(csv.DictReader(fh))
-    except OSError as exc:
-        raise InputError(path, f"cannot read the point names: {exc.strerror}") from None
-    if not rows or not {"id", "point_name"} <= set(rows[0]):
-        raise InputError(path, "point names CSV needs the columns id,point_name")
+    table = CsvTable(Path(path), "point names", ("id", "point_name"), ())
     out = {}
-    for line, row in enumerate(rows, start=2):
+    for line, row in table.rows:
         try:
-            out[int(row["id"])] = row["point_name"].strip()
+            out[int(row["id"])] = table.text(line, row, "point_name")
         except ValueError:
-            raise InputError(path, f"line {line}: id {row['id']!r} is not an integer") from None
+            raise table.fail(line, f"id {row['id']!r} is not an integer") from None
     return out
 
 

@@ -15,7 +15,6 @@ the focal length and every σ convert between mm and px through the pixel size.
 
 from __future__ import annotations
 
-import csv
 import logging
 import re
 from dataclasses import dataclass, replace
@@ -26,6 +25,7 @@ import numpy as np
 from colmap_rig.camera.calibration import Calibration, ColmapCalibration, PhotogrammetricCalibration, admissible
 from colmap_rig.camera.fitting import colmap_from_calibration, photogrammetric_from_colmap
 from colmap_rig.config import CameraModelKind, CameraOptions, ImageVariantOptions
+from colmap_rig.csvtable import read_image_groups
 from colmap_rig.errors import InputError
 from colmap_rig.problem.projection import FUSED_MODELS
 from colmap_rig.scene.types import CameraTable, Scene
@@ -209,14 +209,7 @@ def _image_labels(scene: Scene, variant: ImageVariantOptions) -> list[str]:
     names = scene.image_name
     if variant.group_file is not None:
         path = Path(variant.group_file)
-        try:
-            with path.open(newline="") as fh:
-                rows = list(csv.DictReader(fh))
-        except OSError as exc:
-            raise InputError(path, f"cannot read image groups: {exc.strerror}") from None
-        if not rows or not {"image_name", "group"} <= set(rows[0]):
-            raise InputError(path, "image groups CSV needs the columns image_name,group")
-        table = {r["image_name"]: r["group"] for r in rows}
+        table = read_image_groups(path)
         missing = [n for n in names if n not in table]
         if missing:
             raise InputError(path, f"image {missing[0]!r} has no group ({len(missing)} images without)")
