@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 import signal
 import struct
@@ -264,6 +265,28 @@ def test_corrupt_report_data_is_one_line(tmp_path, capsys):
     _refused(["report", str(out), "--out", str(tmp_path / "again")], capsys, "report_data.npz")
     np.savez(out / "report_data.npz", sensor_name=np.array(["a"]))
     _refused(["report", str(out), "--out", str(tmp_path / "again")], capsys, "report_data.npz")
+    assert not (tmp_path / "again").exists()
+
+
+def test_report_data_that_would_not_fit_in_memory_is_refused_before_reading(tmp_path, capsys, monkeypatch):
+    """A forged array header (a shape beyond its member) and a zip bomb (members inflating past the memory
+    available; here 64 MiB of zeros against 16 MiB said to be free) are refused by name, before numpy
+    allocates anything."""
+    import zipfile
+
+    from colmap_rig.report import figure_data
+
+    out = tmp_path / "refined"
+    out.mkdir()
+    (out / "report.json").write_text("{}")
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": (10 ** 12,)})
+    with zipfile.ZipFile(out / "report_data.npz", "w") as z:
+        z.writestr("residuals.npy", header.getvalue() + bytes(64))
+    _refused(["report", str(out), "--out", str(tmp_path / "again")], capsys, "claims 8000000000000 bytes")
+    monkeypatch.setattr(figure_data, "_available_memory", lambda: 2 ** 24)
+    np.savez_compressed(out / "report_data.npz", residuals=np.zeros(2 ** 23))
+    _refused(["report", str(out), "--out", str(tmp_path / "again")], capsys, "GiB to read")
     assert not (tmp_path / "again").exists()
 
 

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
@@ -125,10 +126,51 @@ def _check_arrays(values: dict[str, np.ndarray]) -> str | None:
     return None
 
 
+def _available_memory() -> int:
+    """Bytes of memory available now (Linux: MemAvailable; elsewhere the physical memory)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import os
+
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def _inflated_bytes(path: Path) -> int:
+    """What reading every array of the archive would allocate (bytes), from the arrays' own headers, or
+    raises ValueError where an array claims more than its member holds (a zip bomb or a forged header)."""
+    total = 0
+    with zipfile.ZipFile(path) as archive:
+        for info in archive.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            with archive.open(info) as member:
+                version = np.lib.format.read_magic(member)
+                read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                               (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+                if read_header is None:
+                    raise ValueError(f"{info.filename} is in .npy format {version}, not one numpy writes for us")
+                shape, _, dtype = read_header(member)
+                nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            if nbytes > info.file_size:
+                raise ValueError(f"{info.filename} claims {nbytes} bytes in a member of {info.file_size}")
+            total += info.file_size
+    return total
+
+
 def load_figure_data(path: Path) -> FigureData:
-    """Read a report_data.npz written by :func:`save_figure_data`; InputError if it is not one."""
+    """Read a report_data.npz written by :func:`save_figure_data`; InputError if it is not one (also
+    before any allocation when its arrays would not fit in the memory available)."""
     hint = "was it written by colmap-rig refine?"
     try:
+        if zipfile.is_zipfile(path):
+            need, free = _inflated_bytes(path), _available_memory()
+            if need > free:
+                raise InputError(path, f"the report data would take {need / 2**30:.1f} GiB to read, more than the "
+                                       f"{free / 2**30:.1f} GiB available; {hint}")
         loaded = np.load(path, allow_pickle=False)
         if not isinstance(loaded, np.lib.npyio.NpzFile):
             raise InputError(path, f"is a single numpy array, not the report data archive; {hint}")
