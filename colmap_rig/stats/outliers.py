@@ -37,6 +37,7 @@ the IRLS-weighted statistics with the a-posteriori σ0 flagged 2 of 704).
 from __future__ import annotations
 
 import logging
+import weakref
 from typing import Protocol
 
 import numpy as np
@@ -132,6 +133,21 @@ class InverseEntries:
         return np.where(pad, 0.0, self.values[pos])
 
 
+_INVERSES: dict[tuple[int, int], InverseEntries] = {}   # by (id of the factorisation, dense_inverse_max)
+
+
+def inverse_entries(S, factorization, dense_inverse_max: int) -> InverseEntries:
+    """:class:`InverseEntries` of the factorised reduced system S, computed once per factorisation and
+    kept while it lives: the outlier tests and the point covariances both need it, and a dense S⁻¹
+    costs 2n³ flops (one solve with n right-hand sides)."""
+    key = (id(factorization), int(dense_inverse_max))
+    entries = _INVERSES.get(key)
+    if entries is None:
+        entries = _INVERSES[key] = InverseEntries(S, factorization, dense_inverse_max)
+        weakref.finalize(factorization, _INVERSES.pop, key, None)
+    return entries
+
+
 def redundancy_blocks(outcome: Adjusted, *, dense_inverse_max: int = DENSE_INVERSE_MAX) -> np.ndarray:
     """R_m = I − J_m N⁻¹ J_mᵀ (M,2,2) per image observation (whitened, IRLS-weighted as in the solve).
 
@@ -157,7 +173,7 @@ def _redundancy(outcome: Adjusted, dense_inverse_max: int) -> tuple[np.ndarray, 
     cols, C = _camera_stack(lin)                                    # (M,Kc), (M,2,Kc)
     C = sw[:, None, None] * C
     E = sw[:, None, None] * np.asarray(lin.point_jacobian, dtype=np.float64)    # (M,2,3)
-    inverse = InverseEntries(sol.reduced.matrix, sol.factorization, dense_inverse_max)
+    inverse = inverse_entries(sol.reduced.matrix, sol.factorization, dense_inverse_max)
 
     pe = np.full(st.num_points, -1, dtype=np.int64)
     pe[st.eliminated] = np.arange(st.num_eliminated)

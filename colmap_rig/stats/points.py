@@ -36,7 +36,7 @@ from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult
 from colmap_rig.solve.schur import symmetric_inverse_3x3
 from colmap_rig.stats.covariance import inner_constraint_basis, report_sigma0
-from colmap_rig.stats.outliers import CHUNK_FLOATS, DENSE_INVERSE_MAX, InverseEntries
+from colmap_rig.stats.outliers import CHUNK_FLOATS, DENSE_INVERSE_MAX, InverseEntries, inverse_entries
 
 logger = logging.getLogger(__name__)
 
@@ -186,7 +186,7 @@ def _covariances(outcome: Adjusted, index: np.ndarray, s0: float, dense_inverse_
     mine = np.flatnonzero(pe_of[index] >= 0)
     p = pe_of[index[mine]]
     c = _Coupling.of(sol)
-    inverse = InverseEntries(sol.reduced.matrix, sol.factorization, dense_inverse_max)
+    inverse = inverse_entries(sol.reduced.matrix, sol.factorization, dense_inverse_max)
     Sigma = _gauge_blocks(c, inverse, n, p)                                          # unscaled
     bad = ~c.ok[p]
     out[mine] = np.where(bad[:, None, None], np.nan, s0 ** 2 * Sigma)
