@@ -182,3 +182,27 @@ def test_point_seen_twice_is_tested_across_the_epipolar_line(outcome):
 def test_bad_alpha(outcome):
     with pytest.raises(ValueError):
         ol.point_tests(outcome, alpha=1.5)
+
+
+def test_s_inverse_is_computed_once_per_factorisation(outcome):
+    """The outlier tests and the point covariances share one S⁻¹; it goes with its factorisation."""
+    import gc
+
+    from colmap_rig.solve.linear import Factorization
+
+    sol = outcome.solution
+    first = ol.inverse_entries(sol.reduced.matrix, sol.factorization, ol.DENSE_INVERSE_MAX)
+    assert ol.inverse_entries(sol.reduced.matrix, sol.factorization, ol.DENSE_INVERSE_MAX) is first
+    sparse = ol.inverse_entries(sol.reduced.matrix, sol.factorization, 0)       # the pattern path
+    assert sparse is not first
+    rows, cols = np.triu_indices(sol.reduced.matrix.shape[0])
+    keep = np.asarray(sol.reduced.matrix)[rows, cols] != 0
+    np.testing.assert_allclose(sparse.gather(rows[keep], cols[keep]), first.gather(rows[keep], cols[keep]),
+                               rtol=1e-9, atol=1e-12)
+    copy = Factorization(sol.factorization.kind, sol.factorization.size, sol.factorization.factor)
+    ol.inverse_entries(sol.reduced.matrix, copy, ol.DENSE_INVERSE_MAX)
+    key = (id(copy), ol.DENSE_INVERSE_MAX)
+    assert key in ol._INVERSES
+    del copy
+    gc.collect()
+    assert key not in ol._INVERSES
