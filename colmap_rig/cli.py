@@ -247,7 +247,8 @@ def cmd_sfm(args: argparse.Namespace) -> int:
     from colmap_rig.report import summary
 
     sfm = SfmOptions(camera_model=args.camera_model, matcher=args.matcher, max_features=args.max_features,
-                     use_rigs=not args.no_rigs, num_threads=args.threads, seed=args.seed)
+                     use_rigs=not args.no_rigs, num_threads=args.threads, seed=args.seed,
+                     mapper_final_ba=args.mapper_final_ba)
     mapping = []                          # the bar, made when the mapper registers its first frame
 
     def on_image() -> None:
@@ -380,6 +381,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SfM without COLMAP's rig configuration (colmap-rig still adjusts with the grouping)")
     s.add_argument("--threads", type=int, default=2, help="pycolmap threads (default 2)")
     s.add_argument("--seed", type=int, default=0, help="the mapper's random seed")
+    s.add_argument("--mapper-final-ba", choices=["skip", "keep"], default="skip",
+                   help="the mapper's closing global BA of each model: skip (default: colmap-rig's adjustment "
+                        "replaces it) or keep (pycolmap's incremental_mapping as it is)")
     s.add_argument("--all-models", action="store_true", help="refine every model the mapper made, not only the largest")
     _add_grouping(p)
     _add_adjustment(p)

@@ -602,7 +602,7 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
             clock.run("matching_without_rigs", sfm_io.match, database, sfm)
             stage("mapping (for the rig extrinsics)")
             first = clock.run("mapping_without_rigs", sfm_io.incremental_mapping, database, images,
-                              tmp / "sparse_without_rigs", sfm)
+                              tmp / "sparse_without_rigs", dataclasses.replace(sfm, mapper_final_ba="keep"))
             if not first:
                 raise InputError(images, "the mapper reconstructed nothing (too few matches?)")
             largest = max(first.values(), key=lambda r: r.num_reg_images())
@@ -622,9 +622,7 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
                                      "verified image pairs)")
         order = sorted(models, key=lambda k: -models[k].num_reg_images())
         report["models"] = [sfm_io.model_summary(int(k), models[k]) for k in order]
-        report["mapper_final_ba"] = ("kept: pycolmap's incremental_mapping always ends with its global BA "
-                                     + ("with rigs" if sfm.use_rigs else "without rigs")
-                                     + "; colmap-rig's adjustment starts from its result")
+        report["mapper_final_ba"] = sfm_io.final_ba_note(sfm)
         chosen = order if all_models else order[:1]
         if len(order) > 1:
             log.warning("the mapper made %d models (%s registered images); %s", len(order),

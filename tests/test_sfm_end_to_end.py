@@ -1,17 +1,20 @@
 """Rendered images → ``colmap-rig sfm`` → refined rig model, against the rendered truth.
 
 One small aerial block (6 exposures × 5 heads at 400×300) is rendered and run through the CLI once
-(pycolmap SIFT, exhaustive matching, COLMAP's rig configuration, incremental mapping, our final
-adjustment); the tests read what it wrote.
+(pycolmap SIFT, exhaustive matching, COLMAP's rig configuration, incremental mapping without its
+closing global BA, our final adjustment); the tests read what it wrote. COLMAP's full mapper (its
+closing rig BA kept) maps the same database once more for the comparison.
 """
 
 import json
+import shutil
 
 import numpy as np
 import pycolmap
 import pytest
 
 from colmap_rig.cli import main
+from colmap_rig.io import sfm as sfm_io
 from colmap_rig.io.colmap_model import read_model
 from colmap_rig.simulate.evaluate import errors_against_truth
 from colmap_rig.simulate.render import simulate_images
@@ -25,14 +28,38 @@ def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("sfm")
     truth = simulate_images("maltese", root / "block", num_exposures=6, width=400, height=300, progress=False)
     out = root / "out"
-    code = main(["-q", "sfm", str(root / "block" / "images"), str(out), "--rig-config",
-                 str(root / "block" / "rig_config.json"), "--keep-model-scale", "--max-features", "1000", "--no-html"])
+    events = []          # the skip-mode mapper's registrations and global refinements, in order
+    register, refine = sfm_io._register_next_frame, sfm_io._global_refinement
+
+    def registered(*args):
+        image_id, candidates = register(*args)
+        events.extend(["register"] if image_id is not None else [])
+        return image_id, candidates
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sfm_io, "_register_next_frame", registered)
+        mp.setattr(sfm_io, "_global_refinement", lambda *args: (events.append("global"), refine(*args)))
+        code = main(["-q", "sfm", str(root / "block" / "images"), str(out), "--rig-config",
+                     str(root / "block" / "rig_config.json"), "--keep-model-scale", "--max-features", "1000",
+                     "--no-html"])
     assert code == 0
-    return out, truth, json.loads((out / "sfm.json").read_text()), json.loads((out / "refined" / "report.json").read_text())
+    return (out, truth, json.loads((out / "sfm.json").read_text()),
+            json.loads((out / "refined" / "report.json").read_text()), events)
+
+
+@pytest.fixture(scope="module")
+def kept(run, tmp_path_factory):
+    """COLMAP's mapper as it is (its closing global BA with rigs) on the same database."""
+    root = tmp_path_factory.mktemp("kept")
+    shutil.copyfile(run[0] / "database.db", root / "database.db")
+    models = sfm_io.incremental_mapping(root / "database.db", run[0].parent / "block" / "images", root / "sparse",
+                                        sfm_io.SfmOptions(num_threads=2, mapper_final_ba="keep"))
+    assert len(models) == 1 and models[0].num_reg_images() == 30
+    return root / "sparse" / "0"
 
 
 def test_every_image_registered_and_sigma0_in_sifts_range(run):
-    out, truth, sfm, report = run
+    out, truth, sfm, report, _ = run
     assert sfm["models"][0]["registered_images"] == 30 == len(truth["cam_from_world"])
     assert sfm["database"]["rigs"] == 1 and sfm["database"]["frames"] == 6
     assert 0.1 < report["sigma0_px"] < 1.5          # SIFT localisation on rendered texture
@@ -41,7 +68,7 @@ def test_every_image_registered_and_sigma0_in_sifts_range(run):
 
 
 def test_relative_orientations_against_truth(run):
-    out, truth, _, _ = run
+    out, truth, _, _, _ = run
     err = errors_against_truth(read_model(out / "refined"), truth)
     obliques = [s for s in err["sensors"] if s["sensor"] != "nadir/"]
     assert len(obliques) == 4
@@ -49,10 +76,20 @@ def test_relative_orientations_against_truth(run):
     assert max(s["lever_arm_direction_error_deg"] for s in obliques) < LEVER_DIRECTION_DEG
 
 
-def test_ours_at_least_as_close_to_the_truth_as_colmaps_rig_ba(run):
-    out, truth, _, _ = run
+def test_the_mappers_closing_global_ba_is_skipped_and_said(run):
+    _, _, sfm, report, events = run
+    assert sfm["sfm"]["mapper_final_ba"] == "skip" and sfm["mapper_final_ba"].startswith("skipped")
+    # every frame registered, then at most the periodic global refinement that registration triggered:
+    # not the retry refinement nor the closing global BA COLMAP's pipeline runs after it
+    assert events.count("register") == 6 - 2                       # the initial pair, then one per frame
+    last = len(events) - 1 - events[::-1].index("register")
+    assert events[last + 1:] in ([], ["global"])
+
+
+def test_ours_at_least_as_close_to_the_truth_as_colmaps_rig_ba(run, kept):
+    out, truth, _, _, _ = run
     ours = errors_against_truth(read_model(out / "refined"), truth)
-    theirs = errors_against_truth(read_model(out / "sparse" / "0"), truth)    # the mapper's final BA with rigs
+    theirs = errors_against_truth(read_model(kept), truth)          # the mapper with its closing rig BA
     rot = lambda e: np.sqrt(np.mean([s["rotation_error_arcsec"] ** 2 for s in e["sensors"] if s["sensor"] != "nadir/"]))  # noqa: E731
     assert rot(ours) <= 1.05 * rot(theirs) + 1.0
     assert ours["exposure_centre_rms"] <= 1.05 * theirs["exposure_centre_rms"] + 1e-3

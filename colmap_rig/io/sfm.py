@@ -7,6 +7,14 @@ name after the sensor's ``image_prefix``); matching then also pairs the images o
 frames (sequential: ``expand_rig_images``) and the mapper registers whole frames and refines
 ``sensor_from_rig`` in its bundle adjustments. Where the config gives no ``cam_from_rig``, COLMAP
 maps once without rigs, derives them from that model and maps again: so do we.
+
+The mapper's final global BA (``mapper_final_ba``): ``keep`` runs pycolmap's own
+``incremental_mapping``; ``skip`` drives pycolmap's ``IncrementalPipeline`` / ``IncrementalMapper`` step
+by step with the same logic (registration, triangulation, local refinement after each frame, the
+periodic global refinements its growth rule triggers, the retry refinement when frames that are
+candidates fail) but ends each model where COLMAP runs its closing global refinement: that refinement's
+track completion, merging and retriangulation are done, its bundle adjustment is not (nor the retry
+refinement when nothing is left to register) — colmap-rig's adjustment takes their place.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from colmap_rig.errors import InputError
 logger = logging.getLogger(__name__)
 
 MATCHERS = ("exhaustive", "sequential", "spatial")
+FINAL_BA = ("skip", "keep")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
 
 
@@ -39,8 +48,11 @@ class SfmOptions:
     min_model_size: int = 10
     num_threads: int = 2
     seed: int = 0
+    mapper_final_ba: str = "skip"         # skip | keep: the mapper's closing global BA (colmap-rig's adjustment replaces it)
 
     def __post_init__(self) -> None:
+        if self.mapper_final_ba not in FINAL_BA:
+            raise ValueError(f"mapper_final_ba={self.mapper_final_ba!r} but expected one of {', '.join(FINAL_BA)}")
         if self.matcher not in MATCHERS:
             raise ValueError(f"matcher={self.matcher!r} but expected one of {', '.join(MATCHERS)}")
         if not hasattr(pycolmap.CameraModelId, self.camera_model):
@@ -132,15 +144,155 @@ def match(database: Path, options: SfmOptions) -> None:
 
 def incremental_mapping(database: Path, images: Path, sparse: Path, options: SfmOptions,
                         on_image=None) -> dict:
-    """pycolmap's incremental mapper (its final global BA included) → {index: Reconstruction}, written
-    to ``sparse/<index>``; ``on_image()`` is called after each registration."""
+    """pycolmap's incremental mapper → {index: Reconstruction}, written to ``sparse/<index>``; its closing
+    global BA kept or skipped per ``options.mapper_final_ba``; ``on_image()`` after each registration."""
     pipeline = pycolmap.IncrementalPipelineOptions()
     pipeline.num_threads = options.num_threads
     pipeline.random_seed = options.seed
     pipeline.multiple_models = options.multiple_models
     pipeline.min_model_size = options.min_model_size
     sparse.mkdir(parents=True, exist_ok=True)
-    return pycolmap.incremental_mapping(database, images, sparse, options=pipeline, next_image_callback=on_image)
+    if options.mapper_final_ba == "keep":
+        return pycolmap.incremental_mapping(database, images, sparse, options=pipeline, next_image_callback=on_image)
+    pipeline.image_path = str(images)
+    models = _map_without_final_ba(database, pipeline, on_image or (lambda: None))
+    for index, rec in models.items():
+        (sparse / str(index)).mkdir()
+        rec.write(sparse / str(index))
+    return models
+
+
+_Status = pycolmap.IncrementalPipelineStatus
+_MIN_INITIAL_REG_TRIALS = 30          # COLMAP's: candidates tried before a small model gives up its initial pair
+
+
+def _map_without_final_ba(database: Path, options, on_image) -> dict:
+    """``IncrementalPipeline.run`` step by step (initial pair trials, two relaxations of the initialisation
+    thresholds, several models), each model ending without its closing global BA."""
+    manager = pycolmap.ReconstructionManager()
+    db = pycolmap.Database.open(database)
+    try:
+        pipeline = pycolmap.IncrementalPipeline(options, db, manager)
+    finally:
+        db.close()
+    cache = pipeline.database_cache
+    unknown = [rig.rig_id for rig in cache.rigs.values() if any(p is None for p in rig.non_ref_sensors.values())]
+    if unknown:
+        raise InputError(database, f"rigs {unknown} have sensors without sensor_from_rig: map without rigs first")
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper_options = pipeline.options.get_mapper()
+    relaxations = ("init_min_num_inliers", "init_min_tri_angle") * 2
+    for relax in (None, *relaxations):
+        if relax is not None:
+            if mapper.num_total_reg_images() == cache.num_images():
+                break
+            value = getattr(mapper_options, relax)
+            setattr(mapper_options, relax, value // 2 if isinstance(value, int) else value / 2)
+            mapper.reset_initialization_stats()
+        if _reconstruct(pipeline, mapper, mapper_options, on_image) == _Status.STOP:
+            break
+    return {i: manager.get(i) for i in range(manager.size())}
+
+
+def _reconstruct(pipeline, mapper, mapper_options, on_image):
+    """One round of models from fresh initial pairs (``IncrementalPipeline.reconstruct``): STOP or CONTINUE."""
+    options, manager, cache = pipeline.options, pipeline.reconstruction_manager, pipeline.database_cache
+    for _ in range(options.init_num_trials):
+        index = manager.add()
+        rec = manager.get(index)
+        status = _reconstruct_model(pipeline, mapper, mapper_options, rec, on_image)
+        if status != _Status.SUCCESS:                    # no or a bad initial pair: the model is dropped
+            mapper.end_reconstruction(True)
+            manager.delete(index)
+            if status == _Status.NO_INITIAL_PAIR:
+                return _Status.CONTINUE                  # only relaxed thresholds can find another pair
+            continue
+        registered, total = rec.num_reg_images(), mapper.num_total_reg_images()
+        too_small = options.multiple_models and manager.size() > 1 and registered < options.min_model_size
+        if too_small or registered == 0:
+            mapper.end_reconstruction(True)
+            manager.delete(index)
+        else:
+            rec.update_point_3d_errors()
+            mapper.end_reconstruction(False)
+            pycolmap.align_reconstruction_to_orig_rig_scales(cache.rigs, rec)
+        if (not options.multiple_models or manager.size() >= options.max_num_models
+                or total >= cache.num_images() - 1):
+            return _Status.STOP
+    return _Status.CONTINUE
+
+
+def _reconstruct_model(pipeline, mapper, mapper_options, rec, on_image):
+    """One model grown frame by frame (``IncrementalPipeline.reconstruct_sub_model``) up to, not including,
+    its closing global BA; the closing refinement's track completion and retriangulation are done."""
+    options = pipeline.options
+    triangulation = options.get_triangulation()
+    mapper.begin_reconstruction(rec)
+    if rec.num_reg_frames() == 0:
+        status = pipeline.initialize_reconstruction(mapper, mapper_options, rec)
+        if status != _Status.SUCCESS:
+            return status
+    last_global = (rec.num_reg_frames(), rec.num_points3D())
+    registered = prev_registered = True
+    while registered or prev_registered:
+        prev_registered = registered
+        image_id, candidates = _register_next_frame(mapper, mapper_options, rec, options)
+        registered = image_id is not None
+        if registered:
+            for data_id in rec.images[image_id].frame.image_ids:
+                mapper.triangulate_image(triangulation, data_id.id)
+            mapper.iterative_local_refinement(options.ba_local_max_refinements, options.ba_local_max_refinement_change,
+                                              mapper_options, options.get_local_bundle_adjustment(),
+                                              triangulation, image_id)
+            if pipeline.check_run_global_refinement(rec, *last_global):
+                _global_refinement(mapper, mapper_options, options)
+                last_global = (rec.num_reg_frames(), rec.num_points3D())
+            on_image()
+        if mapper.num_shared_reg_images() >= options.max_model_overlap:
+            break
+        if not registered and prev_registered and candidates:
+            _global_refinement(mapper, mapper_options, options)     # the retry: may let a candidate register
+    mapper.complete_and_merge_tracks(triangulation)                 # the closing refinement without its BA
+    mapper.retriangulate(triangulation)
+    mapper.clear_modified_points3D()
+    return _Status.SUCCESS
+
+
+def _register_next_frame(mapper, mapper_options, rec, options) -> tuple:
+    """Register the best next candidate (structure-based first, then structure-less where enabled):
+    (its image id or None, whether there were candidates)."""
+    if options.structure_less_registration_only:
+        modes = (True,)
+    else:
+        modes = (False, True) if options.structure_less_registration_fallback else (False,)
+    candidates = False
+    for structure_less in modes:
+        register = mapper.register_next_structure_less_image if structure_less else mapper.register_next_image
+        for trial, image_id in enumerate(mapper.find_next_images(mapper_options, structure_less)):
+            candidates = True
+            if register(mapper_options, image_id):
+                return image_id, True
+            if trial >= _MIN_INITIAL_REG_TRIALS and rec.num_reg_images() < options.min_model_size:
+                break
+    return None, candidates
+
+
+def _global_refinement(mapper, mapper_options, options) -> None:
+    """COLMAP's retriangulation and iterated global BA (the mapper's periodic refinement)."""
+    mapper.iterative_global_refinement(options.ba_global_max_refinements, options.ba_global_max_refinement_change,
+                                       mapper_options, options.get_global_bundle_adjustment(),
+                                       options.get_triangulation())
+    mapper.filter_frames(mapper_options)
+
+
+def final_ba_note(options: SfmOptions) -> str:
+    """What the mapper did at the end of each model, for the report."""
+    rigs = "with rigs" if options.use_rigs else "without rigs"
+    if options.mapper_final_ba == "keep":
+        return (f"kept: pycolmap's incremental_mapping ended each model with its global BA {rigs}; "
+                "colmap-rig's adjustment starts from its result")
+    return (f"skipped: each model ends after its last registration's refinements {rigs} and the closing track "
+            "completion and retriangulation, without the closing global BA, which colmap-rig's adjustment replaces")
 
 
 def database_counts(database: Path) -> dict:
