@@ -605,8 +605,7 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
                               tmp / "sparse_without_rigs", dataclasses.replace(sfm, mapper_final_ba="keep"))
             if not first:
                 raise InputError(images, "the mapper reconstructed nothing (too few matches?)")
-            largest = max(first.values(), key=lambda r: r.num_reg_images())
-            clock.run("rig_config", sfm_io.apply_rigs, database, configs, largest)
+            clock.run("rig_config", sfm_io.apply_rigs, database, configs, first[sfm_io.models_by_size(first)[0]])
             report["rig_extrinsics"] = "derived from a first model without rigs (COLMAP's rig workflow)"
         elif sfm.use_rigs:
             clock.run("rig_config", sfm_io.apply_rigs, database, configs)
@@ -620,13 +619,13 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
         if not models:
             raise InputError(images, f"the mapper reconstructed nothing ({report['database']['verified_pairs']} "
                                      "verified image pairs)")
-        order = sorted(models, key=lambda k: -models[k].num_reg_images())
+        order = sfm_io.models_by_size(models)
         report["models"] = [sfm_io.model_summary(int(k), models[k]) for k in order]
         report["mapper_final_ba"] = sfm_io.final_ba_note(sfm)
         chosen = order if all_models else order[:1]
         if len(order) > 1:
             log.warning("the mapper made %d models (%s registered images); %s", len(order),
-                        ", ".join(str(models[k].num_reg_images()) for k in order),
+                        ", ".join(str(m["registered_images"]) for m in report["models"]),
                         "refining each" if all_models else "refining the largest (--all-models: each)")
         report["refined"] = []
         for k in chosen:

@@ -306,6 +306,11 @@ def database_counts(database: Path) -> dict:
         db.close()
 
 
+def models_by_size(models: dict) -> list:
+    """The mapper's model indices, the most registered images first (ties: the lower index)."""
+    return sorted(models, key=lambda k: (-models[k].num_reg_images(), k))
+
+
 def model_summary(index: int, rec) -> dict:
     """Counts of one mapper model."""
     return {"index": index, "registered_images": rec.num_reg_images(), "images": rec.num_images(),
