@@ -641,7 +641,7 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
                 outcome.report["compare_colmap"] = compare_with_colmap(outcome, model_options)
             folder = tmp / "refined" / (str(k) if all_models else "")
             stage(f"report of model {k}")
-            write_refined(outcome, folder, text=text, html=html)
+            write_refined(outcome, folder, text=text, html=html, images=images)   # residuals on the worst images
             report["refined"].append({"model": int(k), "folder": str(out / folder.relative_to(tmp)),
                                       "report": outcome.report})
         report["timing_s"] = clock.times
