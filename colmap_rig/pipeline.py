@@ -622,19 +622,32 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
         order = sfm_io.models_by_size(models)
         report["models"] = [sfm_io.model_summary(int(k), models[k]) for k in order]
         report["mapper_final_ba"] = sfm_io.final_ba_note(sfm)
+        split = sfm_io.exposures_split_across_models(models, configs)
+        if split:
+            report["exposures_split_across_models"] = split
+            log.warning("%d exposures have heads registered in different models (%s%s): each model is adjusted "
+                        "with the heads it has", len(split), ", ".join(
+                            f"{f} in models {'/'.join(map(str, ks))}" for f, ks in list(split.items())[:3]),
+                        ", …" if len(split) > 3 else "")
         chosen = order if all_models else order[:1]
         if len(order) > 1:
             log.warning("the mapper made %d models (%s registered images); %s", len(order),
                         ", ".join(str(m["registered_images"]) for m in report["models"]),
                         "refining each" if all_models else "refining the largest (--all-models: each)")
         report["refined"] = []
+        refused = None
         for k in chosen:
             stage(f"adjustment of model {k}")
             rec = models[k]
             scene = colmap_model.scene_from_reconstruction(rec)
             model_options = sfm_camera_options(options, scene.cameras)
             t0 = time.perf_counter()
-            outcome = refine_scene(scene, model_options, source=sparse / str(k), progress=progress)
+            try:
+                outcome = refine_scene(scene, model_options, source=out / "sparse" / str(k), progress=progress)
+            except InputError as exc:        # keep the SfM (minutes of work): only the adjustment is run again
+                refused = exc
+                report["adjustment_refused"] = {"model": int(k), "error": str(exc)}
+                break
             clock.times[f"adjustment_{k}"] = time.perf_counter() - t0
             outcome.report.update({"input": str(out / "sparse" / str(k)), "sfm_model": int(k)})
             if compare_colmap:
@@ -647,4 +660,8 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
         report["timing_s"] = clock.times
         write_json(tmp / "sfm.json", {k: v for k, v in report.items() if k != "refined"}
                    | {"refined": [{"model": r["model"], "folder": r["folder"]} for r in report["refined"]]})
+    if refused is not None:
+        raise InputError(refused.path, f"{refused.problem} (the SfM is kept in {out}: adjust it again with "
+                                       f"colmap-rig refine {out / 'sparse' / str(report['adjustment_refused']['model'])} "
+                                       "NEW_FOLDER and the options the line says)")
     return report

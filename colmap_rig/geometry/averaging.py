@@ -294,8 +294,16 @@ def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayo
             if outlier.any():
                 log.info("sensor %s: %d of %d exposures rejected", layout.sensor_name[s], outlier.sum(), n)
 
-    scale = _estimate_scale(given, given_mask & averaged, avg_R, avg_c, centre_sem, layout, options, source) \
+    scale = _estimate_scale(given, given_mask & averaged, avg_c, centre_sem, layout, options, source) \
         if options.estimate_scale and given_mask.any() else None
+    kept_ratio = None          # model scale kept: how far the given lever arms are from the model's
+    if scale is None and given_mask.any():
+        ratio = _lever_arm_ratios(given, given_mask & averaged, avg_c, centre_sem, options)
+        kept_ratio = float(np.median(ratio)) if ratio.size else None
+        if kept_ratio is not None and not 0.5 <= kept_ratio <= 2.0:
+            log.warning("the rig config's lever arms are %.3g× the model's (median of given / averaged): the model "
+                        "is not at the rig's scale; with the model's scale kept they only start the adjustment "
+                        "(a rig config without translations keeps the lever arms in model units)", kept_ratio)
     factor = 1.0 if scale is None else scale
 
     sensor_R = avg_R.copy()
@@ -340,6 +348,7 @@ def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayo
         "units": "model" if scale is None else "rig (model × scale)",   # of the lever arms and sensor_from_rig
         "dispersion_units": "model",     # the centre dispersions: measured in the model, before any scale
         "scale": scale,
+        "given_to_model_lever_arm_ratio": kept_ratio,
         "outlier_probability": options.outlier_probability,
         "min_exposures": options.min_exposures,
         "frames_from_other_members": [layout.frame_name[f] for f in np.flatnonzero(from_others)],
@@ -350,28 +359,38 @@ def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayo
                            frame_posed=frame_posed, scale=scale, report=report)
 
 
-def _estimate_scale(given, use: np.ndarray, avg_R: np.ndarray, avg_c: np.ndarray, centre_sem: np.ndarray,
-                    layout: "RigLayout", options: AveragingOptions, source) -> float:
-    """Model-to-rig scale: median over given sensors of |given lever arm| / |averaged lever arm|."""
-    given_lever = given.sensor_from_rig.target_origin_in_source()
-    len_given = np.linalg.norm(given_lever, axis=1)
+def _lever_arm_ratios(given, use: np.ndarray, avg_c: np.ndarray, centre_sem: np.ndarray,
+                      options: AveragingOptions) -> np.ndarray:
+    """|given lever arm| / |averaged lever arm| over the ``use`` sensors whose given lever arm is non-zero and
+    whose averaged one is at least ``min_lever_arm_snr`` × its standard error."""
+    len_given = np.linalg.norm(given.sensor_from_rig.target_origin_in_source(), axis=1)
     len_avg = np.linalg.norm(avg_c, axis=1)
     ok = use & (len_given > 0) & (len_avg >= options.min_lever_arm_snr * centre_sem)
-    if not ok.any():
+    return len_given[ok] / len_avg[ok]
+
+
+def _estimate_scale(given, use: np.ndarray, avg_c: np.ndarray, centre_sem: np.ndarray,
+                    layout: "RigLayout", options: AveragingOptions, source) -> float:
+    """Model-to-rig scale: median over given sensors of |given lever arm| / |averaged lever arm|."""
+    ratio = _lever_arm_ratios(given, use, avg_c, centre_sem, options)
+    if not ratio.size:
         names = ", ".join(layout.sensor_name[s] for s in np.flatnonzero(use)) or "none averaged"
         raise InputError(source, f"model-to-rig scale is ill-determined: no given sensor ({names}) has a non-zero "
                                  f"given lever arm and an averaged lever arm ≥ {options.min_lever_arm_snr:g}× its "
                                  f"standard error; give lever arms, or use --keep-model-scale (averaging.estimate_scale: "
                                  f"false) if the model is already metric")
-    ratio = len_given[ok] / len_avg[ok]
     scale = float(np.median(ratio))
     dispersion = float(_MAD_TO_SIGMA * np.median(np.abs(ratio - scale)) / scale) if ratio.size > 2 \
         else float(np.ptp(ratio) / scale)
     if dispersion > options.max_scale_dispersion:
         raise InputError(source, f"model-to-rig scale is ill-determined: the ratios of given to averaged lever arms "
                                  f"({', '.join(f'{x:.4g}' for x in ratio)}) disagree by {dispersion:.1%} "
-                                 f"> {options.max_scale_dispersion:.1%}; if the model is already metric, "
-                                 f"use --keep-model-scale (averaging.estimate_scale: false)")
+                                 f"> {options.max_scale_dispersion:.1%} (median {scale:.4g}); "
+                                 + ("the model is near the rig's scale already: use --keep-model-scale "
+                                    "(averaging.estimate_scale: false)" if 0.5 <= scale <= 2.0 else
+                                    "the model is not metric and these lever arms cannot make it so: use "
+                                    "--keep-model-scale with a rig config without translations (lever arms in model "
+                                    "units), or --control-points"))
     log.info("model-to-rig scale %.6g from %d sensors (relative dispersion %.2g)", scale, ratio.size, dispersion)
     return scale
 

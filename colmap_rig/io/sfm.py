@@ -311,6 +311,21 @@ def models_by_size(models: dict) -> list:
     return sorted(models, key=lambda k: (-models[k].num_reg_images(), k))
 
 
+def exposures_split_across_models(models: dict, configs: list) -> dict:
+    """Exposures whose registered images lie in more than one of the mapper's models:
+    {"<frame name>" (or "rig <r>: <frame name>" with several rigs): [model indices]}. An exposure is
+    the rig config's: the image name after its sensor's ``image_prefix``."""
+    prefixes = [(r, cam.image_prefix) for r, config in enumerate(configs) for cam in config.cameras]
+    seen: dict = {}
+    for k, rec in models.items():
+        for image in rec.images.values():
+            match = next(((r, p) for r, p in prefixes if image.name.startswith(p)), None)
+            if image.has_pose and match is not None:
+                frame = image.name[len(match[1]):] if len(configs) == 1 else f"rig {match[0]}: {image.name[len(match[1]):]}"
+                seen.setdefault(frame, set()).add(int(k))
+    return {frame: sorted(ks) for frame, ks in sorted(seen.items()) if len(ks) > 1}
+
+
 def model_summary(index: int, rec) -> dict:
     """Counts of one mapper model."""
     return {"index": index, "registered_images": rec.num_reg_images(), "images": rec.num_images(),

@@ -233,6 +233,11 @@ def sfm_summary(report: dict) -> str:
             for m in report.get("models", [])]
     lines += ["", _table(["model", "registered", "frames", "points", "mean reproj. error px", ""], rows)]
     lines.append(f"mapper's final global BA: {report.get('mapper_final_ba', '-')}")
+    split = report.get("exposures_split_across_models", {})
+    if split:
+        shown = ", ".join(f"{frame} in models {'/'.join(map(str, ks))}" for frame, ks in list(split.items())[:3])
+        lines.append(f"warning: {len(split)} exposures have heads registered in different models ({shown}"
+                     f"{', …' if len(split) > 3 else ''}); each model is adjusted with the heads it has")
     times = report.get("timing_s", {})
     lines.append("time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
     return "\n".join(lines)

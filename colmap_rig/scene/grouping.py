@@ -355,7 +355,8 @@ def _sensor_cameras(scene: Scene, a: _Assignment, image_sensor: np.ndarray, n_se
             if not merge_cameras:
                 shown = ", ".join(map(str, used_ids[:8])) + (", ..." if used.size > 8 else "")
                 raise InputError(a.path, f"sensor {name!r} has images with {used.size} cameras (ids {shown}); "
-                                         f"a sensor is one camera in COLMAP: pass --merge-cameras to merge them")
+                                         f"a sensor is one camera in COLMAP: pass --merge-cameras "
+                                         "(grouping.merge_cameras: true) to merge them")
             kinds = {(models[c], widths[c], heights[c]) for c in used}
             if len(kinds) > 1:
                 shown = "; ".join(f"{m} {w}x{h}" for m, w, h in sorted(kinds))
