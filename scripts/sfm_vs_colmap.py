@@ -93,7 +93,8 @@ def main() -> None:
     truth = json.loads((block / "truth.json").read_text())
     images = block / "images"
     names = sfm_io.image_names(images)
-    sfm = sfm_io.SfmOptions(max_features=args.max_features, num_threads=args.threads)
+    sfm = sfm_io.SfmOptions(max_features=args.max_features, num_threads=args.threads,
+                            mapper_final_ba="keep")       # pycolmap's rows: its mapper as it is
     clock = sfm_io.Stopwatch()
     db = args.work / "database_without_rigs.db"
     if not db.exists():
