@@ -75,6 +75,8 @@ def test_every_image_registered_and_sigma0_in_sifts_range(run):
     assert 0.1 < report["sigma0_px"] < 1.5          # SIFT localisation on rendered texture
     assert (out / "database.db").exists() and (out / "sparse" / "0" / "images.bin").exists()
     assert pycolmap.Reconstruction(str(out / "refined")).num_reg_images() == 30
+    colours = np.array([p.color for p in pycolmap.Reconstruction(str(out / "sparse" / "0")).points3D.values()])
+    assert np.mean(colours.sum(axis=1) > 0) > 0.99                 # taken from the images (black: none)
 
 
 def test_relative_orientations_against_truth(run):
@@ -233,7 +235,7 @@ def test_arbitrary_scale_with_metric_lever_arms_refused_in_one_line_or_warned(mo
     rec, config = model
     with pytest.raises(InputError, match="the model is not metric and these lever arms cannot make it so"):
         colmap_rig.refine(scaled(rec, 0.0123), rig_config=config)
-    with caplog.at_level(logging.WARNING):
+    with caplog.at_level(logging.WARNING, logger="colmap_rig"):     # whatever level an earlier test left it at
         kept = colmap_rig.refine(scaled(rec, 0.0123), rig_config=config, options=KEEP_SCALE)
     assert any("the model is not at the rig's scale" in r.message for r in caplog.records)
     assert 40 < kept.report["averaging"]["given_to_model_lever_arm_ratio"] < 160        # metric / 0.0123 ≈ 81

@@ -216,6 +216,8 @@ def _reconstruct(pipeline, mapper, mapper_options, on_image):
             rec.update_point_3d_errors()
             mapper.end_reconstruction(False)
             pycolmap.align_reconstruction_to_orig_rig_scales(cache.rigs, rec)
+            if options.extract_colors:                   # the points' colours, as the pipeline gives them
+                rec.extract_colors_for_all_images(options.image_path)
         if (not options.multiple_models or manager.size() >= options.max_num_models
                 or total >= cache.num_images() - 1):
             return _Status.STOP
