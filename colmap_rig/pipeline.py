@@ -602,11 +602,10 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
             clock.run("matching_without_rigs", sfm_io.match, database, sfm)
             stage("mapping (for the rig extrinsics)")
             first = clock.run("mapping_without_rigs", sfm_io.incremental_mapping, database, images,
-                              tmp / "sparse_without_rigs", sfm)
+                              tmp / "sparse_without_rigs", dataclasses.replace(sfm, mapper_final_ba="keep"))
             if not first:
                 raise InputError(images, "the mapper reconstructed nothing (too few matches?)")
-            largest = max(first.values(), key=lambda r: r.num_reg_images())
-            clock.run("rig_config", sfm_io.apply_rigs, database, configs, largest)
+            clock.run("rig_config", sfm_io.apply_rigs, database, configs, first[sfm_io.models_by_size(first)[0]])
             report["rig_extrinsics"] = "derived from a first model without rigs (COLMAP's rig workflow)"
         elif sfm.use_rigs:
             clock.run("rig_config", sfm_io.apply_rigs, database, configs)
@@ -620,34 +619,49 @@ def sfm_images(images: Path, out: Path, options: RefineOptions, sfm, *, overwrit
         if not models:
             raise InputError(images, f"the mapper reconstructed nothing ({report['database']['verified_pairs']} "
                                      "verified image pairs)")
-        order = sorted(models, key=lambda k: -models[k].num_reg_images())
+        order = sfm_io.models_by_size(models)
         report["models"] = [sfm_io.model_summary(int(k), models[k]) for k in order]
-        report["mapper_final_ba"] = ("kept: pycolmap's incremental_mapping always ends with its global BA "
-                                     + ("with rigs" if sfm.use_rigs else "without rigs")
-                                     + "; colmap-rig's adjustment starts from its result")
+        report["mapper_final_ba"] = sfm_io.final_ba_note(sfm)
+        split = sfm_io.exposures_split_across_models(models, configs)
+        if split:
+            report["exposures_split_across_models"] = split
+            log.warning("%d exposures have heads registered in different models (%s%s): each model is adjusted "
+                        "with the heads it has", len(split), ", ".join(
+                            f"{f} in models {'/'.join(map(str, ks))}" for f, ks in list(split.items())[:3]),
+                        ", …" if len(split) > 3 else "")
         chosen = order if all_models else order[:1]
         if len(order) > 1:
             log.warning("the mapper made %d models (%s registered images); %s", len(order),
-                        ", ".join(str(models[k].num_reg_images()) for k in order),
+                        ", ".join(str(m["registered_images"]) for m in report["models"]),
                         "refining each" if all_models else "refining the largest (--all-models: each)")
         report["refined"] = []
+        refused = None
         for k in chosen:
             stage(f"adjustment of model {k}")
             rec = models[k]
             scene = colmap_model.scene_from_reconstruction(rec)
             model_options = sfm_camera_options(options, scene.cameras)
             t0 = time.perf_counter()
-            outcome = refine_scene(scene, model_options, source=sparse / str(k), progress=progress)
+            try:
+                outcome = refine_scene(scene, model_options, source=out / "sparse" / str(k), progress=progress)
+            except InputError as exc:        # keep the SfM (minutes of work): only the adjustment is run again
+                refused = exc
+                report["adjustment_refused"] = {"model": int(k), "error": str(exc)}
+                break
             clock.times[f"adjustment_{k}"] = time.perf_counter() - t0
             outcome.report.update({"input": str(out / "sparse" / str(k)), "sfm_model": int(k)})
             if compare_colmap:
                 outcome.report["compare_colmap"] = compare_with_colmap(outcome, model_options)
             folder = tmp / "refined" / (str(k) if all_models else "")
             stage(f"report of model {k}")
-            write_refined(outcome, folder, text=text, html=html)
+            write_refined(outcome, folder, text=text, html=html, images=images)   # residuals on the worst images
             report["refined"].append({"model": int(k), "folder": str(out / folder.relative_to(tmp)),
                                       "report": outcome.report})
         report["timing_s"] = clock.times
         write_json(tmp / "sfm.json", {k: v for k, v in report.items() if k != "refined"}
                    | {"refined": [{"model": r["model"], "folder": r["folder"]} for r in report["refined"]]})
+    if refused is not None:
+        raise InputError(refused.path, f"{refused.problem} (the SfM is kept in {out}: adjust it again with "
+                                       f"colmap-rig refine {out / 'sparse' / str(report['adjustment_refused']['model'])} "
+                                       "NEW_FOLDER and the options the line says)")
     return report
