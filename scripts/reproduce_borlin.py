@@ -187,9 +187,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
-    logging.getLogger("colmap_rig").setLevel(logging.ERROR)
-    rows = run(quick=args.quick, seed=args.seed, noise_px=args.noise_px, distortion_sign=args.distortion_sign,
-               decimals=args.decimals)
+    package_log = logging.getLogger("colmap_rig")
+    level = package_log.level
+    package_log.setLevel(logging.ERROR)        # the many adjustments' own lines; restored for an in-process caller
+    try:
+        rows = run(quick=args.quick, seed=args.seed, noise_px=args.noise_px, distortion_sign=args.distortion_sign,
+                   decimals=args.decimals)
+    finally:
+        package_log.setLevel(level)
     csv_path, md_path = write_outputs(rows, args.out)
     print(markdown_table(rows))
     log.info("wrote %s and %s", csv_path, md_path)
