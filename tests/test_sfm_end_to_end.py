@@ -265,3 +265,16 @@ def test_a_refused_adjustment_keeps_the_sfm_and_says_how_to_adjust_again(run, tm
     assert (out / "database.db").exists() and (out / "sparse" / "0" / "images.bin").exists()
     assert not (out / "refined").exists()
     assert json.loads((out / "sfm.json").read_text())["adjustment_refused"]["model"] == 0
+
+
+def test_pycolmaps_info_lines_are_held_back_during_the_stages_unless_debug(caplog):
+    """pycolmap's glog INFO lines (several per image and per bundle adjustment) are not printed while an
+    sfm stage runs, except with -vv; the level is restored afterwards."""
+    before = pycolmap.logging.minloglevel
+    caplog.set_level(logging.INFO, logger="colmap_rig")
+    with sfm_io.pycolmap_log_level():
+        assert pycolmap.logging.minloglevel == int(pycolmap.logging.Level.WARNING)
+    assert pycolmap.logging.minloglevel == before
+    caplog.set_level(logging.DEBUG, logger="colmap_rig")
+    with sfm_io.pycolmap_log_level():
+        assert pycolmap.logging.minloglevel == before

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -335,15 +336,30 @@ def model_summary(index: int, rec) -> dict:
             "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error())}
 
 
+@contextmanager
+def pycolmap_log_level():
+    """pycolmap's own (glog) lines at WARNING and above while a stage runs, unless colmap-rig logs at
+    DEBUG (``-vv``): its INFO lines (several per image, per block of pairs, per bundle adjustment)
+    would bury the stage lines and progress bars."""
+    before = pycolmap.logging.minloglevel
+    if not logger.isEnabledFor(logging.DEBUG):
+        pycolmap.logging.minloglevel = int(pycolmap.logging.Level.WARNING)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = before
+
+
 class Stopwatch:
-    """Times named stages for the report."""
+    """Times named stages for the report (pycolmap's INFO lines held back: :func:`pycolmap_log_level`)."""
 
     def __init__(self) -> None:
         self.times: dict[str, float] = {}
 
     def run(self, name: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
-        result = fn(*args, **kwargs)
+        with pycolmap_log_level():
+            result = fn(*args, **kwargs)
         self.times[name] = time.perf_counter() - t0
         logger.info("%s: %.1f s", name, self.times[name])
         return result
