@@ -103,6 +103,14 @@ def _add_adjustment(p: argparse.ArgumentParser) -> None:
                    help="GNSS antenna in the rig frame, control units")
 
 
+def _add_statistics(p: argparse.ArgumentParser) -> None:
+    """The statistics a refinement reports by default, each with the flag that skips it."""
+    p.add_argument("--no-outlier-tests", action="store_false", dest="outlier_tests", default=True,
+                   help="skip the redundancy numbers and outlier tests per image point (faster)")
+    p.add_argument("--no-point-covariances", action="store_false", dest="point_covariances", default=True,
+                   help="skip the 3×3 covariance of every point (faster)")
+
+
 def _add_image_residuals(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("residuals on the images (report.html)")
     g.add_argument("--images", type=Path, help="image folder (paths as the image names): draw the residuals on "
@@ -361,10 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--text", action="store_true", help="write the COLMAP text format")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     p.add_argument("--no-html", action="store_true", help="skip report.html and its figures (faster)")
-    p.add_argument("--no-outlier-tests", action="store_false", dest="outlier_tests", default=True,
-                   help="skip the redundancy numbers and outlier tests per image point (faster)")
-    p.add_argument("--no-point-covariances", action="store_false", dest="point_covariances", default=True,
-                   help="skip the 3×3 covariance of every point (faster)")
+    _add_statistics(p)
     p.add_argument("--compare-colmap", action="store_true",
                    help="also adjust with COLMAP's rig bundle adjustment and report both side by side")
     _add_image_residuals(p)
@@ -390,6 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare-colmap", action="store_true", help="also run COLMAP's rig BA on the same model")
     p.add_argument("--text", action="store_true", help="write the refined model as text")
     p.add_argument("--no-html", action="store_true", help="no report.html")
+    _add_statistics(p)
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_sfm)
 

@@ -11,7 +11,8 @@ import pytest
 
 from colmap_rig import imageio
 from colmap_rig.cli import main
-from colmap_rig.imagetools.thumbnails import (FLAGGED, chosen_images, draw_thumbnail, image_rms, vector_scale)
+from colmap_rig.imagetools.thumbnails import (CELL_PX, FLAGGED, chosen_images, draw_thumbnail, image_rms, spread,
+                                              vector_scale)
 from colmap_rig.report.figure_data import load_figure_data
 from colmap_rig.simulate.block import write_block
 from colmap_rig.simulate.maltese import maltese_block
@@ -35,6 +36,22 @@ def test_image_rms_and_choice():
 def test_vector_scale_is_a_round_number(p95, expected):
     # 4 % of a 480-px thumbnail of a 4800-px image = 192 image px: 0.5 px wants ×384 → 200 (1-2-5 steps, below)
     assert vector_scale(np.full(100, p95), np.array([[4800, 3200]])) == pytest.approx(expected)
+
+
+def test_dense_images_draw_every_flagged_vector_and_one_per_cell_of_the_others():
+    """An SfM image with 8 000 points in a 1024 × 768 thumbnail of 480 px: every flagged point is kept and
+    the others thinned to one per CELL_PX cell; a sparse image keeps all of its points."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform([0, 0], [1024, 768], (8000, 2))
+    flagged = np.zeros(8000, bool)
+    flagged[rng.choice(8000, 25, replace=False)] = True
+    keep = spread(xy, flagged, (1024, 768), 480)
+    assert set(np.flatnonzero(flagged)) <= set(keep)
+    cells = np.floor(xy[keep][~flagged[keep]] * 480 / 1024 / CELL_PX).astype(int)
+    assert len(np.unique(cells, axis=0)) == len(cells)                  # one per cell
+    assert len(cells) >= 0.9 * (480 // CELL_PX) * (360 // CELL_PX)      # and nearly every cell has one
+    sparse = np.stack(np.meshgrid(np.arange(50, 1000, 100), np.arange(50, 700, 100)), -1).reshape(-1, 2) + 0.5
+    assert len(spread(sparse, np.zeros(len(sparse), bool), (1024, 768), 480)) == len(sparse)
 
 
 def test_flagged_point_is_circled_in_red():

@@ -4,8 +4,11 @@ The images shown are the worst by RMS residual and any the user names. Every vec
 the measured point and shows the residual v = measured − projected, exaggerated by one factor
 for all thumbnails (so they compare); its colour says the outlier test: passed, flagged (T above
 the report's threshold, also circled) or untested (no test run, or the point's redundancy too
-small). The image is shown in soft grey so that the colours read. Thumbnails are ``max_side`` pixels at most and JPEG-encoded, so that a page with a dozen
-of them stays well under a few MB.
+small). The image is shown in soft grey so that the colours read. Where an image has more points than
+the thumbnail has room for (SfM images hold thousands), every flagged vector is drawn and of the others
+one per cell of ``CELL_PX`` thumbnail pixels, so that the field of vectors stays readable. Thumbnails
+are ``max_side`` pixels at most and JPEG-encoded, so that a page with a dozen of them stays well under
+a few MB.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from colmap_rig.errors import InputError
 logger = logging.getLogger(__name__)
 
 MAX_SIDE = 480                 # thumbnail size [px], longer side
+CELL_PX = 12                   # at most one passed or untested vector per cell of this many thumbnail pixels
 JPEG_QUALITY = 80
 _TARGET_LENGTH = 0.04          # the 95th percentile residual is drawn this fraction of the thumbnail's longer side
 # BGR colours by outlier test
@@ -38,6 +42,7 @@ class Thumbnail:
     num_points: int
     num_flagged: int
     num_untested: int
+    num_drawn: int           # vectors drawn: every flagged one, of the others at most one per CELL_PX cell
     jpeg: bytes | None
     note: str = ""
 
@@ -75,6 +80,20 @@ def vector_scale(lengths_px: np.ndarray, image_size: np.ndarray, max_side: int =
     k = np.floor(np.log10(want))
     steps = np.array([1.0, 2.0, 5.0, 10.0]) * 10 ** k
     return float(steps[steps <= want].max())
+
+
+def spread(xy: np.ndarray, flagged: np.ndarray, camera_size: tuple[int, int], max_side: int = MAX_SIDE,
+           cell_px: int = CELL_PX) -> np.ndarray:
+    """Indices (sorted) of the K points xy (K, 2) to draw: every ``flagged`` (K,) one and, of the others, one
+    per cell of ``cell_px`` thumbnail pixels (chosen by a fixed pseudo-random order, so no residual size or
+    position is preferred)."""
+    shrink = min(1.0, max_side / float(max(camera_size)))
+    cell = np.floor(xy * shrink / cell_px).astype(np.int64)
+    key = cell[:, 0] * (int(max_side / cell_px) + 2) + cell[:, 1]
+    order = np.random.default_rng(0).permutation(len(xy))
+    order = order[~flagged[order]]
+    _, first = np.unique(key[order], return_index=True)
+    return np.sort(np.concatenate([np.flatnonzero(flagged), order[first]]))
 
 
 def draw_thumbnail(image: np.ndarray, camera_size: tuple[int, int], xy: np.ndarray, v_px: np.ndarray,
@@ -127,16 +146,19 @@ def residual_thumbnails(data, images: Path, *, show: tuple[str, ...] = (), worst
         name = data.image_name[i]
         mine = data.obs_image == i
         stat = data.obs_statistic[mine] if data.obs_statistic.size else np.full(int(mine.sum()), np.nan)
-        flagged = int(np.sum(np.nan_to_num(stat, nan=-np.inf) > data.outlier_threshold))
+        is_flagged = np.nan_to_num(stat, nan=-np.inf) > data.outlier_threshold
+        size = tuple(int(x) for x in data.image_size[i])
+        keep = spread(data.obs_xy[mine], is_flagged, size, max_side)
         common = dict(image_name=name, reason=reason, rms_px=float(rms[i]), num_points=int(count[i]),
-                      num_flagged=flagged, num_untested=int(np.sum(~np.isfinite(stat))))
+                      num_flagged=int(is_flagged.sum()), num_untested=int(np.sum(~np.isfinite(stat))),
+                      num_drawn=len(keep))
         path = images / name
         if not path.is_file():
             out.append(Thumbnail(**common, jpeg=None, note=f"{path} not found"))
             continue
         image = imageio.read_image(path, unchanged=True)
-        jpeg = draw_thumbnail(image, tuple(int(x) for x in data.image_size[i]), data.obs_xy[mine], data.v_px[mine],
-                              stat, data.outlier_threshold, scale, max_side)
+        jpeg = draw_thumbnail(image, size, data.obs_xy[mine][keep], data.v_px[mine][keep], stat[keep],
+                              data.outlier_threshold, scale, max_side)
         out.append(Thumbnail(**common, jpeg=jpeg))
     logger.info("drew %d residual thumbnails (vectors ×%g)", sum(t.jpeg is not None for t in out), scale)
     return out, scale

@@ -605,11 +605,13 @@ def _thumbnails(thumbnails, scale: float, threshold: float) -> str:
              f"(T &gt; {_e(_fmt(threshold, '.3g'))}); yellow: not tested (tests skipped or the point's redundancy too "
              "small). RMS per coordinate of the image's points.</p>", '<div class="figrow thumbs">']
     for t in thumbnails:
+        drawn = f" ({t.num_drawn} drawn: every flagged one, one per cell of the others)" \
+            if t.num_drawn < t.num_points else ""
         body = (f'<img alt="{_e(t.image_name)}" src="data:image/jpeg;base64,{base64.b64encode(t.jpeg).decode("ascii")}">'
                 if t.jpeg is not None else f'<p class="warn">{_e(t.note)}</p>')
         parts.append(
             f'<figure id="img-{_e(t.image_name)}"><h3>{_e(t.image_name)}</h3>{body}<figcaption>{_e(t.reason)} · '
-            f"RMS {_e(_fmt(t.rms_px, '.3f'))} px · {t.num_points} points · {t.num_flagged} flagged · "
+            f"RMS {_e(_fmt(t.rms_px, '.3f'))} px · {t.num_points} points{drawn} · {t.num_flagged} flagged · "
             f"{t.num_untested} untested</figcaption></figure>")
     parts.append("</div>")
     return "".join(parts)
