@@ -1,9 +1,10 @@
 /* The compiled loops of colmap-rig (C99 + OpenMP), called through ctypes by colmap_rig/compiled.py.
  *
  * Built by `pip install` (setup.py) or, in a source checkout, on first use by compiled.py. Every
- * array is C-contiguous float64 (double) or int64; shapes are in the Python wrappers' docstrings
- * (problem/chain.py, problem/projection.py, solve/kernels.py, stats/network.py), whose numpy
- * references the tests hold these loops equal to. `threads` is the number of OpenMP threads of a
+ * array is C-contiguous float64 (double) or int64 (the renderer's pixels and textures also float32,
+ * int8, uint8); shapes are in the Python wrappers' docstrings (problem/chain.py, problem/projection.py,
+ * solve/kernels.py, stats/network.py, simulate/raycast.py), whose numpy references the tests hold
+ * these loops equal to. `threads` is the number of OpenMP threads of a
  * loop; a loop on one thread opens no parallel region.
  */
 
@@ -323,7 +324,7 @@ void min_cosine(const double *rays, const i64 *starts, const i64 *counts, i64 nu
     }
 }
 
-/* ---- ray casting of the renderer (simulate/raycast.py) ---------------------------------------- */
+/* ---- the renderer's per-pixel loops (simulate/raycast.py) -------------------------------------- */
 
 static void bilinear3(const float *grid, i64 h, i64 w, double gx, double gy, double out[3])
 {
@@ -337,60 +338,243 @@ static void bilinear3(const float *grid, i64 h, i64 w, double gx, double gy, dou
         out[c] = w00 * a[c] + w01 * a[3 + c] + w10 * b[c] + w11 * b[3 + c];
 }
 
-void cast_terrain(const double *origin, const float *direction, i64 n, const float *field, i64 h, i64 w,
-                  const double *lo, const double *step_base, int iterations, float *t, int threads)
+/* d = rotation (3, 3) · ray (3,), the ray's direction in the world */
+static inline void world_ray(const double *rotation, const float *ray, double d[3])
 {
-    const double step = step_base[0], base = step_base[1];
-    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
-    for (i64 k = 0; k < n; ++k) {
-        const double dx = direction[3 * k], dy = direction[3 * k + 1], dz = direction[3 * k + 2];
-        t[k] = (float)INFINITY;
-        if (dz >= -1e-9)
-            continue;
-        double tt = (base - origin[2]) / dz, z[3];
-        for (int it = 0; it < iterations; ++it) {
-            bilinear3(field, h, w, (origin[0] + tt * dx - lo[0]) / step, (origin[1] + tt * dy - lo[1]) / step, z);
-            tt -= (origin[2] + tt * dz - z[0]) / (dz - z[1] * dx - z[2] * dy);
-        }
-        if (tt > 0)
-            t[k] = (float)tt;
-    }
+    for (int a = 0; a < 3; ++a)
+        d[a] = rotation[3 * a] * ray[0] + rotation[3 * a + 1] * ray[1] + rotation[3 * a + 2] * ray[2];
 }
 
-void cast_boxes(const double *origin, const float *direction, i64 width, const double *box_lo, const double *box_hi,
-                const i64 *box_ids, const i64 *rect, i64 num_boxes, float *t, i64 *box, i64 *axis)
+/* First hit of the rays origin + t·rotation·rays[k] (pixel k = row·width + column) with the terrain (the
+ * height field `field` (fh, fw, 3): height, ∂z/∂x, ∂z/∂y on the grid terrain = (lo x, lo y, step,
+ * base), Newton from the plane z = base; fh = 0: the plane itself) and the boxes box_ids (K,) tested
+ * over their pixel rectangles rect (K, 4) = (c0, c1, r0, r1). Out per ray: t (inf: sky), material
+ * (0 sky, 1 ground, 2 roof, 3 wall), box (−1: none), unit normal (3). */
+void trace_scene(const double *origin, const double *rotation, const float *rays, i64 n, i64 width,
+                 const float *field, i64 fh,
+                 i64 fw, const double *terrain, int iterations, const double *box_lo, const double *box_hi,
+                 const i64 *box_ids, const i64 *rect, i64 num_boxes, float *t_out, int8_t *material, i64 *box_out,
+                 float *normal, int threads)
 {
-    for (i64 q = 0; q < num_boxes; ++q) {
-        const i64 b = box_ids[q];
-        for (i64 r = rect[4 * q + 2]; r < rect[4 * q + 3]; ++r)
-            for (i64 c = rect[4 * q]; c < rect[4 * q + 1]; ++c) {
+    const double inv_step = 1.0 / terrain[2], base = terrain[3];
+    const i64 rows = n / width;
+    double *slab = malloc(sizeof(double) * 6 * (num_boxes > 0 ? num_boxes : 1));   /* lo − origin, hi − origin */
+    for (i64 q = 0; q < num_boxes; ++q)
+        for (int a = 0; a < 3; ++a) {
+            slab[6 * q + a] = box_lo[3 * box_ids[q] + a] - origin[a];
+            slab[6 * q + 3 + a] = box_hi[3 * box_ids[q] + a] - origin[a];
+        }
+    #pragma omp parallel num_threads(threads) if (threads > 1)
+    {
+        i64 *in_row = malloc(sizeof(i64) * (num_boxes > 0 ? num_boxes : 1));
+        #pragma omp for schedule(dynamic, 4)
+        for (i64 r = 0; r < rows; ++r) {
+            i64 m = 0;
+            for (i64 q = 0; q < num_boxes; ++q)
+                if (rect[4 * q + 2] <= r && r < rect[4 * q + 3])
+                    in_row[m++] = q;
+            double t_previous = NAN;        /* the row's previous terrain hit: Newton's start */
+            for (i64 c = 0; c < width; ++c) {
                 const i64 k = r * width + c;
-                double t_near = -INFINITY, t_far = INFINITY;
-                i64 ax = 0;
-                for (int a = 0; a < 3; ++a) {
-                    const double d = direction[3 * k + a];
-                    const double l = box_lo[3 * b + a] - origin[a], u = box_hi[3 * b + a] - origin[a];
-                    if (d == 0.0) {
-                        if (l > 0.0 || u < 0.0)
-                            t_near = INFINITY;
+                double d[3];
+                world_ray(rotation, rays + 3 * k, d);
+                double t = INFINITY, z[3] = {0.0, 0.0, 0.0};
+                if (fh > 0) {
+                    if (d[2] < -1e-9) {     /* Newton on z(t) − h(xy(t)), until the step is below 0.1 mm */
+                        double tt = isfinite(t_previous) ? t_previous : (base - origin[2]) / d[2];
+                        for (int it = 0; it < iterations; ++it) {
+                            bilinear3(field, fh, fw, (origin[0] + tt * d[0] - terrain[0]) * inv_step,
+                                      (origin[1] + tt * d[1] - terrain[1]) * inv_step, z);
+                            const double delta = (origin[2] + tt * d[2] - z[0]) / (d[2] - z[1] * d[0] - z[2] * d[1]);
+                            tt -= delta;
+                            if (fabs(delta) < 1e-4)
+                                break;
+                        }
+                        if (tt > 0)
+                            t = tt;
+                    }
+                    t_previous = t;
+                } else if (d[2] < 0.0) {
+                    const double tt = (base - origin[2]) / d[2];
+                    if (tt > 0)
+                        t = tt;
+                }
+                t = (float)t;                        /* the hit is held as float32: boxes compare with it */
+                i64 hit_box = -1, hit_axis = 2;
+                double inv[3] = {0.0, 0.0, 0.0};
+                int have_inv = 0;
+                for (i64 e = 0; e < m; ++e) {
+                    const i64 q = in_row[e];
+                    if (c < rect[4 * q] || c >= rect[4 * q + 1])
                         continue;
+                    if (!have_inv) {
+                        for (int a = 0; a < 3; ++a)
+                            inv[a] = d[a] != 0.0 ? 1.0 / d[a] : 0.0;
+                        have_inv = 1;
                     }
-                    double t0 = l / d, t1 = u / d;
-                    if (t0 > t1) {
-                        const double s = t0; t0 = t1; t1 = s;
+                    const double *l = slab + 6 * q, *u = l + 3;
+                    double t_near = -INFINITY, t_far = INFINITY;
+                    i64 ax = 0;
+                    for (int a = 0; a < 3; ++a) {
+                        if (d[a] == 0.0) {
+                            if (l[a] > 0.0 || u[a] < 0.0)
+                                t_near = INFINITY;
+                            continue;
+                        }
+                        double t0 = l[a] * inv[a], t1 = u[a] * inv[a];
+                        if (t0 > t1) {
+                            const double s = t0; t0 = t1; t1 = s;
+                        }
+                        if (t0 > t_near) {
+                            t_near = t0;
+                            ax = a;
+                        }
+                        if (t1 < t_far)
+                            t_far = t1;
                     }
-                    if (t0 > t_near) {
-                        t_near = t0;
-                        ax = a;
+                    if (t_near <= t_far && t_near > 0.0 && t_near < t) {
+                        t = (float)t_near;
+                        hit_box = box_ids[q];
+                        hit_axis = ax;
                     }
-                    if (t1 < t_far)
-                        t_far = t1;
                 }
-                if (t_near <= t_far && t_near > 0.0 && t_near < t[k]) {
-                    t[k] = (float)t_near;
-                    box[k] = b;
-                    axis[k] = ax;
-                }
+                float *nrm = normal + 3 * k;
+                nrm[0] = nrm[1] = nrm[2] = 0.0f;
+                t_out[k] = (float)t;
+                box_out[k] = hit_box;
+                if (hit_box >= 0) {
+                    material[k] = hit_axis == 2 ? 2 : 3;
+                    nrm[hit_axis] = d[hit_axis] > 0 ? -1.0f : 1.0f;
+                } else if (isfinite(t)) {            /* the terrain: the gradient of Newton's last step */
+                    material[k] = 1;
+                    const double s = 1.0 / sqrt(z[1] * z[1] + z[2] * z[2] + 1.0);
+                    nrm[0] = (float)(-z[1] * s); nrm[1] = (float)(-z[2] * s); nrm[2] = (float)s;
+                } else
+                    material[k] = 0;
             }
+        }
+        free(in_row);
+    }
+    free(slab);
+}
+
+/* A mip pyramid of uint8 albedo·255: level l (shape[2l] rows, shape[2l+1] columns) has texels of
+ * texel·2^l; texel (i, j) of level 0 is centred at world origin + texel·(j, i), level l's (i, j) at
+ * level-0 coordinates 2^l·(j, i). Outside: repeated (wrap) or `border`. */
+typedef struct {
+    const uint8_t *const *level;
+    const i64 *shape;
+    int num_levels, wrap;
+    double origin[2], texel, border, inv_texel;
+} texture_t;
+
+static texture_t texture_of(const void *levels, const i64 *shapes, const double *params)
+{
+    texture_t x = {(const uint8_t *const *)levels, shapes, (int)params[0], (int)params[5],
+                   {params[1], params[2]}, params[3], params[4], 1.0 / params[3]};
+    return x;
+}
+
+static inline double texel_at(const texture_t *x, int l, i64 h, i64 w, i64 i, i64 j)
+{
+    if (x->wrap) {
+        i %= h; j %= w;
+        i += i < 0 ? h : 0; j += j < 0 ? w : 0;
+    } else if (i < 0 || j < 0 || i >= h || j >= w)
+        return x->border;
+    return x->level[l][i * w + j];
+}
+
+static inline double bilinear_level(const texture_t *x, int l, double gx, double gy)
+{
+    const double fx0 = floor(gx), fy0 = floor(gy);
+    if (!(fabs(fx0) < 1e15 && fabs(fy0) < 1e15))
+        return x->border;
+    const i64 j = (i64)fx0, i = (i64)fy0, h = x->shape[2 * l], w = x->shape[2 * l + 1];
+    const double fx = gx - fx0, fy = gy - fy0;
+    double a, b, c, e;
+    if (i >= 0 && j >= 0 && i + 1 < h && j + 1 < w) {        /* inside: no border or wrap */
+        const uint8_t *p = x->level[l] + i * w + j;
+        a = p[0]; b = p[1]; c = p[w]; e = p[w + 1];
+    } else {
+        a = texel_at(x, l, h, w, i, j); b = texel_at(x, l, h, w, i, j + 1);
+        c = texel_at(x, l, h, w, i + 1, j); e = texel_at(x, l, h, w, i + 1, j + 1);
+    }
+    return (1 - fy) * ((1 - fx) * a + fx * b) + fy * ((1 - fx) * c + fx * e);
+}
+
+/* Albedo in [0, 1] at world texture coordinates (a, b) for a pixel footprint (world units): bilinear
+ * in the two levels about log2(footprint / texel), linear between them. */
+static double sample_texture(const texture_t *x, double a, double b, double footprint)
+{
+    double level = log2((footprint > 1e-12 ? footprint : 1e-12) * x->inv_texel);
+    level = level < 0.0 ? 0.0 : (level > x->num_levels - 1.0 ? x->num_levels - 1.0 : level);
+    const int lo = (int)level, hi = lo + 1 < x->num_levels ? lo + 1 : lo;
+    const double frac = level - lo, u = (a - x->origin[0]) * x->inv_texel, v = (b - x->origin[1]) * x->inv_texel;
+    const double s_lo = 1.0 / (double)((i64)1 << lo), s_hi = 1.0 / (double)((i64)1 << hi);   /* exact */
+    double value = (1.0 - frac) * bilinear_level(x, lo, u * s_lo, v * s_lo);
+    if (frac > 0.0)
+        value += frac * bilinear_level(x, hi, u * s_hi, v * s_hi);
+    return value * (1.0 / 255.0);
+}
+
+/* The 8-bit grey image (n,) of the traced rays: albedo (ground texture on ground and roofs, the roof's
+ * gain; the façade atlas on walls, wall = (band length, atlas band height, bands)) at each pixel's
+ * footprint t / (focal·|d|) / sqrt(max(cos incidence, 0.05)), Lambert shading ambient + (1 − ambient)
+ * ·max(n·sun, 0), sky 0.72 + 0.2·d_z/|d|, times scale·vignette[k], plus noise[k] (NULL: none), rounded
+ * and clipped. photometry = (focal, ambient, scale, sun x, y, z). */
+void shade_pixels(const double *origin, const double *rotation, const float *rays, i64 n, const float *t, const int8_t *material,
+                  const i64 *box, const float *normal, const float *vignette, const float *noise,
+                  const double *photometry, const void *ground_levels, const i64 *ground_shapes,
+                  const double *ground_params, const void *facade_levels, const i64 *facade_shapes,
+                  const double *facade_params, const double *box_lo, const double *box_hi, const double *box_gain,
+                  const double *box_start, const double *wall, uint8_t *image, int threads)
+{
+    const texture_t ground = texture_of(ground_levels, ground_shapes, ground_params);
+    const texture_t facade = texture_of(facade_levels, facade_shapes, facade_params);
+    const double focal = photometry[0], ambient = photometry[1], scale = photometry[2];
+    const double *sun = photometry + 3;
+    const double band_m = wall[0], band_h = wall[1];
+    const i64 bands = (i64)wall[2];
+    #pragma omp parallel for schedule(dynamic, 4096) num_threads(threads) if (threads > 1)
+    for (i64 k = 0; k < n; ++k) {
+        double d[3];
+        world_ray(rotation, rays + 3 * k, d);
+        const double norm = sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+        const float *nrm = normal + 3 * k;
+        double value;
+        if (material[k] == 0)
+            value = 0.72 + 0.2 * d[2] / norm;
+        else {
+            const double cos_inc = fabs(nrm[0] * d[0] + nrm[1] * d[1] + nrm[2] * d[2]) / norm;
+            const double footprint = t[k] / (focal * norm * sqrt(cos_inc > 0.05 ? cos_inc : 0.05));
+            const double p[3] = {origin[0] + t[k] * d[0], origin[1] + t[k] * d[1], origin[2] + t[k] * d[2]};
+            double albedo;
+            if (material[k] != 3) {
+                albedo = sample_texture(&ground, p[0], p[1], footprint);
+                if (material[k] == 2)
+                    albedo *= box_gain[box[k]];
+            } else {                     /* s runs counter-clockwise round the box from its lo corner */
+                const i64 b = box[k];
+                const double *lo = box_lo + 3 * b, *hi = box_hi + 3 * b;
+                const double sx = hi[0] - lo[0], sy = hi[1] - lo[1], rx = p[0] - lo[0], ry = p[1] - lo[1];
+                double along, offset;
+                int face;
+                if (nrm[1] < -0.5f) { face = 0; along = rx; offset = 0.0; }
+                else if (nrm[0] > 0.5f) { face = 1; along = ry; offset = sx; }
+                else if (nrm[1] > 0.5f) { face = 2; along = sx - rx; offset = sx + sy; }
+                else { face = 3; along = sy - ry; offset = sx + sy + sx; }
+                const double s = box_start[b] + 1.0 + offset + along + face;
+                const double band = floor(s / band_m);
+                i64 row = (i64)band % bands;
+                row += row < 0 ? bands : 0;
+                albedo = sample_texture(&facade, s - band * band_m, row * band_h + (p[2] - lo[2]), footprint);
+            }
+            const double lit = nrm[0] * sun[0] + nrm[1] * sun[1] + nrm[2] * sun[2];
+            value = albedo * (ambient + (1.0 - ambient) * (lit > 0.0 ? lit : 0.0));
+        }
+        value = scale * value * vignette[k] + (noise ? noise[k] : 0.0f);
+        value = nearbyint(value);
+        image[k] = (uint8_t)(value < 0.0 ? 0.0 : (value > 255.0 ? 255.0 : value));
     }
 }

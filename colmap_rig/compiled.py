@@ -52,8 +52,8 @@ _SIGNATURES = {
     "place_blocks": "ppppppqppipqpppi",
     "gram_blocks": "pqpqppqppi",
     "min_cosine": "pppqpi",
-    "cast_terrain": "ppqpqqppipi",
-    "cast_boxes": "ppqppppqppp",
+    "trace_scene": "pppqqpqqpippppqppppi",
+    "shade_pixels": "pppq" + "p" * 19 + "i",
 }
 _CTYPES = {"p": ctypes.c_void_p, "q": ctypes.c_int64, "i": ctypes.c_int}
 

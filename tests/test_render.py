@@ -77,38 +77,72 @@ def test_cli_simulate_images_writes_images_truth_and_colmap_rig_config(tmp_path,
 
 
 def test_compiled_box_slab_test_matches_a_numpy_reference():
-    """cast_boxes (C) against the slab test written out in numpy, over random rays and boxes."""
-    from colmap_rig.simulate.raycast import cast_boxes
+    """trace_scene's boxes (C) against the slab test written out in numpy, over random rays (rotated by a
+    random rotation) and boxes, above a plane far below."""
+    from scipy.spatial.transform import Rotation
+
+    from colmap_rig.simulate.raycast import trace_scene
 
     rng = np.random.default_rng(3)
     width, rows = 40, 30
-    direction = rng.normal(size=(width * rows, 3)).astype(np.float32)
-    direction[::7, 0] = 0.0                                  # rays parallel to a slab
+    rays = rng.normal(size=(width * rows, 3)).astype(np.float32)
+    rotation = Rotation.random(random_state=4).as_matrix()
     origin = np.array([0.5, -0.2, 0.1])
     lo = rng.uniform(-6, 2, size=(5, 3))
     hi = lo + rng.uniform(0.5, 4, size=(5, 3))
     rect = np.array([[0, width, 0, rows], [3, 20, 5, 25], [10, 40, 0, 12], [0, 15, 10, 30], [5, 35, 2, 28]])
-    t = np.full(len(direction), np.inf, np.float32)
-    box = np.full(len(direction), -1, np.int64)
-    axis = np.full(len(direction), 2, np.int64)
-    cast_boxes(origin, direction, width, lo, hi, np.arange(5), rect, t, box, axis)
+    base = -1e4
+    t, material, box, normal = trace_scene(origin, rotation, rays, width, None, (0.0, 0.0, 1.0, base), 4, lo, hi,
+                                           np.arange(5), rect)
 
-    d = direction.astype(np.float64)
-    t_ref = np.full(len(d), np.inf)
+    d = rays.astype(np.float64) @ rotation.T
+    with np.errstate(divide="ignore"):
+        t_ref = np.where(d[:, 2] < 0, ((base - origin[2]) / d[:, 2]).astype(np.float32), np.inf)
     box_ref = np.full(len(d), -1)
     for b, (c0, c1, r0, r1) in enumerate(rect):
         k = (np.arange(r0, r1)[:, None] * width + np.arange(c0, c1)[None, :]).ravel()
         with np.errstate(divide="ignore", invalid="ignore"):
             t0 = (lo[b] - origin) / d[k]
             t1 = (hi[b] - origin) / d[k]
-        parallel = d[k] == 0
-        outside = parallel & (((lo[b] - origin) > 0) | ((hi[b] - origin) < 0))
-        near = np.where(parallel, -np.inf, np.minimum(t0, t1)).max(axis=1)
-        far = np.where(parallel, np.inf, np.maximum(t0, t1)).min(axis=1)
-        near[outside.any(axis=1)] = np.inf
-        hit = (near <= far) & (near > 0) & (near < t_ref[k].astype(np.float32))
-        t_ref[k[hit]] = near[hit]
+        near = np.minimum(t0, t1).max(axis=1)
+        far = np.maximum(t0, t1).min(axis=1)
+        hit = (near <= far) & (near > 0) & (near < t_ref[k])
+        t_ref[k[hit]] = near[hit].astype(np.float32)
         box_ref[k[hit]] = b
     assert np.array_equal(box, box_ref)
-    assert np.allclose(t[box >= 0], t_ref[box >= 0], rtol=1e-6)
+    assert np.allclose(t[np.isfinite(t_ref)], t_ref[np.isfinite(t_ref)], rtol=1e-6)
     assert (box >= 0).sum() > 50
+    in_box = box >= 0
+    expected = np.where(in_box, np.where(np.abs(normal[:, 2]) == 1, 2, 3), np.where(np.isfinite(t_ref), 1, 0))
+    assert np.array_equal(material, expected)
+    assert np.allclose(np.linalg.norm(normal[material > 0], axis=1), 1.0)
+    # the entry face's normal faces the ray
+    assert np.all(np.sum(normal[in_box] * d[in_box], axis=1) < 0)
+
+
+def test_compiled_shading_samples_the_ground_texture_bilinearly():
+    """shade_pixels (C) on flat ground seen from above at footprints below one texel (level 0), shading
+    1: the grey levels are the ground texture's level 0 sampled bilinearly (numpy reference), with the
+    border value outside it."""
+    from scipy.ndimage import map_coordinates
+
+    from colmap_rig.simulate.raycast import shade_pixels
+    from colmap_rig.simulate.scene_surface import street_surface
+
+    rng = np.random.default_rng(5)
+    surface = street_surface(rng, (0.0, 40.0), 4.0, texel=0.05)
+    texture = surface.ground
+    size = np.array(texture.levels[0].shape[::-1]) * texture.texel
+    n = 2000
+    ab = rng.uniform(texture.origin - 0.3, texture.origin + size + 0.3, (n, 2))
+    origin = np.array([0.0, 0.0, 10.0])
+    rays = np.column_stack([ab, np.full(n, -10.0)]).astype(np.float32)
+    hits = surface.intersect(origin, rays, np.zeros((0, 5), np.int64), n)
+    assert np.all(hits.material == GROUND)
+    image = shade_pixels(hits, surface, (1e6, 1.0, 255.0, 0.0, 0.0, 1.0), np.ones(n, np.float32), None)
+    coords = (hits.point[:, :2] - texture.origin) / texture.texel
+    ref = map_coordinates(texture.levels[0].astype(np.float64), [coords[:, 1], coords[:, 0]], order=1,
+                          mode="grid-constant", cval=255.0 * texture.border)
+    outside = (coords < 0).any(1) | (coords > np.array(texture.levels[0].shape[::-1]) - 1).any(1)
+    assert 10 < outside.sum() < n // 5
+    assert np.max(np.abs(image - ref)) <= 0.5 + 1e-3

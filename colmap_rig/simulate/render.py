@@ -15,6 +15,7 @@ size, a scene its cameras see, renders it and writes the truth and COLMAP's rig 
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -29,7 +30,8 @@ from colmap_rig.io.rig_config import write_rig_config
 from colmap_rig.jsonio import write_json
 from colmap_rig.scene.types import CameraTable
 from colmap_rig.simulate.block import SimulatedBlock, rays_in_cam, truth_dict
-from colmap_rig.simulate.scene_surface import SKY, SUN, SceneSurface, aerial_surface, street_surface
+from colmap_rig.simulate.raycast import shade_pixels
+from colmap_rig.simulate.scene_surface import SUN, SceneSurface, aerial_surface, street_surface
 
 logger = logging.getLogger(__name__)
 
@@ -51,17 +53,32 @@ def pixel_grid(width: int, height: int) -> np.ndarray:
     return np.column_stack([u.ravel(), v.ravel()])
 
 
+def _frustum_slopes(cameras: CameraTable, camera: int, width: int, height: int) -> np.ndarray:
+    """(4,) the largest x/z, −x/z, y/z, −y/z of the rays through the image border (9 per side), 5 % wider:
+    the camera's view is within the four planes x ≤ a₀z, −x ≤ a₁z, y ≤ a₂z, −y ≤ a₃z."""
+    s = np.linspace(0.0, 1.0, 9)
+    border = np.concatenate([np.column_stack([s * width, np.zeros(9)]), np.column_stack([s * width, np.full(9, height)]),
+                             np.column_stack([np.zeros(9), s * height]), np.column_stack([np.full(9, width), s * height])])
+    rays = rays_in_cam(cameras, np.full(len(border), camera), border)
+    x, y = rays[:, 0] / rays[:, 2], rays[:, 1] / rays[:, 2]
+    return 1.05 * np.array([x.max(), -x.min(), y.max(), -y.min()])
+
+
 def _box_rects(surface: SceneSurface, cameras: CameraTable, camera: int, cam_from_world: Rigid,
                width: int, height: int, margin_px: float = 8.0) -> np.ndarray:
-    """(K, 5) box index and pixel rectangle (c0, c1, r0, r1) of the boxes in front of the camera whose
-    projected corners' bounding rectangle (plus a margin) overlaps the image; a box reaching behind
-    the camera gets the whole image."""
+    """(K, 5) box index and pixel rectangle (c0, c1, r0, r1) of the boxes in view: not wholly outside one
+    of the view's side planes, and, when in front of the camera, with the projected corners' bounding
+    rectangle (plus a margin) overlapping the image; a box in view reaching behind the camera gets the
+    whole image."""
     boxes = surface.boxes
     if len(boxes) == 0:
         return np.zeros((0, 5), np.int64)
     corner = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(-1, 3)
     corners = boxes.lo[:, None, :] + corner[None] * (boxes.hi - boxes.lo)[:, None, :]           # (B, 8, 3)
     in_cam = corners.reshape(-1, 3) @ cam_from_world.rotation[0].T + cam_from_world.translation[0]
+    a = _frustum_slopes(cameras, camera, width, height)
+    x, y, z = (in_cam[:, k].reshape(-1, 8) for k in range(3))
+    outside = (x > a[0] * z).all(1) | (-x > a[1] * z).all(1) | (y > a[2] * z).all(1) | (-y > a[3] * z).all(1)
     front = in_cam[:, 2] > 1e-3
     uv = np.full((len(in_cam), 2), np.nan)
     uv[front] = get_model(cameras.model[camera]).project(in_cam[front], cameras.params[camera])[0]
@@ -72,7 +89,7 @@ def _box_rects(surface: SceneSurface, cameras: CameraTable, camera: int, cam_fro
     lo[partly], hi[partly] = 0, [width, height]
     c0, r0 = np.maximum(lo, 0).T
     c1, r1 = np.minimum(hi, [width, height]).T
-    keep = front.any(1) & (c0 < c1) & (r0 < r1)
+    keep = front.any(1) & ~outside & (c0 < c1) & (r0 < r1)
     return np.column_stack([np.flatnonzero(keep), c0[keep], c1[keep], r0[keep], r1[keep]]).astype(np.int64)
 
 
@@ -86,68 +103,61 @@ def render_image(surface: SceneSurface, cameras: CameraTable, camera: int, cam_f
                  rays: np.ndarray, vignette: np.ndarray, options: RenderOptions,
                  rng: np.random.Generator) -> np.ndarray:
     """One grey image (H, W) uint8 of camera ``camera`` at ``cam_from_world`` (1,); ``rays`` (H·W, 3)
-    the camera's pixel rays (z = 1), ``vignette`` (H·W,) its fall-off factors."""
+    the camera's pixel rays (z = 1), ``vignette`` (H·W,) float32 its fall-off factors."""
     width, height = int(cameras.width[camera]), int(cameras.height[camera])
     R, t = cam_from_world.rotation[0], cam_from_world.translation[0]
     centre = -R.T @ t
-    direction = rays @ R.astype(np.float32)                # Rᵀ·ray per row
-    hits = surface.intersect(centre, direction, _box_rects(surface, cameras, camera, cam_from_world, width, height),
-                             width)
-    norm = np.linalg.norm(direction, axis=1)
-    cos_inc = np.abs(np.sum(hits.normal * direction, axis=1)) / norm
-    focal = _focal_px(cameras, camera)
-    footprint = np.where(np.isfinite(hits.t), hits.t, 0.0) / (focal * norm) / np.sqrt(np.maximum(cos_inc, 0.05))
-    albedo = surface.albedo(hits, footprint)
-    shading = options.ambient + (1.0 - options.ambient) * np.maximum(hits.normal @ SUN.astype(np.float32), 0.0)
-    value = albedo * shading
-    sky = hits.material == SKY
-    value[sky] = 0.72 + 0.2 * direction[sky, 2] / norm[sky]            # a plain sky: no features
-    value = np.float32(255.0 * options.gain) * value * vignette
+    hits = surface.intersect(centre, rays, _box_rects(surface, cameras, camera, cam_from_world, width, height),
+                             width, rotation=R.T)
+    noise = None
     if options.noise_dn > 0:
-        value = value + np.float32(options.noise_dn) * rng.standard_normal(value.shape, dtype=np.float32)
-    return np.clip(np.rint(value), 0, 255).astype(np.uint8).reshape(height, width)
+        noise = rng.standard_normal(len(rays), dtype=np.float32)
+        noise *= np.float32(options.noise_dn)
+    photometry = (_focal_px(cameras, camera), options.ambient, 255.0 * options.gain, *SUN)
+    return shade_pixels(hits, surface, photometry, vignette, noise).reshape(height, width)
 
 
-_JOB: dict = {}     # the block being rendered: cameras, poses, surface, the rays per camera
-
-
-def _render_one(i: int) -> Path:
-    job = _JOB
-    cameras, truth, options = job["cameras"], job["truth"], job["options"]
-    c = int(truth.image_camera[i])
-    cache = job["rays"]
-    if c not in cache:
-        w, h = int(cameras.width[c]), int(cameras.height[c])
-        uv = pixel_grid(w, h)
-        rays = rays_in_cam(cameras, np.full(len(uv), c), uv).astype(np.float32)
-        r2 = np.sum(((uv - [w / 2, h / 2]) / np.hypot(w / 2, h / 2)) ** 2, axis=1)
-        cache[c] = (rays, (1.0 - options.vignetting * r2).astype(np.float32))
-    rng = np.random.default_rng([options.seed, i])                 # per image: any subset renders alike
-    image = render_image(job["surface"], cameras, c, job["cam_from_world"][i], *cache[c], options, rng)
-    path = Path(job["images_dir"]) / Path(truth.image_name[i]).with_suffix(".png")
-    write_image(path, image)
-    return path
+def _camera_rays(cameras: CameraTable, camera: int, options: RenderOptions) -> tuple[np.ndarray, np.ndarray]:
+    """The pixel rays (H·W, 3) float32 (z = 1) of ``camera`` and its vignetting factors (H·W,) float32."""
+    w, h = int(cameras.width[camera]), int(cameras.height[camera])
+    uv = pixel_grid(w, h)
+    rays = rays_in_cam(cameras, np.full(len(uv), camera), uv).astype(np.float32)
+    r2 = np.sum(((uv - [w / 2, h / 2]) / np.hypot(w / 2, h / 2)) ** 2, axis=1)
+    return rays, (1.0 - options.vignetting * r2).astype(np.float32)
 
 
 def render_block(block: SimulatedBlock, surface: SceneSurface, images_dir: Path, *,
                  cameras: CameraTable | None = None, options: RenderOptions = RenderOptions(),
                  progress: bool = True) -> list[Path]:
     """Render every image of ``block`` (true poses, true ``cameras`` (or the block's)) to
-    ``images_dir/<image name with .png>``; returns the paths written. (Forked workers were tried:
-    forked after pycolmap/cv2/OpenMP had started their thread pools they hung.)"""
+    ``images_dir/<image name with .png>``; returns the paths written.
+
+    One process: the per-pixel loops run on the OpenMP threads of the compiled kernels, and the PNGs
+    are compressed by one writer thread while the next image renders (forked workers were tried:
+    forked after pycolmap/cv2/OpenMP had started their thread pools they hung). Every image has its
+    own noise seed, so any subset renders alike."""
     truth = block.truth
     cameras = truth.cameras if cameras is None else cameras
     cam_from_world = truth.cam_from_world()
     origin = np.asarray(truth.origin, dtype=float)
     cam_from_world = Rigid(cam_from_world.rotation, cam_from_world.translation
                            - np.einsum("nij,j->ni", cam_from_world.rotation, origin))
-    _JOB.update(cameras=cameras, truth=truth, options=options, surface=surface, cam_from_world=cam_from_world,
-                images_dir=images_dir, rays={})
-    try:
-        return [_render_one(i) for i in tqdm(range(truth.num_images), desc="rendering", unit="image",
-                                             disable=not progress)]
-    finally:
-        _JOB.clear()
+    rays: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    paths, pending = [], []
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="png") as writer:
+        for i in tqdm(range(truth.num_images), desc="rendering", unit="image", disable=not progress):
+            c = int(truth.image_camera[i])
+            if c not in rays:
+                rays[c] = _camera_rays(cameras, c, options)
+            rng = np.random.default_rng([options.seed, i])
+            image = render_image(surface, cameras, c, cam_from_world[i], *rays[c], options, rng)
+            paths.append(Path(images_dir) / Path(truth.image_name[i]).with_suffix(".png"))
+            pending.append(writer.submit(write_image, paths[-1], image))
+            if len(pending) > 2:                       # at most two images wait for the writer
+                pending.pop(0).result()
+        for job in pending:
+            job.result()
+    return paths
 
 
 # ---------------------------------------------------------------- blocks with images

@@ -3,8 +3,9 @@
 The aerial scene is smooth terrain (a sum of plane waves) with box buildings standing on it; the
 street scene is a flat ground with a row of box blocks on either side (their inner faces are the
 façades). Albedo comes from procedural textures (multi-octave noise, parcels, lines; façades also
-carry windows) held as mip pyramids and sampled with ``cv2.remap`` at the level that matches each
-pixel's footprint, so that the same surface point looks the same from every distance.
+carry windows) held as mip pyramids and sampled (trilinear, by the compiled shading of
+:mod:`~colmap_rig.simulate.raycast`) at the level that matches each pixel's footprint, so that the same
+surface point looks the same from every distance.
 
 Units are world units (metres); the world frame is the simulated block's (z up).
 """
@@ -25,8 +26,8 @@ SUN = np.array([0.45, 0.35, 0.82]) / np.linalg.norm([0.45, 0.35, 0.82])   # dire
 
 @dataclass(frozen=True)
 class Texture:
-    """A mip pyramid of albedo in [0, 1]: ``levels[l]`` (H_l, W_l) float32 (or uint8 holding albedo·255),
-    texel ``texel·2^l``.
+    """A mip pyramid of albedo in [0, 1]: ``levels[l]`` (H_l, W_l) uint8 holding albedo·255, texel
+    ``texel·2^l``.
 
     Texel (row i, col j) of level 0 is centred at world (a, b) = origin + texel·(j, i); level l's
     texel (i, j) is centred at level-0 coordinates 2^l·(j, i) (``cv2.pyrDown`` is centred).
@@ -41,42 +42,12 @@ class Texture:
 
     @staticmethod
     def from_image(albedo: np.ndarray, origin, texel: float, *, wrap: bool = False, num_levels: int = 8) -> "Texture":
-        levels = [np.asarray(albedo) if np.asarray(albedo).dtype == np.uint8 else np.asarray(albedo, np.float32)]
+        """The pyramid of ``albedo`` (H, W): uint8 (albedo·255) as it is, else albedo in [0, 1] rounded to it."""
+        albedo = np.asarray(albedo)
+        levels = [np.ascontiguousarray(albedo if albedo.dtype == np.uint8 else _to_u8(albedo))]
         while len(levels) < num_levels and min(levels[-1].shape) >= 16:
             levels.append(cv2.pyrDown(levels[-1], borderType=cv2.BORDER_WRAP if wrap else cv2.BORDER_REFLECT))
         return Texture(tuple(levels), np.asarray(origin, dtype=float), float(texel), wrap)
-
-    def sample(self, ab: np.ndarray, footprint: np.ndarray) -> np.ndarray:
-        """Albedo (N,) at world texture coordinates ab (N, 2) for pixel footprints (N,) in world units
-        (trilinear: bilinear in the two levels about log2(footprint / texel), linear between them)."""
-        n = len(ab)
-        if n == 0:
-            return np.zeros(0, np.float32)
-        level = np.clip(np.log2(np.maximum(footprint, 1e-12) / self.texel), 0.0, len(self.levels) - 1.0)
-        lo = np.floor(level).astype(np.int64)
-        frac = (level - lo).astype(np.float32)
-        coords = ((ab - self.origin) / self.texel).astype(np.float64)
-        out = np.zeros(n, np.float32)
-        scale = 255.0 if self.levels[0].dtype == np.uint8 else 1.0     # uint8 levels hold albedo·255
-        border = cv2.BORDER_WRAP if self.wrap else cv2.BORDER_CONSTANT
-        hi = np.minimum(lo + 1, len(self.levels) - 1)
-        for lev in range(int(lo.min()), int(hi.max()) + 1):
-            weight = np.where(lo == lev, 1.0 - frac, 0.0) + np.where(hi == lev, frac, 0.0)
-            rows = np.flatnonzero(weight > 0)
-            if rows.size == 0:
-                continue
-            xy = (coords[rows] / 2.0 ** lev).astype(np.float32)
-            out[rows] += weight[rows].astype(np.float32) * _remap(self.levels[lev], xy, border, self.border * scale)
-        return out / scale
-
-
-def _remap(image: np.ndarray, xy: np.ndarray, border: int, value: float, width: int = 1024) -> np.ndarray:
-    """Bilinear samples (N,) of ``image`` at pixel coordinates xy (N, 2) (cv2.remap on an (N/width, width) grid)."""
-    n = len(xy)
-    pad = (-n) % width
-    maps = np.concatenate([xy, np.full((pad, 2), -1e6, np.float32)]).reshape(-1, width, 2)
-    out = cv2.remap(image, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=border, borderValue=value)
-    return out.reshape(-1)[:n].astype(np.float32)
 
 
 def _octave_noise(rng: np.random.Generator, shape: tuple[int, int], finest: int, num_octaves: int) -> np.ndarray:
@@ -170,27 +141,19 @@ class Terrain:
         """∂z/∂(x, y) (N, 2) at xy (N, 2)."""
         return (np.cos(xy @ self.wave.T + self.phase) * self.amp) @ self.wave
 
-    def intersect(self, origin: np.ndarray, direction: np.ndarray, grid: "TerrainGrid | None" = None,
-                  iterations: int = 5) -> np.ndarray:
-        """Ray parameter t (N,) of the first hit from origins (N, 3) along directions (N, 3) (inf: none).
-
-        Newton on f(t) = z(t) − h(xy(t)) from the hit with the plane z = base (the terrain is smooth and
-        the rays are far from grazing it: aerial views; level ground in the street); h and its
-        gradient from ``grid`` (bilinear, fast) where given, else evaluated exactly.
-        """
-        down = direction[:, 2] < -1e-9
-        t = np.full(len(direction), np.inf, direction.dtype)
-        o, d = origin[down], direction[down]
-        tt = (self.base - o[:, 2]) / d[:, 2]
-        if self.amp.size and np.any(self.amp != 0):
-            field = self if grid is None else grid
-            for _ in range(iterations):
-                xy = o[:, :2] + tt[:, None] * d[:, :2]
-                f = o[:, 2] + tt * d[:, 2] - field.height(xy)
-                df = d[:, 2] - np.sum(field.gradient(xy) * d[:, :2], axis=1)
-                tt = tt - f / df
-        t[down] = np.where(tt > 0, tt, np.inf)
-        return t
+    def on_grid(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Height and gradient (len(y), len(x), 3) at the grid points (x[j], y[i]): each wave's phase
+        is a + b with a = k_x·x, b = k_y·y + phase, so sin and cos are taken on the axes only."""
+        out = np.zeros((len(y), len(x), 3))
+        out[..., 0] = self.base
+        for (kx, ky), phase, amp in zip(self.wave, self.phase, self.amp):
+            a, b = kx * x, ky * y + phase
+            sa, ca, sb, cb = np.sin(a), np.cos(a), amp * np.sin(b), amp * np.cos(b)
+            out[..., 0] += np.multiply.outer(sb, ca) + np.multiply.outer(cb, sa)       # amp·sin(a + b)
+            cos_amp = np.multiply.outer(cb, ca) - np.multiply.outer(sb, sa)             # amp·cos(a + b)
+            out[..., 1] += kx * cos_amp
+            out[..., 2] += ky * cos_amp
+        return out
 
     @staticmethod
     def from_json(doc: dict) -> "Terrain":
@@ -210,8 +173,8 @@ def _span(origin: np.ndarray, direction: np.ndarray, z: float) -> tuple[np.ndarr
 
 @dataclass(frozen=True)
 class TerrainGrid:
-    """A terrain sampled on a grid (spacing ``step``) over lo (2,) … hi (2,): height and gradient by
-    bilinear interpolation (cv2.remap), ~1000× cheaper than the sums of sines per ray."""
+    """A terrain sampled on a grid (spacing ``step``) over lo (2,) … hi (2,), interpolated bilinearly by the
+    ray casting (``raycast.trace_scene``): ~1000× cheaper than the sums of sines per ray."""
 
     lo: np.ndarray
     step: float
@@ -220,21 +183,8 @@ class TerrainGrid:
     @staticmethod
     def of(terrain: Terrain, lo: np.ndarray, hi: np.ndarray, step: float = 1.0) -> "TerrainGrid":
         nx, ny = (np.ceil((np.asarray(hi) - lo) / step)).astype(int) + 1
-        gx, gy = np.meshgrid(lo[0] + step * np.arange(nx), lo[1] + step * np.arange(ny))
-        xy = np.column_stack([gx.ravel(), gy.ravel()])
-        field = np.column_stack([terrain.height(xy), terrain.gradient(xy)]).reshape(ny, nx, 3)
+        field = terrain.on_grid(lo[0] + step * np.arange(nx), lo[1] + step * np.arange(ny))
         return TerrainGrid(np.asarray(lo, float), float(step), np.ascontiguousarray(field, np.float32))
-
-    def _maps(self, xy: np.ndarray) -> np.ndarray:
-        return ((xy - self.lo) / self.step).astype(np.float32)
-
-    def height(self, xy: np.ndarray) -> np.ndarray:
-        """z (N,) at xy (N, 2) (outside the grid: clamped to its border)."""
-        return _remap(self.field[..., 0].copy(), self._maps(xy), cv2.BORDER_REPLICATE, 0.0)
-
-    def gradient(self, xy: np.ndarray) -> np.ndarray:
-        m = self._maps(xy)
-        return np.column_stack([_remap(self.field[..., k].copy(), m, cv2.BORDER_REPLICATE, 0.0) for k in (1, 2)])
 
 
 @dataclass(frozen=True)
@@ -260,14 +210,21 @@ class Boxes:
 
 @dataclass(frozen=True)
 class Hits:
-    """Per ray: parameter t (N,) (inf: sky), unit normal (N, 3), material (N,) 0 sky / 1 ground / 2 roof /
-    3 wall, box index (N,) (−1: none), point (N, 3)."""
+    """Per ray origin (3,) + t·rotation (3, 3)·rays (N, 3) float32: parameter t (N,) float32 (inf: sky), unit
+    normal (N, 3) float32, material (N,) int8 0 sky / 1 ground / 2 roof / 3 wall, box index (N,) (−1: none)."""
 
     t: np.ndarray
     normal: np.ndarray
     material: np.ndarray
     box: np.ndarray
-    point: np.ndarray
+    origin: np.ndarray
+    rotation: np.ndarray
+    rays: np.ndarray
+
+    @property
+    def point(self) -> np.ndarray:
+        """The hit points (N, 3) float64 (sky: the origin)."""
+        return self.origin + np.where(np.isfinite(self.t), self.t, 0.0)[:, None] * (self.rays @ self.rotation.T)
 
 
 SKY, GROUND, ROOF, WALL = 0, 1, 2, 3
@@ -287,76 +244,42 @@ class SceneSurface:
     markers: tuple[dict, ...] = ()
     grid: TerrainGrid | None = None  # the terrain sampled for fast ray casting (None: exact)
 
-    def intersect(self, origin: np.ndarray, direction: np.ndarray, box_rects: np.ndarray | None = None,
-                  width: int | None = None) -> Hits:
-        """First hits of the rays origin (3,) + t·direction (N, 3) float32 (one camera centre; rays of an
-        image ``width`` pixels wide, row-major). ``box_rects`` (K, 5): box index and its pixel rectangle
-        (c0, c1, r0, r1) to test (None: every box against every ray, as one row of N pixels)."""
+    def intersect(self, origin: np.ndarray, rays: np.ndarray, box_rects: np.ndarray | None = None,
+                  width: int | None = None, rotation: np.ndarray | None = None) -> Hits:
+        """First hits of the rays origin (3,) + t·rotation (3, 3)·rays (N, 3) float32 (one camera centre;
+        rays of an image ``width`` pixels wide, row-major; rotation None: rays in the world frame).
+        ``box_rects`` (K, 5): box index and its pixel rectangle (c0, c1, r0, r1) to test (None: every box
+        against every ray, as one row of N pixels)."""
         from colmap_rig.simulate import raycast
 
-        n = len(direction)
+        n = len(rays)
         origin = np.asarray(origin, dtype=np.float64)
-        direction = np.ascontiguousarray(direction, dtype=np.float32)
+        rays = np.ascontiguousarray(rays, dtype=np.float32)
+        rotation = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
+        field, lo, step = None, (0.0, 0.0), 1.0
         if self.terrain.amp.size and np.any(self.terrain.amp != 0):
-            grid = self.grid or TerrainGrid.of(self.terrain, *_span(origin, direction, self.terrain.base))
-            t = raycast.cast_terrain(origin, direction, grid.field, grid.lo, grid.step, self.terrain.base, 4)
-        else:                            # the plane z = base
-            with np.errstate(divide="ignore"):
-                t = ((self.terrain.base - origin[2]) / direction[:, 2]).astype(np.float32)
-            t[~(t > 0) | (direction[:, 2] >= 0)] = np.inf
-        material = np.where(np.isfinite(t), GROUND, SKY)
-        box = np.full(n, -1, np.int64)
-        axis = np.full(n, 2, np.int64)
+            grid = self.grid or TerrainGrid.of(self.terrain, *_span(origin, rays @ rotation.T, self.terrain.base))
+            field, lo, step = grid.field, grid.lo, grid.step
         if box_rects is None:
             box_rects = np.array([[b, 0, n, 0, 1] for b in range(len(self.boxes))], np.int64).reshape(-1, 5)
             width = n
-        raycast.cast_boxes(origin, direction, int(width), self.boxes.lo, self.boxes.hi,
-                           np.ascontiguousarray(box_rects[:, 0]), np.ascontiguousarray(box_rects[:, 1:]), t, box, axis)
-        point = origin.astype(np.float32) + np.where(np.isfinite(t), t, 0.0)[:, None] * direction
-        normal = np.zeros((n, 3), np.float32)
-        in_box = np.flatnonzero(box >= 0)
-        material[in_box] = np.where(axis[in_box] == 2, ROOF, WALL)
-        normal[in_box, axis[in_box]] = -np.sign(direction[in_box, axis[in_box]])
-        ground = material == GROUND
-        if self.grid is None and not np.any(self.terrain.amp != 0):
-            normal[ground, 2] = 1.0
-        else:
-            g = (self.terrain if self.grid is None else self.grid).gradient(point[ground, :2].astype(np.float64))
-            nrm = np.column_stack([-g, np.ones(len(g), g.dtype)])
-            normal[ground] = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
-        return Hits(t, normal, material, box, point)
+        t, material, box, normal = raycast.trace_scene(origin, rotation, rays, int(width), field,
+                                                       (*lo, step, self.terrain.base), 4, self.boxes.lo,
+                                                       self.boxes.hi, box_rects[:, 0], box_rects[:, 1:])
+        return Hits(t, normal, material, box, origin, rotation, rays)
 
-    def wall_coordinates(self, point: np.ndarray, normal: np.ndarray, box: np.ndarray) -> np.ndarray:
-        """Façade-atlas coordinates (N, 2) of wall points (N, 3) with face normals (N, 3) of boxes (N,):
-        s runs counter-clockwise round each box from its lo corner (walls of all boxes end to end),
-        wrapped into bands of ``facade_rows_m``, one band per box height of the atlas."""
-        lo, hi = self.boxes.lo[box], self.boxes.hi[box]
-        size = hi[:, :2] - lo[:, :2]
-        rel = point[:, :2] - lo[:, :2]
-        # faces y = lo (normal −y), x = hi (+x), y = hi (+y), x = lo (−x)
-        face = np.where(normal[:, 1] < -0.5, 0, np.where(normal[:, 0] > 0.5, 1, np.where(normal[:, 1] > 0.5, 2, 3)))
-        along = np.choose(face, [rel[:, 0], rel[:, 1], size[:, 0] - rel[:, 0], size[:, 1] - rel[:, 1]])
-        offset = np.choose(face, [np.zeros(len(box)), size[:, 0], size.sum(1), size.sum(1) + size[:, 0]])
-        s = self.boxes.perimeter_start()[box] + 1.0 + offset + along + face
-        band = np.floor(s / self.facade_rows_m)
+    def wall_atlas(self) -> tuple[float, float, int]:
+        """How walls map into the façade atlas: s runs counter-clockwise round each box from its lo
+        corner (walls of all boxes end to end, 1 m gaps at the corners), wrapped into bands of
+        (band length ``facade_rows_m``, atlas rows per band in world units = the tallest box + 1 m,
+        number of bands the atlas holds); a wall point's atlas coordinates are (s − band·length,
+        (band mod bands)·band height + height above the box floor)."""
         hmax = self.box_height_max()
         bands = max(1, int(self.facade.levels[0].shape[0] * self.facade.texel // hmax))
-        return np.column_stack([s - band * self.facade_rows_m, (band % bands) * hmax + (point[:, 2] - lo[:, 2])])
+        return self.facade_rows_m, hmax, bands
 
     def box_height_max(self) -> float:
         return float(np.max(self.boxes.hi[:, 2] - self.boxes.lo[:, 2])) + 1.0 if len(self.boxes) else 1.0
-
-    def albedo(self, hits: Hits, footprint: np.ndarray) -> np.ndarray:
-        """Albedo (N,) of the hits, pixel footprints (N,) in world units (sky: 0)."""
-        out = np.zeros(len(hits.t), np.float32)
-        flat = (hits.material == GROUND) | (hits.material == ROOF)
-        out[flat] = self.ground.sample(hits.point[flat, :2], footprint[flat])
-        roof = hits.material == ROOF
-        out[roof] *= self.boxes.gain[hits.box[roof]]
-        wall = hits.material == WALL
-        out[wall] = self.facade.sample(self.wall_coordinates(hits.point[wall], hits.normal[wall], hits.box[wall]),
-                                       footprint[wall])
-        return out
 
     def to_json(self) -> dict:
         """What the truth needs to rebuild the geometry (textures are not stored)."""
