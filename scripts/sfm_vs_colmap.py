@@ -80,12 +80,15 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=1024)
     ap.add_argument("--height", type=int, default=768)
     ap.add_argument("--max-features", type=int, default=4096)
+    ap.add_argument("--first-octave", type=int, default=-1,
+                    help="SIFT's first octave (-1, COLMAP's default: from the image upsampled 2×; 0: ~4× faster)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(name)s: %(message)s")
     pycolmap.logging.minloglevel = 1
     block = args.work / "block"
+    load_start = os.getloadavg()[0]
     t0 = time.perf_counter()
     if not (block / "truth.json").exists():
         simulate_images("maltese", block, num_exposures=args.exposures, width=args.width, height=args.height)
@@ -93,7 +96,7 @@ def main() -> None:
     truth = json.loads((block / "truth.json").read_text())
     images = block / "images"
     names = sfm_io.image_names(images)
-    sfm = sfm_io.SfmOptions(max_features=args.max_features, num_threads=args.threads)
+    sfm = sfm_io.SfmOptions(max_features=args.max_features, first_octave=args.first_octave, num_threads=args.threads)
     clock = sfm_io.Stopwatch()
     db = args.work / "database_without_rigs.db"
     if not db.exists():
@@ -131,7 +134,8 @@ def main() -> None:
                          intrinsics=intr))
     print(f"block: {len(names)} images ({args.exposures} exposures × 5 heads, {args.width}×{args.height}), "
           f"render {render_s:.0f} s; " + ", ".join(f"{k} {v:.0f} s" for k, v in clock.times.items())
-          + f"; load average at the end {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+          + f"; SIFT: {args.max_features} features, first octave {args.first_octave}, exhaustive matching"
+          + f"; load average at the start {load_start:.1f}, at the end {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(_table(rows, len(names)))
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "timing_s": clock.times, "render_s": render_s}, indent=1))

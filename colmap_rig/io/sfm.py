@@ -33,6 +33,7 @@ class SfmOptions:
     camera_model: str = "SIMPLE_RADIAL"   # COLMAP model of the per-sensor cameras at extraction
     matcher: str = "exhaustive"           # exhaustive | sequential | spatial (spatial needs position priors)
     max_features: int = 8192              # SIFT features per image at most
+    first_octave: int = -1                # SIFT's first octave (-1: from the image upsampled 2×, COLMAP's default)
     sequential_overlap: int = 10          # sequential matcher: frames paired with each frame
     use_rigs: bool = True                 # COLMAP's rig configuration of the database (False: SfM without rigs)
     multiple_models: bool = True          # the mapper may start new models for what does not register
@@ -94,6 +95,7 @@ def extract_features(database: Path, images: Path, names: list[str], options: Sf
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = options.num_threads
     extraction.sift.max_num_features = options.max_features
+    extraction.sift.first_octave = options.first_octave
     extraction.use_gpu = False
     pycolmap.extract_features(database, images, image_names=names, camera_mode=pycolmap.CameraMode.PER_FOLDER,
                               reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
