@@ -487,11 +487,13 @@ static inline double texel_at(const texture_t *x, int l, i64 h, i64 w, i64 i, i6
 
 static inline double bilinear_level(const texture_t *x, int l, double gx, double gy)
 {
-    const double fx0 = floor(gx), fy0 = floor(gy);
-    if (!(fabs(fx0) < 1e15 && fabs(fy0) < 1e15))
+    if (!(fabs(gx) < 1e15 && fabs(gy) < 1e15))
         return x->border;
-    const i64 j = (i64)fx0, i = (i64)fy0, h = x->shape[2 * l], w = x->shape[2 * l + 1];
-    const double fx = gx - fx0, fy = gy - fy0;
+    i64 j = (i64)gx, i = (i64)gy;                 /* floor without a libm call */
+    j -= j > gx;
+    i -= i > gy;
+    const i64 h = x->shape[2 * l], w = x->shape[2 * l + 1];
+    const double fx = gx - (double)j, fy = gy - (double)i;
     double a, b, c, e;
     if (i >= 0 && j >= 0 && i + 1 < h && j + 1 < w) {        /* inside: no border or wrap */
         const uint8_t *p = x->level[l] + i * w + j;
@@ -574,7 +576,6 @@ void shade_pixels(const double *origin, const double *rotation, const float *ray
             value = albedo * (ambient + (1.0 - ambient) * (lit > 0.0 ? lit : 0.0));
         }
         value = scale * value * vignette[k] + (noise ? noise[k] : 0.0f);
-        value = nearbyint(value);
-        image[k] = (uint8_t)(value < 0.0 ? 0.0 : (value > 255.0 ? 255.0 : value));
+        image[k] = (uint8_t)(value < 0.0 ? 0 : (value >= 254.5 ? 255 : (int)(value + 0.5)));   /* rounded, clipped */
     }
 }
