@@ -304,6 +304,182 @@ void gram_blocks(const double *J1, i64 k1, const double *J2, i64 k2, const doubl
     }
 }
 
+/* ---- sparse Cholesky of the reduced system (solve/cholesky.py) ------------------------------- */
+
+/* LAPACK/BLAS through the function pointers of scipy.linalg.cython_lapack / cython_blas (LP64) */
+typedef void (*potrf_fn)(char *, int *, double *, int *, int *);
+typedef void (*trsm_fn)(char *, char *, char *, char *, int *, int *, double *, double *, int *, double *, int *);
+typedef void (*syrk_fn)(char *, char *, int *, int *, double *, double *, int *, double *, double *, int *);
+
+/* Minimum (external) degree ordering of a graph of n weighted nodes (CSR adj_ptr/adj, symmetric,
+ * self loops ignored) on an explicit elimination graph of n × ceil(n/64) bits: eliminating v joins
+ * its neighbours into a clique; the next node is the one of least summed neighbour weight (ties: the
+ * lowest index). order (n,) receives the elimination order, structure (n × ceil(n/64) words) each
+ * node's neighbours when it was eliminated (its column structure in the Cholesky factor). Returns 0,
+ * or -1 when the work space cannot be allocated. */
+int minimum_degree(const i64 *adj_ptr, const i64 *adj, const i64 *weight, i64 n, i64 *order, uint64_t *structure)
+{
+    const i64 W = (n + 63) / 64;
+    uint64_t *A = calloc((size_t)(n * W > 0 ? n * W : 1), sizeof(uint64_t));
+    i64 *degree = malloc((size_t)(n > 0 ? n : 1) * sizeof(i64));
+    char *done = calloc((size_t)(n > 0 ? n : 1), 1);
+    if (!A || !degree || !done) {
+        free(A); free(degree); free(done);
+        return -1;
+    }
+    for (i64 v = 0; v < n; ++v)
+        for (i64 k = adj_ptr[v]; k < adj_ptr[v + 1]; ++k)
+            if (adj[k] != v)
+                A[v * W + adj[k] / 64] |= (uint64_t)1 << (adj[k] % 64);
+    for (i64 v = 0; v < n; ++v) {
+        i64 d = 0;
+        for (i64 k = 0; k < W; ++k)
+            for (uint64_t x = A[v * W + k]; x; x &= x - 1)
+                d += weight[k * 64 + __builtin_ctzll(x)];
+        degree[v] = d;
+    }
+    for (i64 step = 0; step < n; ++step) {
+        i64 v = -1;
+        for (i64 u = 0; u < n; ++u)
+            if (!done[u] && (v < 0 || degree[u] < degree[v]))
+                v = u;
+        order[step] = v;
+        done[v] = 1;
+        const uint64_t *row = A + v * W;
+        for (i64 k = 0; k < W; ++k)
+            structure[v * W + k] = row[k];
+        for (i64 k = 0; k < W; ++k)
+            for (uint64_t x = row[k]; x; x &= x - 1) {
+                const i64 u = k * 64 + __builtin_ctzll(x);
+                uint64_t *ru = A + u * W;
+                for (i64 l = 0; l < W; ++l)
+                    ru[l] |= row[l];
+                ru[u / 64] &= ~((uint64_t)1 << (u % 64));
+                ru[v / 64] &= ~((uint64_t)1 << (v % 64));
+                i64 d = 0;
+                for (i64 l = 0; l < W; ++l)
+                    for (uint64_t y = ru[l]; y; y &= y - 1)
+                        d += weight[l * 64 + __builtin_ctzll(y)];
+                degree[u] = d;
+            }
+    }
+    free(A); free(degree); free(done);
+    return 0;
+}
+
+/* Multifrontal supernodal Cholesky P S Pᵀ = L Lᵀ. Supernode s (in a postorder of the supernodal
+ * elimination tree) owns columns snode_col[s] .. snode_col[s+1]-1 (w of them) and the r rows
+ * rows[row_ptr[s] ..] below them (sorted); its panel of L, (w + r) × w column-major, starts at
+ * L + panel_offset[s]. S's entries values[src[k]] are added at L[dst[k]]; each supernode's update
+ * matrix (r × r, lower triangle) waits on `stack` until its parent (supernode of its first row) adds
+ * it in; `front` (≥ max r² doubles) holds the trailing block being formed, `map` (n) is work space.
+ * Returns 0, or s + 1 for the first supernode whose pivot block is not positive definite. */
+i64 supernodal_cholesky(i64 num_snodes, const i64 *snode_col, const i64 *row_ptr, const i64 *rows,
+                        const i64 *parent, const i64 *panel_offset, const double *values, const i64 *src,
+                        const i64 *dst, i64 num_entries, double *L, double *stack, double *front, i64 *map,
+                        i64 *stack_snode, i64 *stack_offset, const void *potrf_ptr, const void *trsm_ptr,
+                        const void *syrk_ptr)
+{
+    potrf_fn potrf = (potrf_fn)potrf_ptr;
+    trsm_fn trsm = (trsm_fn)trsm_ptr;
+    syrk_fn syrk = (syrk_fn)syrk_ptr;
+    char lower = 'L', right = 'R', trans = 'T', notrans = 'N', nonunit = 'N';
+    double one = 1.0, minus_one = -1.0;
+    for (i64 k = 0; k < panel_offset[num_snodes]; ++k)
+        L[k] = 0.0;
+    for (i64 k = 0; k < num_entries; ++k)
+        L[dst[k]] += values[src[k]];
+    i64 top = 0, end = 0;
+    for (i64 s = 0; s < num_snodes; ++s) {
+        const i64 c0 = snode_col[s], w = snode_col[s + 1] - c0, r = row_ptr[s + 1] - row_ptr[s], m = w + r;
+        const i64 *R = rows + row_ptr[s];
+        double *P = L + panel_offset[s];
+        for (i64 i = 0; i < w; ++i)
+            map[c0 + i] = i;
+        for (i64 i = 0; i < r; ++i)
+            map[R[i]] = w + i;
+        for (i64 j = 0; j < r; ++j)
+            for (i64 i = j; i < r; ++i)
+                front[i + j * r] = 0.0;
+        while (top > 0 && parent[stack_snode[top - 1]] == s) {       /* the children's updates, extend-add */
+            const i64 c = stack_snode[--top];
+            const i64 rc = row_ptr[c + 1] - row_ptr[c];
+            const i64 *Rc = rows + row_ptr[c];
+            const double *U = stack + stack_offset[top];
+            for (i64 j = 0; j < rc; ++j) {
+                const i64 tj = map[Rc[j]];
+                const double *u = U + j * rc;
+                if (tj < w) {
+                    double *p = P + tj * m;
+                    for (i64 i = j; i < rc; ++i)
+                        p[map[Rc[i]]] += u[i];
+                } else {
+                    double *f = front + (tj - w) * r - w;
+                    for (i64 i = j; i < rc; ++i)
+                        f[map[Rc[i]]] += u[i];
+                }
+            }
+            end = stack_offset[top];
+        }
+        int wi = (int)w, ri = (int)r, mi = (int)m, info = 0;
+        potrf(&lower, &wi, P, &mi, &info);
+        if (info != 0)
+            return s + 1;
+        if (r == 0)
+            continue;
+        trsm(&right, &lower, &trans, &nonunit, &ri, &wi, &one, P, &mi, P + w, &mi);
+        syrk(&lower, &notrans, &ri, &wi, &minus_one, P + w, &mi, &one, front, &ri);
+        double *U = stack + end;
+        for (i64 j = 0; j < r; ++j)
+            for (i64 i = j; i < r; ++i)
+                U[i + j * r] = front[i + j * r];
+        stack_snode[top] = s;
+        stack_offset[top++] = end;
+        end += r * r;
+    }
+    return 0;
+}
+
+/* x (n × k, row-major) ← L⁻¹ x (forward) and/or L⁻ᵀ x (backward) with the factor of supernodal_cholesky */
+void supernodal_solve(i64 num_snodes, const i64 *snode_col, const i64 *row_ptr, const i64 *rows,
+                      const i64 *panel_offset, const double *L, double *x, i64 k, int forward, int backward)
+{
+    if (forward)
+        for (i64 s = 0; s < num_snodes; ++s) {
+            const i64 c0 = snode_col[s], w = snode_col[s + 1] - c0, m = w + row_ptr[s + 1] - row_ptr[s];
+            const i64 *R = rows + row_ptr[s] - w;
+            const double *P = L + panel_offset[s];
+            for (i64 j = 0; j < w; ++j) {
+                double *xj = x + (c0 + j) * k;
+                const double *p = P + j * m;
+                for (i64 c = 0; c < k; ++c)
+                    xj[c] /= p[j];
+                for (i64 i = j + 1; i < m; ++i) {
+                    double *xi = x + (i < w ? c0 + i : R[i]) * k;
+                    for (i64 c = 0; c < k; ++c)
+                        xi[c] -= p[i] * xj[c];
+                }
+            }
+        }
+    if (backward)
+        for (i64 s = num_snodes - 1; s >= 0; --s) {
+            const i64 c0 = snode_col[s], w = snode_col[s + 1] - c0, m = w + row_ptr[s + 1] - row_ptr[s];
+            const i64 *R = rows + row_ptr[s] - w;
+            const double *P = L + panel_offset[s];
+            for (i64 j = w - 1; j >= 0; --j) {
+                double *xj = x + (c0 + j) * k;
+                const double *p = P + j * m;
+                for (i64 i = j + 1; i < m; ++i) {
+                    const double *xi = x + (i < w ? c0 + i : R[i]) * k;
+                    for (i64 c = 0; c < k; ++c)
+                        xj[c] -= p[i] * xi[c];
+                }
+                for (i64 c = 0; c < k; ++c)
+                    xj[c] /= p[j];
+            }
+        }
+}
+
 /* ---- network figures (stats/network.py) ------------------------------------------------------- */
 
 void min_cosine(const double *rays, const i64 *starts, const i64 *counts, i64 num_points, double *out, int threads)

@@ -54,7 +54,11 @@ _SIGNATURES = {
     "min_cosine": "pppqpi",
     "cast_terrain": "ppqpqqppipi",
     "cast_boxes": "ppqppppqppp",
+    "minimum_degree": "pppqpp",
+    "supernodal_cholesky": "qppppppppqppppppppp",
+    "supernodal_solve": "qppppppqii",
 }
+_RESTYPES = {"minimum_degree": ctypes.c_int, "supernodal_cholesky": ctypes.c_int64}
 _CTYPES = {"p": ctypes.c_void_p, "q": ctypes.c_int64, "i": ctypes.c_int}
 
 
@@ -125,7 +129,7 @@ def _load() -> ctypes.CDLL:
     for name, kinds in _SIGNATURES.items():
         function = getattr(library, name)
         function.argtypes = [_CTYPES[k] for k in kinds]
-        function.restype = None
+        function.restype = _RESTYPES.get(name)
     return library
 
 
@@ -155,3 +159,18 @@ def pointer(array: np.ndarray, dtype=np.float64) -> int:
 def pointers(arrays: tuple[np.ndarray, ...]) -> ctypes.Array:
     """A C array of the data addresses of C-contiguous float64 ``arrays`` (keep ``arrays`` alive)."""
     return (ctypes.c_void_p * max(len(arrays), 1))(*(pointer(a) for a in arrays))
+
+
+def blas_function(name: str) -> int:
+    """The address of scipy's BLAS or LAPACK routine ``name`` (``scipy.linalg.cython_blas`` /
+    ``cython_lapack``: Fortran calling convention, 32-bit integers), for the loops that call it."""
+    import scipy.linalg.cython_blas as blas
+    import scipy.linalg.cython_lapack as lapack
+
+    module = blas if name in blas.__pyx_capi__ else lapack
+    capsule = module.__pyx_capi__[name]
+    get_name = ctypes.pythonapi.PyCapsule_GetName
+    get_name.restype, get_name.argtypes = ctypes.c_char_p, [ctypes.py_object]
+    get_pointer = ctypes.pythonapi.PyCapsule_GetPointer
+    get_pointer.restype, get_pointer.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
+    return get_pointer(capsule, get_name(capsule))

@@ -1,12 +1,10 @@
-"""Factorisation of the reduced camera system: dense Cholesky, or sparse LU in symmetric mode.
+"""Factorisation of the reduced camera system: dense Cholesky, or a supernodal sparse Cholesky.
 
-scipy has no sparse Cholesky; SuperLU with no row pivoting (``diag_pivot_thresh=0``) and
-SymmetricMode factors S as L·U with U's diagonal the LDLᵀ pivots, so S is positive definite exactly
-when all of them are positive and the row and column permutations agree. The column ordering is
-COLAMD: on the reduced system of a 1 000-exposure aerial rig block (6 017 unknowns, 3.1 M
-non-zeros) it factorised in 0.62 s with 5.5 M non-zeros in L+U, against 1.95 s and 6.1 M with
-MMD on AᵀA+A (and 24 s, 36 M with MMD on AᵀA); a 1 500-frame street rig's (9 018 unknowns):
-0.56 s against 1.01 s.
+The sparse path (:mod:`colmap_rig.solve.cholesky`) orders and analyses the pattern once
+(:class:`SparseAnalysis` keeps it while the pattern stays the same, as it does across the LM
+iterations) and factorises numerically per call. It replaced scipy's SuperLU (symmetric mode,
+COLAMD), whose factorisations took 7.7 s per LM iteration on the reduced system of a 2 000-exposure
+aerial rig block (12 017 unknowns, 6.75 M non-zeros); see docs/performance.md.
 """
 
 from __future__ import annotations
@@ -18,7 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
+
+from colmap_rig.solve.cholesky import SymbolicCholesky
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +46,7 @@ class Factorization:
         return self.factor.solve(b)
 
     def inverse_form(self, A: np.ndarray) -> np.ndarray:
-        """Aᵀ S⁻¹ A (m × m) for A (n × m): dense, one triangular solve, (U⁻ᵀA)ᵀ(U⁻ᵀA) with S = UᵀU."""
+        """Aᵀ S⁻¹ A (m × m) for A (n × m): one triangular solve, ZᵀZ with Z = U⁻ᵀA (S = UᵀU) or L⁻¹PA."""
         A = np.asarray(A, dtype=np.float64)
         if A.ndim != 2 or A.shape[0] != self.size:
             raise ValueError(f"{A.shape=} but expected ({self.size}, m)")
@@ -55,8 +54,10 @@ class Factorization:
             U, lower = self.factor
             Z = scipy.linalg.solve_triangular(U, A, trans="N" if lower else "T", lower=lower, check_finite=False)
             return Z.T @ Z
-        out = A.T @ self.solve(A)
-        return 0.5 * (out + out.T)
+        if self.size == 0:
+            return np.zeros((A.shape[1], A.shape[1]))
+        Z = self.factor.half_solve(A)
+        return Z.T @ Z
 
 
 def choose_solver(num_columns: int, dense_max_unknowns: int) -> LinearSolver:
@@ -64,22 +65,39 @@ def choose_solver(num_columns: int, dense_max_unknowns: int) -> LinearSolver:
     return LinearSolver.DENSE if num_columns <= dense_max_unknowns else LinearSolver.SPARSE
 
 
-def factorize(S: np.ndarray | sp.spmatrix, *, overwrite: bool = False) -> Factorization | None:
-    """Factorise a symmetric S (dense ndarray or scipy sparse); None when it is not positive definite."""
+class SparseAnalysis:
+    """The symbolic analysis of the last sparse pattern factorised, reused while the pattern is the same."""
+
+    def __init__(self) -> None:
+        self.symbolic: SymbolicCholesky | None = None
+        self.num_analyses = 0
+
+    def of(self, S: sp.csr_matrix) -> SymbolicCholesky:
+        if self.symbolic is None or not self.symbolic.matches(S):
+            self.symbolic = SymbolicCholesky.analyse(S)
+            self.num_analyses += 1
+            log.debug("sparse Cholesky: %d unknowns, %d column groups, %d supernodes, %d factor entries",
+                      self.symbolic.n, self.symbolic.num_groups, self.symbolic.num_supernodes,
+                      self.symbolic.factor_entries)
+        return self.symbolic
+
+
+def factorize(S: np.ndarray | sp.spmatrix, *, overwrite: bool = False,
+              analysis: SparseAnalysis | None = None) -> Factorization | None:
+    """Factorise a symmetric S (dense ndarray or scipy sparse); None when it is not positive definite.
+
+    A sparse S is analysed by ``analysis`` (a fresh one when None)."""
     n = S.shape[0]
     if S.shape != (n, n):
         raise ValueError(f"{S.shape=} but expected (n,n)")
     if sp.issparse(S):
-        try:
-            lu = spla.splu(sp.csc_matrix(S), permc_spec="COLAMD", diag_pivot_thresh=0.0,
-                           options={"SymmetricMode": True})
-        except RuntimeError as exc:            # exactly singular
-            log.debug("sparse factorisation failed: %s", exc)
-            return None
-        pivots = lu.U.diagonal()
-        if not (np.all(pivots > 0) and np.array_equal(lu.perm_r, lu.perm_c)):
-            return None
-        return Factorization(LinearSolver.SPARSE, n, lu)
+        if n == 0:
+            return Factorization(LinearSolver.SPARSE, 0, None)
+        S = sp.csr_matrix(S)
+        if not S.has_sorted_indices:
+            S = S.sorted_indices()
+        factor = (analysis or SparseAnalysis()).of(S).factorize(S)
+        return None if factor is None else Factorization(LinearSolver.SPARSE, n, factor)
     if n == 0:
         return Factorization(LinearSolver.DENSE, 0, (np.zeros((0, 0)), False))
     try:

@@ -33,7 +33,8 @@ from threadpoolctl import threadpool_limits
 
 from colmap_rig.config import Loss, SolverOptions
 from colmap_rig.problem.linearization import Linearization
-from colmap_rig.solve.linear import Factorization, LinearSolver, choose_solver, factorize, rank_deficiency
+from colmap_rig.solve.linear import (Factorization, LinearSolver, SparseAnalysis, choose_solver, factorize,
+                                     rank_deficiency)
 from colmap_rig.solve.loss import RobustLoss
 from colmap_rig.solve.schur import Reduced, ReducedSystem, SchurStructure
 from colmap_rig.solve.summary import IterationRecord, SolveSummary, Status, Timings
@@ -136,15 +137,15 @@ def _robust_model(lin: Linearization, weights: np.ndarray, loss: RobustLoss) -> 
                                point_jacobian=project(lin.point_jacobian), camera_blocks=blocks)
 
 
-def _step(system: ReducedSystem, lam: float, sparse: bool, clock: _Clock) -> _Step | None:
+def _step(system: ReducedSystem, lam: float, analysis: SparseAnalysis | None, clock: _Clock) -> _Step | None:
     """The damped step at λ, or None when the reduced system is not positive definite.
 
     At λ = 0 the reduced system and its factorisation are kept (the matrix is not overwritten):
     when the solver stops there they are the undamped system at the solution.
     """
-    reduced = clock("schur", system.reduce, lam, sparse)
+    reduced = clock("schur", system.reduce, lam, analysis is not None)
     keep = lam == 0.0
-    factor = clock("factorize", factorize, reduced.matrix, overwrite=not keep)
+    factor = clock("factorize", factorize, reduced.matrix, overwrite=not keep, analysis=analysis)
     if factor is None:
         return None
     dc = clock("factorize", factor.solve, reduced.rhs)
@@ -155,11 +156,12 @@ def _step(system: ReducedSystem, lam: float, sparse: bool, clock: _Clock) -> _St
                  reduced if keep else None, factor if keep else None)
 
 
-def _gauss_newton_step(system: ReducedSystem, lam: float, sparse: bool, clock: _Clock) -> _Step | None:
+def _gauss_newton_step(system: ReducedSystem, lam: float, analysis: SparseAnalysis | None,
+                       clock: _Clock) -> _Step | None:
     """The step at λ ≈ 0: the smallest of 0, 1e-9, 1e-7, … below ``lam`` whose system factorises."""
     trial = 0.0
     while trial < lam:
-        step = _step(system, trial, sparse, clock)
+        step = _step(system, trial, analysis, clock)
         if step is not None:
             return step
         trial = _GAUSS_NEWTON_LAMBDA if trial == 0.0 else trial * 100.0
@@ -203,6 +205,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
     front = clock("evaluate", problem.cheirality, state)
     kind = choose_solver(lin.num_columns, options.dense_max_unknowns)
     sparse = kind is LinearSolver.SPARSE
+    analysis = SparseAnalysis() if sparse else None    # the sparse pattern's ordering, found once
     inliers_initial = int(np.count_nonzero(loss.inliers(lin.residual)))
     initial_cost = cost
     history = [cost]
@@ -240,7 +243,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         if lam > options.max_lambda:
             status, message = Status.FAILURE, f"no decrease found: lambda {lam:.1e} > max_lambda {options.max_lambda:g}"
             break
-        step = _step(system, lam, sparse, clock)
+        step = _step(system, lam, analysis, clock)
         if step is None:
             iteration += 1
             rejected += 1
@@ -250,7 +253,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         note = ""
         if cost > 0 and step.predicted / cost <= options.function_tolerance:
             gn = step if lam <= _GAUSS_NEWTON_LAMBDA else \
-                None if gauss_newton_rejected else _gauss_newton_step(system, lam, sparse, clock)
+                None if gauss_newton_rejected else _gauss_newton_step(system, lam, analysis, clock)
             if gn is None or gn.predicted / cost <= options.function_tolerance:
                 final_step = gn
                 kind_of = "damped (Gauss-Newton step rejected)" if gauss_newton_rejected else "Gauss-Newton"
@@ -316,7 +319,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         deficiency, eig = clock("factorize", rank_deficiency, reduced.matrix, options.rank_tolerance)
         smallest = tuple(float(e) for e in eig)
     if finite and factorization is None:
-        factorization = clock("factorize", factorize, reduced.matrix)
+        factorization = clock("factorize", factorize, reduced.matrix, analysis=analysis)
     summary = SolveSummary(
         status=status, message=message, iterations=iteration, initial_cost=initial_cost, final_cost=cost,
         cost_history=tuple(history),

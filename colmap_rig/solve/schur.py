@@ -375,11 +375,13 @@ class ReducedSystem:
         coupling = coupling_blocks(v_inv, self.w_point_major, st.entries, st.targets)
         if sparse:
             c_rows, c_cols, c_vals = negated_triplets(coupling, st.entries, st.targets)
-            S = sp.csr_matrix((np.concatenate([self.U_vals, lam * self.D_columns, c_vals]),
-                               (np.concatenate([st.u_rows, np.arange(n), c_rows]),
-                                np.concatenate([st.u_cols, np.arange(n), c_cols]))), shape=(n, n))
-            if self.prior_columns.size:
-                S = (S + (self.prior_jacobian.T @ self.prior_jacobian)).tocsr()
+            # the priors as triplets too (a sparse sum would drop exact zeros): the pattern, and so the
+            # sparse Cholesky's analysis, stays the same at every λ and iteration
+            prior = (self.prior_jacobian.T @ self.prior_jacobian).tocoo() if self.prior_columns.size else \
+                sp.coo_matrix((n, n))
+            S = sp.csr_matrix((np.concatenate([self.U_vals, lam * self.D_columns, c_vals, prior.data]),
+                               (np.concatenate([st.u_rows, np.arange(n), c_rows, prior.row]),
+                                np.concatenate([st.u_cols, np.arange(n), c_cols, prior.col]))), shape=(n, n))
         else:
             S = np.zeros((n, n))
             S_flat = S.reshape(-1)
