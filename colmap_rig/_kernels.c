@@ -310,6 +310,8 @@ void gram_blocks(const double *J1, i64 k1, const double *J2, i64 k2, const doubl
 typedef void (*potrf_fn)(char *, int *, double *, int *, int *);
 typedef void (*trsm_fn)(char *, char *, char *, char *, int *, int *, double *, double *, int *, double *, int *);
 typedef void (*syrk_fn)(char *, char *, int *, int *, double *, double *, int *, double *, double *, int *);
+typedef void (*gemm_fn)(char *, char *, int *, int *, int *, double *, double *, int *, double *, int *, double *,
+                        double *, int *);
 
 /* Minimum (external) degree ordering of a graph of n weighted nodes (CSR adj_ptr/adj, symmetric,
  * self loops ignored) on an explicit elimination graph of n × ceil(n/64) bits: eliminating v joins
@@ -440,43 +442,52 @@ i64 supernodal_cholesky(i64 num_snodes, const i64 *snode_col, const i64 *row_ptr
     return 0;
 }
 
-/* x (n × k, row-major) ← L⁻¹ x (forward) and/or L⁻ᵀ x (backward) with the factor of supernodal_cholesky */
+/* x (n × k, row-major) ← L⁻¹ x (forward) and/or L⁻ᵀ x (backward) with the factor of supernodal_cholesky,
+ * a supernode's columns by trsm and its rows below by gemm through `work` (≥ k × max r doubles); x is
+ * taken as the column-major k × n matrix Xᵀ, so the solves are from the right. */
 void supernodal_solve(i64 num_snodes, const i64 *snode_col, const i64 *row_ptr, const i64 *rows,
-                      const i64 *panel_offset, const double *L, double *x, i64 k, int forward, int backward)
+                      const i64 *panel_offset, const double *L, double *x, i64 k, int forward, int backward,
+                      double *work, const void *trsm_ptr, const void *gemm_ptr)
 {
+    trsm_fn trsm = (trsm_fn)trsm_ptr;
+    gemm_fn gemm = (gemm_fn)gemm_ptr;
+    char right = 'R', lower = 'L', trans = 'T', notrans = 'N', nonunit = 'N';
+    double one = 1.0, minus_one = -1.0, zero = 0.0;
+    int ki = (int)k;
     if (forward)
         for (i64 s = 0; s < num_snodes; ++s) {
-            const i64 c0 = snode_col[s], w = snode_col[s + 1] - c0, m = w + row_ptr[s + 1] - row_ptr[s];
-            const i64 *R = rows + row_ptr[s] - w;
+            const i64 c0 = snode_col[s], w = snode_col[s + 1] - c0, r = row_ptr[s + 1] - row_ptr[s];
+            const i64 *R = rows + row_ptr[s];
             const double *P = L + panel_offset[s];
-            for (i64 j = 0; j < w; ++j) {
-                double *xj = x + (c0 + j) * k;
-                const double *p = P + j * m;
+            int wi = (int)w, ri = (int)r, mi = (int)(w + r);
+            trsm(&right, &lower, &trans, &nonunit, &ki, &wi, &one, (double *)P, &mi, x + c0 * k, &ki);
+            if (r == 0)
+                continue;
+            gemm(&notrans, &trans, &ki, &ri, &wi, &one, x + c0 * k, &ki, (double *)P + w, &mi, &zero, work, &ki);
+            for (i64 i = 0; i < r; ++i) {
+                double *xi = x + R[i] * k;
+                const double *u = work + i * k;
                 for (i64 c = 0; c < k; ++c)
-                    xj[c] /= p[j];
-                for (i64 i = j + 1; i < m; ++i) {
-                    double *xi = x + (i < w ? c0 + i : R[i]) * k;
-                    for (i64 c = 0; c < k; ++c)
-                        xi[c] -= p[i] * xj[c];
-                }
+                    xi[c] -= u[c];
             }
         }
     if (backward)
         for (i64 s = num_snodes - 1; s >= 0; --s) {
-            const i64 c0 = snode_col[s], w = snode_col[s + 1] - c0, m = w + row_ptr[s + 1] - row_ptr[s];
-            const i64 *R = rows + row_ptr[s] - w;
+            const i64 c0 = snode_col[s], w = snode_col[s + 1] - c0, r = row_ptr[s + 1] - row_ptr[s];
+            const i64 *R = rows + row_ptr[s];
             const double *P = L + panel_offset[s];
-            for (i64 j = w - 1; j >= 0; --j) {
-                double *xj = x + (c0 + j) * k;
-                const double *p = P + j * m;
-                for (i64 i = j + 1; i < m; ++i) {
-                    const double *xi = x + (i < w ? c0 + i : R[i]) * k;
+            int wi = (int)w, ri = (int)r, mi = (int)(w + r);
+            if (r > 0) {
+                for (i64 i = 0; i < r; ++i) {
+                    const double *xi = x + R[i] * k;
+                    double *u = work + i * k;
                     for (i64 c = 0; c < k; ++c)
-                        xj[c] -= p[i] * xi[c];
+                        u[c] = xi[c];
                 }
-                for (i64 c = 0; c < k; ++c)
-                    xj[c] /= p[j];
+                gemm(&notrans, &notrans, &ki, &wi, &ri, &minus_one, work, &ki, (double *)P + w, &mi, &one,
+                     x + c0 * k, &ki);
             }
+            trsm(&right, &lower, &notrans, &nonunit, &ki, &wi, &one, (double *)P, &mi, x + c0 * k, &ki);
         }
 }
 

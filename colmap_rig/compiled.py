@@ -56,7 +56,7 @@ _SIGNATURES = {
     "cast_boxes": "ppqppppqppp",
     "minimum_degree": "pppqpp",
     "supernodal_cholesky": "qppppppppqppppppppp",
-    "supernodal_solve": "qppppppqii",
+    "supernodal_solve": "qppppppqiippp",
 }
 _RESTYPES = {"minimum_degree": ctypes.c_int, "supernodal_cholesky": ctypes.c_int64}
 _CTYPES = {"p": ctypes.c_void_p, "q": ctypes.c_int64, "i": ctypes.c_int}

@@ -12,10 +12,12 @@ takes minutes).
 Each measurement runs in a fresh process that reads the model from disk: ours is
 ``colmap_rig.refine(reconstruction)`` with default options (conversions, grouping, averaging,
 adjustment, statistics; no files written), COLMAP ``pycolmap.bundle_adjustment`` with its defaults
-and the intrinsics fixed (``--colmap``; killed after ``--colmap-timeout`` s). Wall time, solve time,
-iterations and the peak resident set (VmHWM) are printed per size; then, per kind, the exponents of
-time and memory against image points fitted by least squares on their logarithms (t ∝ M^a).
-The load average is printed with each row: the machine may be shared.
+and the intrinsics fixed (``--colmap``; killed after ``--colmap-timeout`` s, and not run at the
+kind's larger sizes after that). Wall time, our process's CPU time over the same span, solve time,
+its Schur-complement and factorisation parts, iterations and the peak resident set (VmHWM) are
+printed per size; then, per kind, the exponents of time and memory against image points fitted by
+least squares on their logarithms (t ∝ M^a). The load average is printed with each row: the
+machine may be shared, and the CPU time is the figure that sharing does not inflate.
 """
 
 from __future__ import annotations
@@ -61,12 +63,14 @@ def child(method: str, model: Path) -> None:
         import colmap_rig
 
         rec = pycolmap.Reconstruction(str(model))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = colmap_rig.refine(rec)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         summary = result.summary
-        out = {"wall_s": wall, "solve_s": result.report["timing_s"]["solve"], "iterations": summary.iterations,
-               "status": str(summary.status)}
+        stages = result.report["timing_s"]["solve_stages"]
+        out = {"wall_s": wall, "cpu_s": cpu, "solve_s": result.report["timing_s"]["solve"],
+               "schur_s": stages["schur"], "factorize_s": stages["factorize"], "iterations": summary.iterations,
+               "final_cost": summary.final_cost, "status": str(summary.status)}
     else:
         from colmap_rig.io.colmap_ba import run_colmap_bundle_adjustment
         from colmap_rig.io.colmap_model import read_model
@@ -112,14 +116,15 @@ def main(argv: list[str] | None = None) -> None:
 
     workdir = args.workdir or Path(tempfile.mkdtemp(prefix="bench_scale_"))
     print(f"{os.cpu_count()} cores, compiled loops on {NUM_THREADS} threads, seed {args.seed}, models in {workdir}")
-    head = (f"{'kind':7s} {'size':>5s} {'images':>7s} {'img pts':>8s} {'ours s':>8s} {'solve s':>8s} {'it':>4s} "
-            f"{'MiB':>7s} {'colmap s':>9s} {'MiB':>7s} {'load':>5s}")
+    head = (f"{'kind':7s} {'size':>5s} {'images':>7s} {'img pts':>8s} {'ours s':>8s} {'cpu s':>7s} {'solve s':>8s} "
+            f"{'schur':>6s} {'fact':>6s} {'it':>4s} {'MiB':>7s} {'colmap s':>9s} {'MiB':>7s} {'load':>5s}")
     print(head)
     print("-" * len(head), flush=True)
     fits = {}
     for kind in _KINDS:
         sizes = [int(s) for s in getattr(args, kind).split(",") if s.strip()]
         points, walls, peaks = [], [], []
+        colmap = args.colmap
         for size in sizes:
             model = workdir / f"{kind}_{size}"
             if not (model / "images.bin").exists():
@@ -127,12 +132,13 @@ def main(argv: list[str] | None = None) -> None:
             scene = read_model(model)
             load = os.getloadavg()[0]
             ours = measure("ours", model, None)
-            theirs = measure("colmap", model, args.colmap_timeout) if args.colmap else None
-            colmap_s = (f"{theirs['wall_s']:9.1f} {theirs['peak_mib']:7.0f}" if theirs else
-                        f"{'> ' + format(args.colmap_timeout, 'g') if args.colmap else '-':>9s} {'-':>7s}")
+            theirs = measure("colmap", model, args.colmap_timeout) if colmap else None
+            missing = ("> " + format(args.colmap_timeout, "g") if colmap else "not run") if args.colmap else "-"
+            colmap_s = f"{theirs['wall_s']:9.1f} {theirs['peak_mib']:7.0f}" if theirs else f"{missing:>9s} {'-':>7s}"
+            colmap = colmap and theirs is not None      # a larger block of the kind takes longer still
             print(f"{kind:7s} {size:5d} {scene.num_images:7d} {len(scene.obs_image):8d} {ours['wall_s']:8.1f} "
-                  f"{ours['solve_s']:8.1f} {ours['iterations']:4d} {ours['peak_mib']:7.0f} {colmap_s} {load:5.1f}",
-                  flush=True)
+                  f"{ours['cpu_s']:7.1f} {ours['solve_s']:8.1f} {ours['schur_s']:6.1f} {ours['factorize_s']:6.1f} "
+                  f"{ours['iterations']:4d} {ours['peak_mib']:7.0f} {colmap_s} {load:5.1f}", flush=True)
             points.append(len(scene.obs_image))
             walls.append(ours["wall_s"])
             peaks.append(ours["peak_mib"])

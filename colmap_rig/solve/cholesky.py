@@ -243,10 +243,14 @@ class SupernodalFactor:
         """``b (n,) | (n, k)`` in the old order → the solve's result in the new order, (n, k) C-contiguous."""
         sy = self.symbolic
         x = np.ascontiguousarray(np.asarray(b, dtype=np.float64).reshape(sy.n, -1)[sy.perm])
+        if x.size == 0:
+            return x
         q = np.int64
+        work = np.empty(max(x.shape[1] * int(np.diff(sy.row_ptr).max(initial=0)), 1))
         LIBRARY.supernodal_solve(sy.num_supernodes, pointer(sy.snode_col, q), pointer(sy.row_ptr, q),
                                  pointer(sy.rows, q), pointer(sy.panel_offset, q), pointer(self.L), pointer(x),
-                                 x.shape[1], int(forward), int(backward))
+                                 x.shape[1], int(forward), int(backward), pointer(work),
+                                 ctypes.c_void_p(_BLAS["dtrsm"]), ctypes.c_void_p(_BLAS["dgemm"]))
         return x
 
     def solve(self, b: np.ndarray) -> np.ndarray:

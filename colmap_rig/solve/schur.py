@@ -149,6 +149,17 @@ class _Targets:
 
 
 @dataclass(frozen=True)
+class _SparseLayout:
+    """A sparse S's CSR pattern (sorted, explicit zeros kept) and the place of each triplet in it."""
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    position: np.ndarray
+    prior_rows: np.ndarray
+    prior_cols: np.ndarray
+
+
+@dataclass(frozen=True)
 class _UTerm:
     b1: int
     b2: int
@@ -258,6 +269,24 @@ class SchurStructure:
             instance_column_ptr=np.concatenate([[0], np.cumsum(instance_k)]).astype(np.int64),
             obs_instance=obs_instance, obs_entry=obs_entry, size=int(pm_size.sum()),
             max_k=int(instance_k.max()) if G else 1)
+
+    def sparse_layout(self, c_rows: np.ndarray, c_cols: np.ndarray, prior_rows: np.ndarray,
+                      prior_cols: np.ndarray) -> "_SparseLayout":
+        """The CSR pattern of a sparse S from its triplets (U, the diagonal, the coupling blocks ``c_*``, the
+        priors ``prior_*``) and each triplet's place in it; computed once while the prior pattern stays
+        (the others are fixed by the structure): S's values are then one bincount per reduction."""
+        cached = getattr(self, "_layout", None)
+        if cached is not None and np.array_equal(cached.prior_rows, prior_rows) and \
+                np.array_equal(cached.prior_cols, prior_cols):
+            return cached
+        n = self.num_columns
+        keys = np.concatenate([self.u_rows * n + self.u_cols, np.arange(n) * (n + 1), c_rows * n + c_cols,
+                               np.asarray(prior_rows, np.int64) * n + prior_cols])
+        unique, position = np.unique(keys, return_inverse=True)
+        self._layout = _SparseLayout(indptr=np.searchsorted(unique, np.arange(n + 1) * n).astype(np.int32),
+                                     indices=(unique % n).astype(np.int32), position=position.ravel(),
+                                     prior_rows=np.array(prior_rows), prior_cols=np.array(prior_cols))
+        return self._layout
 
     def check(self, lin: Linearization) -> None:
         """Raise ValueError when ``lin`` does not have the structure this was built from."""
@@ -379,9 +408,11 @@ class ReducedSystem:
             # sparse Cholesky's analysis, stays the same at every λ and iteration
             prior = (self.prior_jacobian.T @ self.prior_jacobian).tocoo() if self.prior_columns.size else \
                 sp.coo_matrix((n, n))
-            S = sp.csr_matrix((np.concatenate([self.U_vals, lam * self.D_columns, c_vals, prior.data]),
-                               (np.concatenate([st.u_rows, np.arange(n), c_rows, prior.row]),
-                                np.concatenate([st.u_cols, np.arange(n), c_cols, prior.col]))), shape=(n, n))
+            layout = st.sparse_layout(c_rows, c_cols, prior.row, prior.col)
+            values = np.bincount(layout.position, minlength=layout.indices.size,
+                                 weights=np.concatenate([self.U_vals, lam * self.D_columns, c_vals, prior.data]))
+            S = sp.csr_matrix((values, layout.indices, layout.indptr), shape=(n, n), copy=False)
+            S.has_sorted_indices = True
         else:
             S = np.zeros((n, n))
             S_flat = S.reshape(-1)
