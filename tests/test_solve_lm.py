@@ -223,9 +223,12 @@ def test_dense_and_sparse_paths_agree():
     x0 = toy.initial_state(seed=4)
     dense = solve(toy, x0, TIGHT)
     sparse = solve(toy, x0, dataclasses.replace(TIGHT, dense_max_unknowns=10))
-    assert sparse.summary.linear_solver is LinearSolver.SPARSE and sparse.summary.rank_deficiency is None
+    assert sparse.summary.linear_solver is LinearSolver.SPARSE
+    assert sparse.summary.rank_deficiency == dense.summary.rank_deficiency == 0   # checked by size on either path
     assert dense.summary.converged and sparse.summary.converged
-    np.testing.assert_allclose(sparse.state, dense.state, rtol=0, atol=1e-9)
+    # the last steps are at the cost's round-off (ρ from cost changes of ~1e-13 relative), where either
+    # path may take or refuse a step of ~1e-9 along the flattest direction
+    np.testing.assert_allclose(sparse.state, dense.state, rtol=0, atol=2e-8)
     assert sparse.summary.final_cost == pytest.approx(dense.summary.final_cost, rel=1e-12)
 
 

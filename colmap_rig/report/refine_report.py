@@ -89,7 +89,7 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
         "datum_defect": int(counts["datum_defect"]),
         "gauge": counts.get("gauge"),
         "expected_rank_deficiency": expected,
-        "numerical_rank_deficiency": numerical,     # None: not checked (sparse path or too large)
+        "numerical_rank_deficiency": numerical,     # None: not checked (too large)
         "consistent": None if numerical is None else bool(numerical == expected),
     }
     if numerical is not None and numerical != expected:

@@ -74,7 +74,7 @@ class SolveSummary:
     num_degenerate_points: int               # point blocks not invertible at the solution (not eliminated)
     final_lambda: float
     final_gradient_cosine: float
-    rank_deficiency: int | None              # of the undamped reduced system at the solution (dense, small only)
+    rank_deficiency: int | None              # of the undamped reduced system at the solution (small systems only)
     smallest_eigenvalues: tuple[float, ...]  # of the Jacobi-scaled reduced system, when rank_deficiency is known
 
     @property
