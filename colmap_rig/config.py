@@ -226,7 +226,7 @@ class SolverOptions:
     min_diagonal: float = 1e-6            # floor of diag(JᵀJ) in the damping
     loss: Loss = Loss.TRIVIAL
     loss_scale_px: float = 1.0
-    dense_max_unknowns: int = 1000        # reduced systems up to this size use dense Cholesky, sparse above
+    dense_max_unknowns: int = 2000        # reduced systems up to this size use dense Cholesky, sparse above
     rank_check_max_unknowns: int = 2000   # eigenvalue rank check of the reduced system up to this size
     rank_tolerance: float = 1e-10         # eigenvalues below this × the largest (Jacobi-scaled) are deficient
     blas_threads: int | None = 1          # BLAS threads inside the solver (None: numpy's default)

@@ -32,7 +32,7 @@ solver:                      # Levenberg–Marquardt, points eliminated by the S
   min_diagonal: 1.0e-6           # floor of diag(JᵀJ) in the damping
   loss: trivial                  # trivial | huber | cauchy | soft_l1 (IRLS)
   loss_scale_px: 1.0             # robust loss scale, pixels
-  dense_max_unknowns: 1000       # reduced systems up to this size: dense Cholesky; above: sparse
+  dense_max_unknowns: 2000       # reduced systems up to this size: dense Cholesky; above: sparse
   rank_check_max_unknowns: 2000  # eigenvalue rank check of the reduced system at the solution up to this size
   rank_tolerance: 1.0e-10        # Jacobi-scaled eigenvalues below this × the largest count as deficient
   blas_threads: 1                # BLAS threads in the solver; null = numpy's default. The dense systems are
