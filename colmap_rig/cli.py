@@ -103,12 +103,18 @@ def _add_adjustment(p: argparse.ArgumentParser) -> None:
                    help="GNSS antenna in the rig frame, control units")
 
 
-def _add_statistics(p: argparse.ArgumentParser) -> None:
-    """The statistics a refinement reports by default, each with the flag that skips it."""
+def _add_refined_output(p: argparse.ArgumentParser) -> None:
+    """What a refinement writes (refine, sfm): the model's format, the report, the statistics it carries by
+    default (each with the flag that skips it) and COLMAP's rig BA beside it."""
+    p.add_argument("--text", action="store_true", help="write the COLMAP text format")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    p.add_argument("--no-html", action="store_true", help="skip report.html and its figures (faster)")
     p.add_argument("--no-outlier-tests", action="store_false", dest="outlier_tests", default=True,
                    help="skip the redundancy numbers and outlier tests per image point (faster)")
     p.add_argument("--no-point-covariances", action="store_false", dest="point_covariances", default=True,
                    help="skip the 3×3 covariance of every point (faster)")
+    p.add_argument("--compare-colmap", action="store_true",
+                   help="also adjust with COLMAP's rig bundle adjustment and report both side by side")
 
 
 def _add_image_residuals(p: argparse.ArgumentParser) -> None:
@@ -366,12 +372,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("output", type=Path, help="output folder: COLMAP model, rig_config.json, report.json")
     _add_grouping(p)
     _add_adjustment(p)
-    p.add_argument("--text", action="store_true", help="write the COLMAP text format")
-    p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
-    p.add_argument("--no-html", action="store_true", help="skip report.html and its figures (faster)")
-    _add_statistics(p)
-    p.add_argument("--compare-colmap", action="store_true",
-                   help="also adjust with COLMAP's rig bundle adjustment and report both side by side")
+    _add_refined_output(p)
     _add_image_residuals(p)
     p.set_defaults(func=cmd_refine)
 
@@ -392,11 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--all-models", action="store_true", help="refine every model the mapper made, not only the largest")
     _add_grouping(p)
     _add_adjustment(p)
-    p.add_argument("--compare-colmap", action="store_true", help="also run COLMAP's rig BA on the same model")
-    p.add_argument("--text", action="store_true", help="write the refined model as text")
-    p.add_argument("--no-html", action="store_true", help="no report.html")
-    _add_statistics(p)
-    p.add_argument("--overwrite", action="store_true")
+    _add_refined_output(p)
     p.set_defaults(func=cmd_sfm)
 
     p = sub.add_parser("compare", help="colmap-rig and COLMAP's rig bundle adjustment on the same input, side by side")
