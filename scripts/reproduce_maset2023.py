@@ -2,6 +2,8 @@
 
     python scripts/reproduce_maset2023.py [--trials 100] [--levels 10] [--seed 0] [--workers 1] [--out docs/]
 
+The figures need matplotlib, which colmap-rig itself does not: ``pip install '.[reproduce]'``.
+
 For each of ``--levels`` image-noise levels log-spaced from 0.5 to 5 px and each trial, a new seeded
 Maltese-cross block (``colmap_rig.simulate.maltese.maltese_block``: new terrain, tie points, noise and
 initial-value perturbation) is refined twice in memory with ``colmap_rig.pipeline.refine_scene``:

@@ -182,7 +182,7 @@ def test_report_is_drawn_again_from_the_saved_state(maltese_dir, tmp_path, capsy
     assert main(["-q", "report", str(out), "--out", str(again)]) == 0
     assert json.loads((again / "report.json").read_text()) == json.loads((out / "report.json").read_text())
     first, second = (out / "report.html").read_text(), (again / "report.html").read_text()
-    assert second.count("<img") == first.count("<img") == 6
+    assert second.count("<svg aria-label=") == first.count("<svg aria-label=") == 6
     assert first.split('<h2 id="figures">')[0] == second.split('<h2 id="figures">')[0]   # same tables
     capsys.readouterr()
     assert main(["-q", "report", str(maltese_dir / "model"), "--out", str(tmp_path / "x")]) == 2

@@ -4,11 +4,9 @@ is the camera's own (zero without distortion; analytic and pycolmap values with 
 
 from __future__ import annotations
 
-import base64
 import html
 import json
 import re
-import struct
 
 import numpy as np
 import pycolmap
@@ -21,21 +19,10 @@ from colmap_rig.report import figures
 from colmap_rig.report.figure_data import figure_data, save_figure_data
 from colmap_rig.report.html import render_report_html
 from colmap_rig.simulate.maltese import maltese_block
+from tests.svgcheck import PNG_URI, page_figures, svg_size
 
 BASE_FIGURES = 6          # the figures every page has (test_report_html.FIGURE_IDS)
 PIXEL_MM = 0.0052
-
-
-def _png_size(png: bytes) -> tuple[int, int]:
-    assert png[:8] == b"\x89PNG\r\n\x1a\n" and png[12:16] == b"IHDR"
-    return struct.unpack(">II", png[16:24])
-
-
-def _images(page: str) -> list[bytes]:
-    prefix = "data:image/png;base64,"
-    srcs = re.findall(r'<img[^>]*\ssrc="([^"]*)"', page)
-    assert all(s.startswith(prefix) for s in srcs)
-    return [base64.b64decode(s[len(prefix):], validate=True) for s in srcs]
 
 
 def _figure(page: str, ident: str) -> str:
@@ -108,22 +95,23 @@ def test_sections_and_figures_are_embedded(page, outcome):
     rep = outcome.report
     cams = rep["cameras"]
     assert len(cams) == 1
-    pngs = _images(page)
-    assert len(pngs) == page.count("<img") == BASE_FIGURES + 2 * len(cams) + 1
-    assert all(min(_png_size(p)) > 100 for p in pngs)
+    svgs = page_figures(page)
+    assert len(svgs) == page.count("<svg aria-label=") == BASE_FIGURES + 2 * len(cams) + 1
+    assert all(min(svg_size(s)) > 100 for s in svgs)
     for ident in ["cameras", "control", "control-summary", "control-points", "check-points", "exposure-priors",
                   "control-alignment"]:
         assert f'id="{ident}"' in page, ident
     for c in cams:
         cid = c["camera_id"]
         for ident in (f"fig-camera-{cid}-correlation", f"fig-camera-{cid}-distortion"):
-            assert "<img" in _figure(page, ident)
+            assert "<svg " in _figure(page, ident)
         for ident in (f"camera-{cid}", f"camera-{cid}-parameters", f"camera-{cid}-correlations",
                       f"camera-{cid}-write-back"):
             assert f'id="{ident}"' in page, ident
-    assert "<img" in _figure(page, "fig-control-residuals")
+    assert "<svg " in _figure(page, "fig-control-residuals")
     low = page.lower()
-    for banned in ("<script", "href=", 'src="http', "url(", "<link"):
+    assert all(h.startswith(PNG_URI) for h in re.findall(r'href="([^"]*)"', page))    # embedded rasters only
+    for banned in ("<script", 'src="http', "url(", "<link"):
         assert banned not in low
     # the new sections come before the outlier tests and the general figures
     assert page.index('id="cameras"') < page.index('id="control"') < page.index('id="figures"')
@@ -203,7 +191,7 @@ def test_without_cameras_and_control_the_sections_are_absent(outcome):
     rep = {k: v for k, v in outcome.report.items() if k not in ("cameras", "camera_write_back", "control")}
     rep["warnings"] = []
     text = render_report_html(rep, figure_data(outcome))
-    assert text.count("<img") == BASE_FIGURES
+    assert len(page_figures(text)) == BASE_FIGURES
     for ident in ('id="cameras"', 'id="control"', "fig-camera-", "fig-control-residuals", 'id="control-points"'):
         assert ident not in text
 
@@ -217,7 +205,7 @@ def test_report_command_draws_the_new_figures_from_the_saved_files(outcome, page
     again = (tmp_path / "again" / "report.html").read_text(encoding="utf-8")
     ids = re.findall(r'<figure id="([^"]+)"', page)
     assert re.findall(r'<figure id="([^"]+)"', again) == ids
-    assert again.count("<img") == page.count("<img")
+    assert len(page_figures(again)) == len(page_figures(page))
     # from report.json alone the camera figures are the same pictures
     for c in json.loads((src / "report.json").read_text())["cameras"][:1]:
         for ident in (f"fig-camera-{c['camera_id']}-correlation", f"fig-camera-{c['camera_id']}-distortion"):
@@ -303,13 +291,13 @@ def test_figures_from_hand_made_report_entries():
     entry.update(param_names=list(entry["values"]), refined=["c_mm", "K1", "b1"],
                  correlation=[[None if i in (1, 2, 4, 5, 6, 7, 9) or k in (1, 2, 4, 5, 6, 7, 9) else
                                (1.0 if i == k else 0.97) for k in range(10)] for i in range(10)])
-    for png in (figures.intrinsics_correlation(entry), figures.distortion(entry),
+    for svg in (figures.intrinsics_correlation(entry), figures.distortion(entry),
                 figures.distortion(_photo("computer_vision", {"c_mm": 16.0}))):          # zero field
-        assert min(_png_size(png)) > 100
+        assert min(svg_size(svg)) > 100
     pts = lambda n, res: {"source": "x.csv", "rms": {"x": 0.1, "y": 0.1, "z": 0.1},   # noqa: E731
                           "points": [{"label": f"p{i}", "adjusted": [10.0 * i, 5.0 * i * i, 1.0], "residual": res}
                                      for i in range(n)]}
     for control in ({"check_points": pts(3, [0.01, -0.02, None])},
                     {"control_points": pts(4, [None, None, 0.03]), "exposure_priors": pts(5, [0.1, 0.1, 0.1])},
                     {"control_points": pts(2, [0.0, 0.0, 0.0])}, {}):
-        assert min(_png_size(figures.control_residuals(control))) > 100
+        assert min(svg_size(figures.control_residuals(control))) > 100

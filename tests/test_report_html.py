@@ -5,9 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
-import base64
 import re
-import struct
 import subprocess
 import sys
 
@@ -20,17 +18,11 @@ from colmap_rig.report import figures
 from colmap_rig.report.figure_data import figure_data
 from colmap_rig.report.html import render_report_html, write_report_html
 from colmap_rig.simulate.maltese import maltese_block
+from tests.svgcheck import PNG_URI, page_figures, svg_size, texts
 
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 FIGURE_IDS = ("fig-residual-histograms", "fig-residual-vectors", "fig-orientation-offsets", "fig-matches-matrix",
               "fig-network",
               "fig-cost-history")
-
-
-def _png_size(png: bytes) -> tuple[int, int]:
-    assert png[:8] == PNG_SIGNATURE
-    assert png[12:16] == b"IHDR"
-    return struct.unpack(">II", png[16:24])
 
 
 @pytest.fixture(scope="module")
@@ -56,16 +48,15 @@ def test_page_is_self_contained(page):
     assert page.startswith("<!DOCTYPE html>")
     low = page.lower()
     assert "<script" not in low
-    assert "href=" not in low
+    assert all(h.startswith(PNG_URI) for h in re.findall(r'href="([^"]*)"', page))    # embedded rasters only
     assert 'src="http' not in low
     assert "url(" not in low
     assert "<link" not in low
-    srcs = re.findall(r'<img[^>]*\ssrc="([^"]*)"', page)
-    assert len(srcs) == len(FIGURE_IDS) == page.count("<img")
-    for src in srcs:
-        prefix = "data:image/png;base64,"
-        assert src.startswith(prefix)
-        w, h = _png_size(base64.b64decode(src[len(prefix):], validate=True))
+    assert "<img" not in low
+    svgs = page_figures(page)
+    assert len(svgs) == len(FIGURE_IDS) == page.count("<svg aria-label=")
+    for svg in svgs:
+        w, h = svg_size(svg)
         assert w > 100 and h > 100
 
 
@@ -73,7 +64,7 @@ def test_every_figure_is_present(page):
     for ident in FIGURE_IDS:
         m = re.search(rf'<figure id="{ident}">(.*?)</figure>', page, re.S)
         assert m, ident
-        assert "<img" in m.group(1) and "<h3>" in m.group(1)
+        assert "<svg " in m.group(1) and "<h3>" in m.group(1)
 
 
 def test_summary_numbers_match_the_report(page, outcome):
@@ -117,7 +108,7 @@ def test_text_is_escaped_and_warnings_shown(page, outcome):
     assert "1 images matched no sensor/exposure: odd&lt;1&gt;.jpg" in warnings
     assert "odd<1>" not in text
     # without the input scene the offsets figure is announced as not drawn, the others still drawn
-    assert text.count("<img") == len(FIGURE_IDS) - 1
+    assert len(page_figures(text)) == len(FIGURE_IDS) - 1
     assert re.search(r'<figure id="fig-orientation-offsets">.*?Not drawn', text, re.S)
 
 
@@ -166,7 +157,7 @@ def test_figures_with_an_empty_sensor():
     xy = rng.uniform(0, 1000, (M, 2))
     v = rng.normal(0, 0.5, (M, 2))
     size = np.array([[1000, 800]] * 3)
-    pngs = [
+    svgs = [
         figures.residual_histograms(v, obs_sensor, names, 0.5),
         figures.residual_histograms(v, obs_sensor, names, None),
         figures.residual_vectors(xy, v, obs_sensor, names, size),
@@ -183,9 +174,10 @@ def test_figures_with_an_empty_sensor():
         figures.cost_history([]),
         figures.cost_history([10.0, 1.0, 0.5]),
     ]
-    for png in pngs:
-        w, h = _png_size(png)
+    for svg in svgs:
+        w, h = svg_size(svg)
         assert w > 100 and h > 100
+    assert "never — 0 obs" in texts(svgs[0]) and "no observations" in texts(svgs[0])
     with pytest.raises(ValueError, match="expected"):
         figures.residual_histograms(np.zeros((5, 3)), np.zeros(5, dtype=np.int64), names, 0.5)
 

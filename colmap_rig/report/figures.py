@@ -1,8 +1,6 @@
-"""Figures of an adjustment report, each returned as PNG bytes.
+"""Figures of an adjustment report, each returned as SVG markup (``report.svg``).
 
-matplotlib is imported inside the drawing functions (object API, Agg canvas, no pyplot state),
-so that importing this module — and the CLI — does not pay for it. Data preparation is
-vectorised over observations; loops run over sensors (panels) only.
+Data preparation is vectorised over observations; loops run over sensors (panels) only.
 
 Residuals ``v`` are measured − projected, in pixels (DESIGN.md "Counting"). The camera (correlation,
 distortion) and control figures are drawn from report.json's ``cameras[]`` entries and ``control``
@@ -11,58 +9,33 @@ alone (the calibration is rebuilt from its ``structure``), so ``colmap-rig repor
 
 from __future__ import annotations
 
-import io
 import math
 
 import numpy as np
-import scipy.sparse as sp
 
 from colmap_rig.camera.calibration import Calibration, ColmapCalibration, PhotogrammetricCalibration
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.report.svg import BLUE, GREEN, GREY, ORANGE, RED, Figure, colormap, hex_colours
 from colmap_rig.scene.types import RigLayout
 
 RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
-_PANEL_W, _PANEL_H = 3.9, 3.0     # inches per per-sensor panel
-_DPI = 100
+_PANEL_W, _PANEL_H = 390, 300     # px per per-sensor panel
+_PANEL_BOX = (64, 30, 16, 48)     # left, top, right, bottom margins of an axes in its panel (px)
 _MAX_POINT_LABELS = 60            # control / check points labelled by name in the plan view
 
 
-def _figure(width_in: float, height_in: float, *, top_in: float = 0.45, bottom_in: float = 0.6,
-            left_in: float = 0.8, right_in: float = 0.25, wspace: float = 0.35, hspace: float = 0.6):
-    """A figure whose axes leave fixed margins (inches; ``wspace``/``hspace`` between axes, as
-    fractions of an axes). matplotlib's constrained layout, which measured every label instead,
-    took a third of the report's drawing time."""
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width_in, height_in), dpi=_DPI)
-    fig.subplots_adjust(left=left_in / width_in, right=1.0 - right_in / width_in, bottom=bottom_in / height_in,
-                        top=1.0 - top_in / height_in, wspace=wspace, hspace=hspace)
-    return fig
-
-
-def _png(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=_DPI)
-    return buf.getvalue()
-
-
-def _panels(num: int, max_cols: int = 3, *, top_in: float = 0.45):
-    """A figure with one axes per sensor (at least one panel): (fig, axes list of length max(num, 1))."""
+def _panels(num: int, max_cols: int = 3, *, top: float = 0.0) -> tuple[Figure, list[tuple[float, float, float, float]]]:
+    """A figure with one panel box (left, top, width, height) px per sensor (at least one), ``top`` px
+    above them for a heading."""
     n = max(num, 1)
     cols = min(n, max_cols)
     rows = math.ceil(n / cols)
-    fig = _figure(_PANEL_W * cols, _PANEL_H * rows + top_in - 0.45, top_in=top_in)
-    grid = fig.subplots(rows, cols, squeeze=False).ravel()
-    for ax in grid[n:]:
-        ax.set_axis_off()
-    return fig, list(grid[:n])
-
-
-def _empty(ax, text: str = "no observations") -> None:
-    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="0.4")
-    ax.set_xticks([])
-    ax.set_yticks([])
+    fig = Figure(_PANEL_W * cols, _PANEL_H * rows + top)
+    ml, mt, mr, mb = _PANEL_BOX
+    boxes = [((k % cols) * _PANEL_W + ml, top + (k // cols) * _PANEL_H + mt, _PANEL_W - ml - mr,
+              _PANEL_H - mt - mb) for k in range(n)]
+    return fig, boxes
 
 
 def _check_rows(name: str, x: np.ndarray, width: int) -> np.ndarray:
@@ -79,11 +52,22 @@ def _nice(x: float) -> float:
     return (5 if m >= 5 else 2 if m >= 2 else 1) * 10.0 ** e
 
 
+def _span(lo: float, hi: float, pad: float = 0.05) -> tuple[float, float]:
+    """[lo, hi] widened by ``pad`` of its span on each side (a unit span when empty or flat)."""
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return 0.0, 1.0
+    if hi <= lo:
+        w = max(abs(lo), 1.0) * 0.5
+        return lo - w, hi + w
+    d = (hi - lo) * pad
+    return lo - d, hi + d
+
+
 # ---------------------------------------------------------------- residual histograms
 
 
 def residual_histograms(v_px: np.ndarray, obs_sensor: np.ndarray, sensor_names: list[str],
-                        sigma0_px: float | None) -> bytes:
+                        sigma0_px: float | None) -> str:
     """Per sensor, histograms of the x and y residuals v (M, 2) px with the N(0, σ0_px) density
     scaled to the counts (no curve when ``sigma0_px`` is None); ``obs_sensor`` (M,) sensor index."""
     v_px = _check_rows("v_px", v_px, 2)
@@ -94,28 +78,41 @@ def residual_histograms(v_px: np.ndarray, obs_sensor: np.ndarray, sensor_names: 
     if sigma0_px:
         span = min(span, 6.0 * sigma0_px) if span > 0 else 4.0 * sigma0_px
     span = max(float(span), 1e-6)
-    edges = np.linspace(-span, span, 41)
+    bins = 40
+    edges = np.linspace(-span, span, bins + 1)
     width = edges[1] - edges[0]
-    fig, axes = _panels(S)
+    # counts (S, 2, bins) in one pass: values beyond the range in the end bins
+    k = np.clip(((v_px[finite] + span) / width).astype(np.int64), 0, bins - 1)
+    s_of = obs_sensor[finite]
+    keep = (s_of >= 0) & (s_of < S)
+    flat = (s_of[keep, None] * 2 + np.arange(2)) * bins + k[keep]
+    counts = np.bincount(flat.ravel(), minlength=max(S, 1) * 2 * bins).reshape(-1, 2, bins)
+    fig, boxes = _panels(S)
     if not S:
-        _empty(axes[0], "no sensors")
-    for s, ax in enumerate(axes[:S]):
-        v = v_px[(obs_sensor == s) & finite]
-        ax.set_title(f"{sensor_names[s]} — {len(v)} obs", fontsize=10)
-        if len(v) == 0:
-            _empty(ax)
+        fig.empty(*boxes[0], "no sensors")
+    xs = np.linspace(edges[0], edges[-1], 200)
+    for s, box in enumerate(boxes[:S]):
+        n = int(counts[s, 0].sum())
+        pdf = (np.exp(-0.5 * (xs / sigma0_px) ** 2) / (sigma0_px * math.sqrt(2 * math.pi)) * n * width
+               if sigma0_px and n else np.zeros(0))
+        title = f"{sensor_names[s]} — {n} obs"
+        if n == 0:
+            fig.empty(*box)
+            fig.text(box[0] + box[2] / 2, box[1] - 8, title)
             continue
-        clipped = np.clip(v, edges[0], edges[-1])
-        ax.hist(clipped[:, 0], bins=edges, histtype="step", lw=1.4, color="tab:blue", label="x")
-        ax.hist(clipped[:, 1], bins=edges, histtype="step", lw=1.4, color="tab:orange", label="y")
-        if sigma0_px:
-            xs = np.linspace(edges[0], edges[-1], 200)
-            pdf = np.exp(-0.5 * (xs / sigma0_px) ** 2) / (sigma0_px * math.sqrt(2 * math.pi))
-            ax.plot(xs, pdf * len(v) * width, "k--", lw=1.0, label=f"N(0, {sigma0_px:.3g})")
-        ax.set_xlabel("residual [px]")
-        ax.set_ylabel("count")
-        ax.legend(fontsize=8, loc="upper right")
-    return _png(fig)
+        top = max(float(counts[s].max()), float(pdf.max()) if pdf.size else 0.0) * 1.08
+        ax = fig.axes(*box, (edges[0], edges[-1]), (0.0, top))
+        ax.step(edges, counts[s, 0], BLUE)
+        ax.step(edges, counts[s, 1], ORANGE)
+        legend = [("x", "line", BLUE), ("y", "line", ORANGE)]
+        if pdf.size:
+            ax.line(xs, pdf, "#000", width=1.0, dash="5,3")
+            legend.append((f"N(0, {sigma0_px:.3g})", "dash", "#000"))
+        ax.xticks()
+        ax.yticks()
+        ax.labels("residual [px]", "count", title)
+        fig.legend(box[0] + box[2] - 4, box[1] + 4, legend, anchor="end", size=10)
+    return fig.svg()
 
 
 # ---------------------------------------------------------------- residual vectors
@@ -136,7 +133,7 @@ def _cell_means(p: np.ndarray, v: np.ndarray, w: float, h: float, grid_cells: in
 
 
 def residual_vectors(xy_px: np.ndarray, v_px: np.ndarray, obs_sensor: np.ndarray, sensor_names: list[str],
-                     image_size: np.ndarray, *, max_arrows: int = 1500, grid_cells: int = 16) -> bytes:
+                     image_size: np.ndarray, *, max_arrows: int = 1500, grid_cells: int = 16) -> str:
     """Residual vectors v (M, 2) px at the measured points xy (M, 2) over each sensor's image
     plane (``image_size`` (S, 2) width, height), exaggerated by one stated factor for all panels
     (chosen from the 95th percentile of the drawn vectors' lengths).
@@ -162,24 +159,23 @@ def residual_vectors(xy_px: np.ndarray, v_px: np.ndarray, obs_sensor: np.ndarray
     long_side = float(size.max()) if size.size else 1.0
     gain = _nice(0.05 * long_side / p95) if p95 > 0 else 1.0
 
-    fig, axes = _panels(S, top_in=0.75)
-    fig.suptitle(f"residual vectors × {gain:g} (a 1 px residual is drawn {gain:g} px long)", fontsize=10)
+    fig, boxes = _panels(S, top=30)
+    fig.text(fig.width / 2, 20, f"residual vectors × {gain:g} (a 1 px residual is drawn {gain:g} px long)")
     if not S:
-        _empty(axes[0], "no sensors")
-    for s, (ax, (p, v, n, binned)) in enumerate(zip(axes, drawn)):
+        fig.empty(*boxes[0], "no sensors")
+    for s, (box, (p, v, n, binned)) in enumerate(zip(boxes, drawn)):
         w, h = size[s]
-        ax.set_xlim(0, w)
-        ax.set_ylim(h, 0)
-        ax.set_aspect("equal")
-        ax.tick_params(labelsize=7)
-        ax.set_title(f"{sensor_names[s]} — {n} obs" + (", mean per cell" if binned else ""), fontsize=10)
+        title = f"{sensor_names[s]} — {n} obs" + (", mean per cell" if binned else "")
+        ax = fig.axes(*box, (0.0, w), (0.0, h), y_down=True, equal=True)
+        ax.xticks(size=9)
+        ax.yticks(size=9)
+        ax.labels(title=title)
         if n == 0:
-            _empty(ax)
+            ax.text(w / 2, h / 2, "no observations", colour="#666", size=12)
             continue
-        ax.plot(p[:, 0], p[:, 1], ".", ms=1.5, color="0.5")
-        ax.quiver(p[:, 0], p[:, 1], v[:, 0] * gain, v[:, 1] * gain, angles="xy", scale_units="xy", scale=1.0,
-                  width=0.004, color="tab:red")
-    return _png(fig)
+        ax.dots(p[:, 0], p[:, 1], GREY, size=1.8)
+        ax.arrows(p[:, 0], p[:, 1], v[:, 0] * gain, v[:, 1] * gain, RED)
+    return fig.svg()
 
 
 # ---------------------------------------------------------------- relative-orientation offsets
@@ -212,54 +208,70 @@ def exposure_offsets(cam_from_world: Rigid, image_posed: np.ndarray, layout: Rig
     return sensor.astype(np.int64), frame.astype(np.int64), rot, ctr
 
 
+def _box_stats(values: np.ndarray) -> tuple[float, float, float, float, float, np.ndarray]:
+    """Box-plot figures of values (n ≥ 1,): quartiles q1, median, q3, the whiskers (the farthest values
+    within 1.5 IQR of the box) and the values beyond them."""
+    q1, med, q3 = np.percentile(values, [25, 50, 75])
+    iqr = q3 - q1
+    inside = values[(values >= q1 - 1.5 * iqr) & (values <= q3 + 1.5 * iqr)]
+    lo, hi = (float(inside.min()), float(inside.max())) if inside.size else (q1, q3)
+    return float(q1), float(med), float(q3), lo, hi, values[(values < lo) | (values > hi)]
+
+
 def orientation_offsets(sensor: np.ndarray, rotation_arcsec: np.ndarray, centre_offset: np.ndarray,
-                        sensor_names: list[str], sensor_is_ref: np.ndarray, *, units: str = "model") -> bytes:
+                        sensor_names: list[str], sensor_is_ref: np.ndarray, *, units: str = "model") -> str:
     """Box plots per non-reference sensor of the per-exposure offsets (from :func:`exposure_offsets`):
     rotation (arcsec) and projection centre (``units``), each as norm and x, y, z components."""
     sensor = np.asarray(sensor, dtype=np.int64)
     rot = _check_rows("rotation_arcsec", rotation_arcsec, 3)
     ctr = _check_rows("centre_offset", centre_offset, 3)
-    from matplotlib.patches import Patch
-
     others = np.flatnonzero(~np.asarray(sensor_is_ref, dtype=bool))
-    fig = _figure(max(7.0, 1.6 * len(others) + 2.0), 6.8, top_in=0.95, bottom_in=0.7, hspace=0.45)
-    axes = fig.subplots(2, 1)
-    parts = (("norm", "k"), ("x", "tab:red"), ("y", "tab:green"), ("z", "tab:blue"))
-    for ax, values, label in ((axes[0], rot, "rotation offset [arcsec]"),
-                              (axes[1], ctr, f"projection-centre offset [{units} units]")):
-        ax.set_ylabel(label, fontsize=9)
-        ax.axhline(0.0, color="0.7", lw=0.8)
+    width = max(700.0, 160.0 * len(others) + 200.0)
+    fig = Figure(width, 700)
+    parts = (("norm", "#000000"), ("x", RED), ("y", GREEN), ("z", BLUE))
+    fig.text(width / 2, 20, "per-exposure relative orientation (initial images) − adjusted")
+    fig.legend(width / 2, 30, [(name, "box", colour) for name, colour in parts], anchor="middle", columns=4,
+               size=10)
+    counts = np.bincount(sensor, minlength=len(sensor_names))
+    for row, (values, label) in enumerate(((rot, "rotation offset [arcsec]"),
+                                           (ctr, f"projection-centre offset [{units} units]"))):
+        box = (80.0, 80.0 + row * 310.0, width - 100.0, 230.0)
         if not others.size:
-            _empty(ax, "no non-reference sensors")
+            fig.empty(*box, "no non-reference sensors")
+            fig.text(box[0] - 50, box[1] + box[3] / 2, label, size=11, rotate=-90)
             continue
         stack = np.concatenate([np.linalg.norm(values, axis=1)[:, None], values], axis=1)   # (N, 4)
-        for c, (name, colour) in enumerate(parts):
-            pos = np.arange(len(others)) * 5.0 + c
-            data = [stack[sensor == s, c] for s in others]
-            filled = [k for k, d in enumerate(data) if d.size]
-            if filled:
-                bp = ax.boxplot([data[k] for k in filled], positions=pos[filled], widths=0.8, patch_artist=True,
-                                manage_ticks=False, flierprops={"markersize": 3})
-                for box in bp["boxes"]:
-                    box.set(facecolor=colour, alpha=0.35, edgecolor=colour)
-                for med in bp["medians"]:
-                    med.set(color=colour)
-        counts = np.bincount(sensor, minlength=len(sensor_names))
-        ax.set_xticks(np.arange(len(others)) * 5.0 + 1.5,
-                      [f"{sensor_names[s]}\n({counts[s]} exp.)" for s in others], fontsize=8)
-        ax.set_xlim(-1.0, len(others) * 5.0 - 1.0)
-    handles = [Patch(facecolor=colour, alpha=0.35, edgecolor=colour, label=name) for name, colour in parts]
-    fig.legend(handles=handles, loc="upper center", ncol=4, fontsize=8,
-               title="per-exposure relative orientation (initial images) − adjusted", title_fontsize=10)
-    return _png(fig)
+        groups = [(k * 5.0 + c, colour, stack[sensor == s, c])
+                  for k, s in enumerate(others) for c, (_, colour) in enumerate(parts)]
+        filled = [g for g in groups if g[2].size]
+        lo = min([0.0] + [float(g[2].min()) for g in filled])
+        hi = max([0.0] + [float(g[2].max()) for g in filled])
+        ax = fig.axes(*box, (-1.0, len(others) * 5.0 - 1.0), _span(lo, hi))
+        ax.hline(0.0)
+        for pos, colour, data in filled:
+            q1, med, q3, w_lo, w_hi, fliers = _box_stats(data)
+            ax.fill_between([pos - 0.4, pos + 0.4], [q1, q1], [q3, q3], colour, opacity=0.35)
+            ax.line([pos - 0.4, pos + 0.4, pos + 0.4, pos - 0.4, pos - 0.4], [q1, q1, q3, q3, q1], colour, width=1.0)
+            ax.line([pos - 0.4, pos + 0.4], [med, med], colour, width=1.8)
+            ax.line([pos, pos, np.nan, pos, pos], [q1, w_lo, np.nan, q3, w_hi], colour, width=1.0)
+            ax.line([pos - 0.2, pos + 0.2, np.nan, pos - 0.2, pos + 0.2], [w_lo, w_lo, np.nan, w_hi, w_hi], colour,
+                    width=1.0)
+            if fliers.size:
+                ax.dots(np.full(fliers.size, pos), fliers, colour, size=4.0)
+        ax.xticks(np.arange(len(others)) * 5.0 + 1.5, [f"{sensor_names[s]} ({counts[s]} exp.)" for s in others])
+        ax.yticks()
+        ax.labels(ylabel=label, ylabel_offset=62)
+    return fig.svg()
 
 
 # ---------------------------------------------------------------- matches distribution
 
 
-def covisibility(obs_image: np.ndarray, obs_point: np.ndarray, num_images: int, num_points: int) -> sp.csr_matrix:
-    """(I, I) sparse matrix: cell (i, j) = number of points observed in both images i and j
+def covisibility(obs_image: np.ndarray, obs_point: np.ndarray, num_images: int, num_points: int):
+    """(I, I) scipy.sparse CSR matrix: cell (i, j) = number of points observed in both images i and j
     (diagonal: points of image i); from observations obs_image (M,), obs_point (M,)."""
+    import scipy.sparse as sp
+
     obs_image = np.asarray(obs_image, dtype=np.int64)
     obs_point = np.asarray(obs_point, dtype=np.int64)
     A = sp.csr_matrix((np.ones(len(obs_image)), (obs_image, obs_point)), shape=(num_images, num_points))
@@ -269,102 +281,117 @@ def covisibility(obs_image: np.ndarray, obs_point: np.ndarray, num_images: int, 
 
 def matches_matrix(obs_image: np.ndarray, obs_point: np.ndarray, image_sensor: np.ndarray,
                    image_frame: np.ndarray, sensor_names: list[str], num_points: int, *,
-                   max_cells: int = 800) -> bytes:
+                   max_cells: int = 800) -> str:
     """Matches distribution (paper 000 Figs. 4, 11): images sorted by sensor then exposure, cell
     (i, j) = points shared by images i and j (log colour), sensor boundaries drawn. Above
     ``max_cells`` images, consecutive images are pooled (sums) into ``max_cells`` bins."""
     image_sensor = np.asarray(image_sensor, dtype=np.int64)
     image_frame = np.asarray(image_frame, dtype=np.int64)
-    from matplotlib.colors import LogNorm
-
     I = len(image_sensor)
-    fig = _figure(7.6, 6.4, bottom_in=0.9, left_in=1.0)
-    ax = fig.subplots()
+    fig = Figure(720, 640)
+    box = (100.0, 40.0, 520.0, 520.0)
     if I == 0 or len(obs_image) == 0:
-        _empty(ax)
-        return _png(fig)
+        fig.empty(*box)
+        return fig.svg()
     order = np.lexsort((image_frame, image_sensor))
     rank = np.empty(I, dtype=np.int64)
     rank[order] = np.arange(I)
     C = covisibility(rank[np.asarray(obs_image, dtype=np.int64)], obs_point, I, num_points).tocoo()
     bins = min(I, max_cells)
-    b_row, b_col = C.row * bins // I, C.col * bins // I
-    dense = sp.coo_matrix((C.data, (b_row, b_col)), shape=(bins, bins)).toarray()
-    masked = np.ma.masked_less_equal(dense, 0.0)
-    im = ax.imshow(masked, norm=LogNorm(vmin=max(masked.min(), 1.0), vmax=max(masked.max(), 2.0)),
-                   cmap="viridis", interpolation="nearest", extent=(0, I, I, 0))
-    fig.colorbar(im, ax=ax, label="points shared" + (" (pooled)" if bins < I else ""))
+    dense = np.zeros((bins, bins))
+    np.add.at(dense, (C.row * bins // I, C.col * bins // I), C.data)
+    seen = dense > 0
+    lo = max(float(dense[seen].min()) if seen.any() else 1.0, 1.0)
+    hi = max(float(dense.max()), lo * 2.0, 2.0)
+    with np.errstate(divide="ignore"):
+        t = (np.log10(np.maximum(dense, lo)) - math.log10(lo)) / (math.log10(hi) - math.log10(lo))
+    rgb = colormap("viridis", np.where(seen, t, np.nan))
+    ax = fig.axes(*box, (0.0, float(I)), (0.0, float(I)), y_down=True)
+    ax.raster(rgb, (0.0, float(I), 0.0, float(I)))
     counts = np.bincount(image_sensor, minlength=len(sensor_names))
     bounds = np.cumsum(counts)
     for b in bounds[:-1]:
-        ax.axhline(b, color="red", lw=0.8)
-        ax.axvline(b, color="red", lw=0.8)
+        ax.hline(float(b), RED, width=1.0)
+        ax.vline(float(b), RED, width=1.0)
     mids = bounds - counts / 2.0
     shown = counts > 0
-    ax.set_xticks(mids[shown], [n for n, k in zip(sensor_names, shown) if k], rotation=45, ha="right", fontsize=8)
-    ax.set_yticks(mids[shown], [n for n, k in zip(sensor_names, shown) if k], fontsize=8)
-    ax.set_title(f"{I} images, sorted by sensor then exposure", fontsize=10)
-    return _png(fig)
+    names = [n for n, k in zip(sensor_names, shown) if k]
+    ax.xticks(mids[shown], names, rotate=45)
+    ax.yticks(mids[shown], names)
+    ax.labels(title=f"{I} images, sorted by sensor then exposure")
+    fig.colourbar(box[0] + box[2] + 16, box[1], box[3], "viridis", lo, hi,
+                  "points shared" + (" (pooled)" if bins < I else ""), log=True)
+    return fig.svg()
 
 
 # ---------------------------------------------------------------- cost history
 
 
-def cost_history(costs) -> bytes:
+def cost_history(costs) -> str:
     """The LM cost (½ Σ ρ of whitened residuals + priors) at the start and after every accepted step, log y."""
     c = np.asarray(costs, dtype=np.float64)
-    fig = _figure(6.4, 3.4)
-    ax = fig.subplots()
-    if c.size == 0:
-        _empty(ax, "no cost history")
-        return _png(fig)
+    fig = Figure(640, 340)
+    box = (90.0, 20.0, 530.0, 260.0)
     k = np.arange(c.size)
     pos = c > 0
-    ax.semilogy(k[pos], c[pos], "o-", ms=4)
-    ax.set_xlabel("accepted LM step (0 = initial)")
-    ax.set_ylabel("cost")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.xaxis.get_major_locator().set_params(integer=True)
-    return _png(fig)
+    if not pos.any():
+        fig.empty(*box, "no cost history")
+        return fig.svg()
+    lo, hi = float(c[pos].min()), float(c[pos].max())
+    ax = fig.axes(*box, _span(0.0, float(max(c.size - 1, 1))), (lo / 1.5, hi * 1.5), ylog=True)
+    ax.line(k[pos], c[pos], BLUE)
+    ax.dots(k[pos], c[pos], BLUE, size=7.0)
+    step = max(1, math.ceil(c.size / 10))
+    ticks = np.arange(0, c.size, step)
+    ax.xticks(ticks, [str(t) for t in ticks], grid=True)
+    ax.yticks(grid=True)
+    ax.labels("accepted LM step (0 = initial)", "cost", ylabel_offset=70)
+    return fig.svg()
 
 
-def network_geometry(network: dict) -> bytes:
+def network_geometry(network: dict) -> str:
     """Three panels from report.json's ``network``: rays per point, largest intersection angle per
     point, and the image coverage per sensor (mean and minimum)."""
-    fig = _figure(11.0, 3.6, bottom_in=0.85)
-    ax_rays, ax_angle, ax_cover = fig.subplots(1, 3)
+    fig = Figure(1100, 370)
+    boxes = [(70.0 + k * 365.0, 20.0, 280.0, 250.0) for k in range(3)]
     hist = network.get("rays_per_point", {}).get("histogram", {})
     if hist:
-        k = np.array([int(x) for x in hist])
-        n = np.array(list(hist.values()))
-        ax_rays.bar(k, n, width=0.8)
-        ax_rays.set_xlabel("rays per point")
-        ax_rays.set_ylabel("points")
+        k = np.array([int(x) for x in hist], dtype=np.float64)
+        n = np.array(list(hist.values()), dtype=np.float64)
+        ax = fig.axes(*boxes[0], (k.min() - 0.6, k.max() + 0.6), (0.0, n.max() * 1.08))
+        ax.bars(k, n)
+        ax.xticks(*(None, None) if len(k) > 12 else (k, [str(int(v)) for v in k]))
+        ax.yticks()
+        ax.labels("rays per point", "points", ylabel_offset=56)
     else:
-        _empty(ax_rays, "no points")
+        fig.empty(*boxes[0], "no points")
     angle = network.get("intersection_angle_deg", {})
     counts, edges = angle.get("counts", []), angle.get("bin_edges", [])
     if counts and sum(counts):
         labels = [f"{edges[i]:g}–{edges[i + 1]:g}" for i in range(len(counts))]
-        ax_angle.bar(np.arange(len(counts)), counts, width=0.8)
-        ax_angle.set_xticks(np.arange(len(counts)), labels, rotation=45, ha="right", fontsize=7)
-        ax_angle.set_xlabel("largest intersection angle [°]")
-        ax_angle.set_ylabel("points")
+        x = np.arange(len(counts), dtype=np.float64)
+        ax = fig.axes(*boxes[1], (-0.6, len(counts) - 0.4), (0.0, max(counts) * 1.08))
+        ax.bars(x, counts)
+        ax.xticks(x, labels, rotate=45, size=9)
+        ax.yticks()
+        ax.labels("largest intersection angle [°]", "points", xlabel_offset=76, ylabel_offset=56)
     else:
-        _empty(ax_angle, "no point with two rays")
+        fig.empty(*boxes[1], "no point with two rays")
     sensors = network.get("coverage", {}).get("sensors", [])
     sensors = [s for s in sensors if s.get("coverage_mean") is not None]
     if sensors:
-        x = np.arange(len(sensors))
-        ax_cover.bar(x - 0.2, [s["coverage_mean"] for s in sensors], width=0.4, label="mean")
-        ax_cover.bar(x + 0.2, [s["coverage_min"] for s in sensors], width=0.4, label="minimum")
-        ax_cover.set_xticks(x, [s["sensor"] for s in sensors], rotation=45, ha="right", fontsize=7)
-        ax_cover.set_ylim(0, 1)
-        ax_cover.set_ylabel("image coverage (8 × 8 grid)")
-        ax_cover.legend(fontsize=7)
+        x = np.arange(len(sensors), dtype=np.float64)
+        ax = fig.axes(*boxes[2], (-0.6, len(sensors) - 0.4), (0.0, 1.0))
+        ax.bars(x - 0.2, [s["coverage_mean"] for s in sensors], 0.4, BLUE)
+        ax.bars(x + 0.2, [s["coverage_min"] for s in sensors], 0.4, ORANGE)
+        ax.xticks(x, [s["sensor"] for s in sensors], rotate=45, size=9)
+        ax.yticks()
+        ax.labels(ylabel="image coverage (8 × 8 grid)", ylabel_offset=46)
+        fig.legend(boxes[2][0] + boxes[2][2] - 4, boxes[2][1] + 4, [("mean", "box", BLUE), ("minimum", "box", ORANGE)],
+                   anchor="end", size=10)
     else:
-        _empty(ax_cover, "no images")
-    return _png(fig)
+        fig.empty(*boxes[2], "no images")
+    return fig.svg()
 
 
 # ---------------------------------------------------------------- cameras (self-calibration)
@@ -443,40 +470,40 @@ def radial_profile(entry: dict, *, num_radii: int = 80, num_directions: int = 36
     return radii, radial, tangential
 
 
-def intrinsics_correlation(entry: dict, *, threshold: float = 0.95) -> bytes:
+def intrinsics_correlation(entry: dict, *, threshold: float = 0.95) -> str:
     """The correlation matrix of a camera's refined intrinsics (report.json ``cameras[]`` entry) as an
     image (paper 000 Fig. 9 style): signed ρ in colour, values in the cells, |ρ| > ``threshold`` boxed;
     held parameters (no correlation) are left out."""
-    from matplotlib.patches import Rectangle
-
     names = list(entry["param_names"])
     keep = [j for j, n in enumerate(names) if n in set(entry["refined"])]
     P = len(keep)
-    side = min(7.0, 1.4 + 0.3 * max(P, 1))
-    fig = _figure(side + 0.9, side)
-    ax = fig.subplots()
-    ax.set_title(f"camera {entry['camera_id']}: correlation of the refined intrinsics", fontsize=9)
+    side = float(min(560, 120 + 26 * max(P, 1)))
+    fig = Figure(side + 180, side + 110)
+    box = (90.0, 34.0, side, side)
+    fig.text(box[0] + side / 2, 20, f"camera {entry['camera_id']}: correlation of the refined intrinsics", size=12)
     if P == 0:
-        _empty(ax, "no refined intrinsics")
-        return _png(fig)
+        fig.empty(*box, "no refined intrinsics")
+        return fig.svg()
     rho = np.array([[entry["correlation"][i][k] for k in keep] for i in keep], dtype=np.float64)  # None → NaN
-    im = ax.imshow(np.ma.masked_invalid(rho), cmap="RdBu_r", vmin=-1.0, vmax=1.0, interpolation="nearest")
-    fig.colorbar(im, ax=ax, label="correlation ρ", shrink=0.8)
+    ax = fig.axes(*box, (-0.5, P - 0.5), (-0.5, P - 0.5), y_down=True)
+    ax.raster(colormap("RdBu_r", (rho + 1.0) / 2.0), (-0.5, P - 0.5, -0.5, P - 0.5))
     labels = [names[j] for j in keep]
-    ax.set_xticks(np.arange(P), labels, rotation=45, ha="right", fontsize=8)
-    ax.set_yticks(np.arange(P), labels, fontsize=8)
+    ticks = np.arange(P, dtype=np.float64)
+    ax.xticks(ticks, labels, rotate=45, size=10)
+    ax.yticks(ticks, labels, size=10)
     if P <= 16:
+        size = 9.5 if P <= 10 else 7.5
         for i, k in np.ndindex(P, P):
             if np.isfinite(rho[i, k]):
-                ax.text(k, i, f"{rho[i, k]:.2f}", ha="center", va="center", fontsize=6.5 if P <= 10 else 5,
-                        color="white" if abs(rho[i, k]) > 0.6 else "black")
+                ax.text(k, i, f"{rho[i, k]:.2f}", size=size, colour="#fff" if abs(rho[i, k]) > 0.6 else "#000")
     for i, k in zip(*np.nonzero(np.triu(np.abs(np.nan_to_num(rho)) > threshold, 1))):
         for a, b in ((i, k), (k, i)):
-            ax.add_patch(Rectangle((b - 0.5, a - 0.5), 1, 1, fill=False, edgecolor="gold", lw=2.2))
-    return _png(fig)
+            ax.rect(b - 0.5, a - 0.5, b + 0.5, a + 0.5)
+    fig.colourbar(box[0] + side + 16, box[1] + side * 0.1, side * 0.8, "RdBu_r", -1.0, 1.0, "correlation ρ")
+    return fig.svg()
 
 
-def distortion(entry: dict, *, cells: int = 16) -> bytes:
+def distortion(entry: dict, *, cells: int = 16) -> str:
     """Two panels for one camera (report.json ``cameras[]`` entry): the displacement field of the camera
     against its ideal pinhole over the image (magnitude [px] in colour, arrows on a grid exaggerated by a
     stated factor, image y down, principal point marked), and the radial profile (radial and tangential
@@ -490,48 +517,53 @@ def distortion(entry: dict, *, cells: int = 16) -> bytes:
     mag = np.linalg.norm(fine, axis=2)
     peak = float(np.nanmax(mag)) if np.isfinite(mag).any() else 0.0
 
-    fig = _figure(11.5, 4.3, top_in=0.7, wspace=0.3)
-    ax_field, ax_prof = fig.subplots(1, 2, width_ratios=[1.35, 1.0])
-    fig.suptitle(f"camera {entry['camera_id']} against its ideal pinhole "
-                 f"(max |d| {peak:.3g} px over the image)", fontsize=10)
-    mesh = ax_field.pcolormesh(fine_x, fine_y, np.ma.masked_invalid(mag), cmap="viridis", shading="nearest",
-                               vmin=0.0, vmax=max(peak, 1e-6))
-    fig.colorbar(mesh, ax=ax_field, label="|d| [px]")
+    fig = Figure(1150, 440)
+    fig.text(575, 20, f"camera {entry['camera_id']} against its ideal pinhole (max |d| {peak:.3g} px over the image)")
+    ax = fig.axes(70.0, 60.0, 480.0, 320.0, (0.0, w), (0.0, h), y_down=True, equal=True)
+    ax.raster(colormap("viridis", mag / max(peak, 1e-6)), (0.0, w, 0.0, h))
     spacing = w / len(x)
     arrow_peak = float(np.nanmax(np.linalg.norm(d, axis=2))) if np.isfinite(d).any() else 0.0
     gain = _nice(1.2 * spacing / arrow_peak) if arrow_peak > 1e-9 else 0.0
     if gain > 0:
         gx, gy = np.meshgrid(x, y)
-        ax_field.quiver(gx, gy, d[..., 0] * gain, d[..., 1] * gain, angles="xy", scale_units="xy", scale=1.0,
-                        width=0.004, color="white", edgecolor="black", linewidth=0.5)
-        ax_field.set_title(f"displacement, arrows × {gain:g}", fontsize=9)
+        ax.arrows(gx.ravel(), gy.ravel(), d[..., 0].ravel() * gain, d[..., 1].ravel() * gain, "#fff",
+                  outline="#000")
+        title = f"displacement, arrows × {gain:g}"
     else:
-        ax_field.set_title("displacement: none (below 1e-9 px)", fontsize=9)
-    ax_field.plot(pp[0], pp[1], "+", color="red", ms=10, mew=1.5)
-    ax_field.set_xlim(0, w)
-    ax_field.set_ylim(h, 0)
-    ax_field.set_aspect("equal")
-    ax_field.tick_params(labelsize=7)
-    ax_field.set_xlabel("x [px]", fontsize=8)
-    ax_field.set_ylabel("y [px]", fontsize=8)
+        title = "displacement: none (below 1e-9 px)"
+    ax.line([pp[0] - 0.02 * w, pp[0] + 0.02 * w, np.nan, pp[0], pp[0]],
+            [pp[1], pp[1], np.nan, pp[1] - 0.02 * w, pp[1] + 0.02 * w], RED, width=1.8)
+    ax.xticks(size=9)
+    ax.yticks(size=9)
+    ax.labels("x [px]", "y [px]", title, ylabel_offset=50)
+    fig.colourbar(ax.left + ax.width + 14, ax.top, ax.height, "viridis", 0.0, max(peak, 1e-6), "|d| [px]")
 
     seen = np.isfinite(radial).any(axis=0)           # radii inside the image in some direction
-    for comp, colour, label in ((radial, "tab:blue", "radial"), (tangential, "tab:orange", "tangential")):
+    bands = []
+    for comp, colour, label in ((radial, BLUE, "radial"), (tangential, ORANGE, "tangential")):
         c = comp[:, seen]
-        lo, hi, mid = np.nanmin(c, 0), np.nanmax(c, 0), np.nanmean(c, 0)
-        ax_prof.fill_between(radii[seen], lo, hi, color=colour, alpha=0.25, lw=0)
-        ax_prof.plot(radii[seen], mid, color=colour, lw=1.5, label=f"{label} (mean, range)")
-    ax_prof.axhline(0.0, color="0.6", lw=0.8)
+        with np.errstate(all="ignore"):
+            bands.append((np.nanmin(c, 0), np.nanmax(c, 0), np.nanmean(c, 0), colour, label))
+    values = np.concatenate([np.concatenate(b[:2]) for b in bands] + [np.zeros(1)])
+    values = values[np.isfinite(values)]
+    r_max = float(radii[seen].max()) if seen.any() else 1.0
+    prof = fig.axes(730.0, 60.0, 390.0, 320.0, (0.0, r_max), _span(float(values.min()), float(values.max())))
+    for lo, hi, mid, colour, label in bands:
+        prof.fill_between(radii[seen], lo, hi, colour)
+        prof.line(radii[seen], mid, colour)
+    prof.hline(0.0, "#999")
     for r, what in ((min(w, h) / 2, "short half-side"), (max(w, h) / 2, "long half-side")):
-        ax_prof.axvline(r, color="0.75", lw=0.8, ls="--")
-        ax_prof.text(r, 1.0, what, transform=ax_prof.get_xaxis_transform(), rotation=90, va="top", ha="right",
-                     fontsize=7, color="0.45")
-    ax_prof.set_xlabel("distance from the principal point [px]", fontsize=8)
-    ax_prof.set_ylabel("displacement component [px]", fontsize=8)
-    ax_prof.tick_params(labelsize=7)
-    ax_prof.legend(fontsize=7, loc="best")
-    ax_prof.set_title("radial profile over all directions", fontsize=9)
-    return _png(fig)
+        if r <= r_max:
+            prof.vline(r, "#bfbfbf", dash="4,3")
+            fig.text(prof.left + float(prof.px(r)) - 4, prof.top + 6, what, size=9, colour="#737373",
+                     anchor="end", rotate=-90)
+    prof.xticks(size=9)
+    prof.yticks(size=9)
+    prof.labels("distance from the principal point [px]", "displacement component [px]",
+                "radial profile over all directions", ylabel_offset=54)
+    fig.legend(prof.left + prof.width - 4, prof.top + prof.height - 50,
+               [(f"{b[4]} (mean, range)", "line", b[3]) for b in bands], anchor="end", size=10)
+    return fig.svg()
 
 
 # ---------------------------------------------------------------- control and check points
@@ -547,60 +579,57 @@ def _control_rows(table: dict | None) -> tuple[np.ndarray, np.ndarray, list[str]
     return xyz, res, [str(p["label"]) for p in points]
 
 
-def control_residuals(control: dict) -> bytes:
+def control_residuals(control: dict) -> str:
     """Plan view of report.json's ``control``, one panel for the control and one for the check points
     (each with its own scales): the points at their adjusted positions, the xy residuals (adjusted −
     given) as arrows exaggerated by a stated factor with a scale bar, the z residual as colour (hollow
     grey where z is not given); exposure positions as grey dots for orientation."""
-    from matplotlib.colors import TwoSlopeNorm
-
     exp_xyz = _control_rows(control.get("exposure_priors"))[0]
     kinds = [(label, marker, *_control_rows(control.get(key))) for key, label, marker in
              (("control_points", "control points", "^"), ("check_points", "check points", "o"))]
     kinds = [k for k in kinds if len(k[2])]
     if not kinds:
-        fig = _figure(6.2, 4.0)
-        _empty(fig.subplots(), "no control or check points")
-        return _png(fig)
+        fig = Figure(620, 400)
+        fig.empty(70.0, 20.0, 520.0, 330.0, "no control or check points")
+        return fig.svg()
     xy_all = np.concatenate([exp_xyz[:, :2]] + [k[2][:, :2] for k in kinds])
     lo, hi = xy_all.min(axis=0), xy_all.max(axis=0)
     extent = float((hi - lo).max()) or 1.0
     pad = 0.08 * extent
     aspect = float(np.clip((hi[1] - lo[1] + 2 * pad) / (hi[0] - lo[0] + 2 * pad), 0.4, 1.6))
-    fig = _figure(6.2 * len(kinds), 4.2 * aspect + 1.3)
-    axes = fig.subplots(1, len(kinds), squeeze=False)[0]
-    for ax, (label, marker, pts, res, names) in zip(axes, kinds):
+    panel_w, box_w = 640.0, 440.0
+    fig = Figure(panel_w * len(kinds), 420.0 * aspect + 150.0)
+    for n, (label, marker, pts, res, names) in enumerate(kinds):
+        box = (n * panel_w + 90.0, 50.0, box_w, 420.0 * aspect)
+        ax = fig.axes(*box, (lo[0] - pad, hi[0] + pad), (lo[1] - pad, hi[1] + pad), equal=True)
         if len(exp_xyz):
-            ax.plot(exp_xyz[:, 0], exp_xyz[:, 1], ".", ms=2.5, color="0.7", label="exposure positions", zorder=1)
+            ax.dots(exp_xyz[:, 0], exp_xyz[:, 1], "#b3b3b3", size=3.0)
         dxy = np.nan_to_num(res[:, :2])
         peak_xy = float(np.linalg.norm(dxy, axis=1).max())
         gain = _nice(0.1 * extent / peak_xy) if peak_xy > 0 else 1.0
         z = res[:, 2]
         has_z = np.isfinite(z)
         z_peak = max(float(np.abs(z[has_z]).max()) if has_z.any() else 0.0, 1e-12)
-        sc = ax.scatter(pts[has_z, 0], pts[has_z, 1], c=z[has_z], cmap="RdBu_r",
-                        norm=TwoSlopeNorm(vcenter=0.0, vmin=-z_peak, vmax=z_peak), marker=marker, s=80,
-                        edgecolors="black", linewidths=0.7, label=label, zorder=3)
-        if (~has_z).any():
-            ax.scatter(pts[~has_z, 0], pts[~has_z, 1], marker=marker, s=80, facecolors="none", edgecolors="0.4",
-                       label=f"{label}, no z given", zorder=3)
+        fills = [c if g else "none" for c, g in
+                 zip(hex_colours(colormap("RdBu_r", (np.nan_to_num(z) / z_peak + 1.0) / 2.0)), has_z)]
+        ax.markers(pts[:, 0], pts[:, 1], fills, shape=marker, size=10.0)
         if len(names) <= _MAX_POINT_LABELS:
             for (px, py), name in zip(pts[:, :2], names):
-                ax.annotate(name, (px, py), xytext=(5, 5), textcoords="offset points", fontsize=6.5, color="0.25")
-        q = ax.quiver(pts[:, 0], pts[:, 1], dxy[:, 0] * gain, dxy[:, 1] * gain, angles="xy", scale_units="xy",
-                      scale=1.0, width=0.005, color="black", zorder=4)
-        if peak_xy > 0:
+                ax.text(px, py, name, size=9, anchor="start", colour="#404040", dx=6, dy=-6)
+        ax.arrows(pts[:, 0], pts[:, 1], dxy[:, 0] * gain, dxy[:, 1] * gain, "#000", width=1.4)
+        if peak_xy > 0:               # scale bar: a residual of `bar` control units, drawn × gain
             bar = _nice(peak_xy)
-            ax.quiverkey(q, 0.88, 1.035, bar * gain, f"{bar:g}", labelpos="W", coordinates="axes",
-                         fontproperties={"size": 8})
-        fig.colorbar(sc, ax=ax, label="z residual (adjusted − given)", shrink=0.8)
-        ax.set_title(f"{len(pts)} {label}: xy residual arrows × {gain:g}", fontsize=9, loc="left")
-        ax.set_xlim(lo[0] - pad, hi[0] + pad)
-        ax.set_ylim(lo[1] - pad, hi[1] + pad)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x (control frame)", fontsize=8)
-        ax.set_ylabel("y (control frame)", fontsize=8)
-        ax.tick_params(labelsize=7)
-        ax.ticklabel_format(useOffset=False, style="plain")
-        ax.legend(fontsize=7, loc="lower right", framealpha=0.85)
-    return _png(fig)
+            bar_px = bar * gain * ax.width / (ax.xlim[1] - ax.xlim[0])
+            x1, y1 = ax.left + ax.width, ax.top - 26
+            fig.items.append(f'<path d="M{x1 - bar_px:.1f},{y1:.1f}H{x1:.1f}" stroke="#000" stroke-width="2"/>')
+            fig.text(x1 - bar_px - 6, y1 + 4, f"{bar:g}", size=10, anchor="end")
+        ax.xticks(size=9)
+        ax.yticks(size=9)
+        ax.labels("x (control frame)", "y (control frame)", ylabel_offset=70)
+        fig.text(ax.left, 20, f"{len(pts)} {label}: xy residual arrows × {gain:g}", size=12, anchor="start")
+        fig.colourbar(ax.left + ax.width + 14, ax.top, ax.height, "RdBu_r", -z_peak, z_peak,
+                      "z residual (adjusted − given)")
+        legend = [("exposure positions", "dot", "#b3b3b3")] if len(exp_xyz) else []
+        legend += [(label, "dot", "#6baed6")] + ([(f"{label}, no z given", "ring", GREY)] if (~has_z).any() else [])
+        fig.legend(ax.left + ax.width - 4, ax.top + ax.height - 6 - 16 * len(legend), legend, anchor="end", size=9)
+    return fig.svg()

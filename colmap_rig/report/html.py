@@ -37,7 +37,7 @@ table.kv th{width:17em}td.v{font-family:ui-monospace,Menlo,Consolas,monospace}
 .warn{background:#fff4e5;border-left:4px solid #e69500;padding:6px 12px;margin:.6em 0}
 .ok{background:#eaf6ec;border-left:4px solid #2e8b57;padding:6px 12px;margin:.6em 0}
 .warn ul{margin:.2em 0;padding-left:1.2em}
-figure{margin:1em 0 2em}figure img{max-width:100%;height:auto;border:1px solid #e3e6ea}
+figure{margin:1em 0 2em}figure img,figure svg{max-width:100%;height:auto;border:1px solid #e3e6ea}figure svg{background:#fff}
 figcaption{color:#444;font-size:.9em;max-width:60em}
 .note{color:#555;font-size:.88em}
 .figrow{display:flex;flex-wrap:wrap;gap:0 24px;align-items:flex-start}
@@ -384,10 +384,9 @@ def _averaging(report: dict) -> str:
                            "exposures (raw and after the outlier test, with the bounds in report.json).</p>")
 
 
-def _png_tag(ident: str, heading: str, png: bytes | None, caption: str) -> str:
-    """One ``<figure>`` with its heading, the embedded PNG (none when ``png`` is None) and caption."""
-    body = (f'<img alt="{_e(heading)}" src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}">'
-            if png is not None else "")
+def _figure_tag(ident: str, heading: str, svg: str | None, caption: str) -> str:
+    """One ``<figure>`` with its heading, the inline SVG drawing (none when ``svg`` is None) and caption."""
+    body = svg.replace("<svg ", f'<svg aria-label="{_e(heading)}" ', 1) if svg is not None else ""
     return (f'<figure id="{_e(ident)}"><h3>{_e(heading)}</h3>{body}'
             f"<figcaption>{_e(caption)}</figcaption></figure>")
 
@@ -464,12 +463,12 @@ def _cameras(report: dict) -> str:
                   ("tests t = value / σ", _e(f"α = {c['significance']['alpha']:g}, r = {c['significance']['dof']} "
                                              "degrees of freedom"), None),
                   ("written to cameras.bin", _e(write_back), f"camera-{cid}-write-back")])
-        correlation = _png_tag(
+        correlation = _figure_tag(
             f"fig-camera-{cid}-correlation", f"Camera {cid}: correlation of the intrinsics",
             figures.intrinsics_correlation(c, threshold=threshold),
             f"Correlation ρ of the refined intrinsics (held ones left out), |ρ| > {threshold:g} boxed "
             "(paper 000 Fig. 9 style).")
-        distortion = _png_tag(
+        distortion = _figure_tag(
             f"fig-camera-{cid}-distortion", f"Camera {cid}: distortion", figures.distortion(c),
             "Left: displacement d = projection by the adjusted camera − projection by its ideal pinhole (the same "
             "principal distance, or focal lengths, and principal point; no distortion, no affinity) of the same ray, "
@@ -540,7 +539,7 @@ def _control(report: dict) -> str:
         parts += [f"<h3>Exposure priors: the {len(worst)} largest residuals of {len(ep['points'])}</h3>",
                   _control_table({"points": worst}, "exposure-priors", "exposure")]
     if "control_points" in ctl or "check_points" in ctl:
-        parts.append(_png_tag("fig-control-residuals", "Control and check point residuals (plan view)",
+        parts.append(_figure_tag("fig-control-residuals", "Control and check point residuals (plan view)",
                               figures.control_residuals(ctl),
                               "Control and check points at their adjusted positions (control frame, x right, y "
                               "up); arrows: the xy residual adjusted − given exaggerated by the stated factor, "
@@ -552,8 +551,8 @@ def _control(report: dict) -> str:
 # ---------------------------------------------------------------- figures
 
 
-def _figure_data(report: dict, data: FigureData) -> list[tuple[str, str, bytes | None, str]]:
-    """(element id, heading, PNG or None, caption) per figure."""
+def _figure_data(report: dict, data: FigureData) -> list[tuple[str, str, str | None, str]]:
+    """(element id, heading, SVG markup or None, caption) per figure."""
     names = list(data.sensor_name)
     units = (report.get("averaging") or {}).get("units", "model")
     out = [
@@ -567,15 +566,15 @@ def _figure_data(report: dict, data: FigureData) -> list[tuple[str, str, bytes |
          "large sensors are shown as mean vectors per grid cell."),
     ]
     if data.has_offsets:
-        png = figures.orientation_offsets(data.offset_sensor, data.offset_rotation_arcsec, data.offset_centre,
+        svg = figures.orientation_offsets(data.offset_sensor, data.offset_rotation_arcsec, data.offset_centre,
                                           names, data.sensor_is_ref, units=units)
         caption = ("Per exposure, the relative orientation implied by the initial (unconstrained) images, "
                    "cam_from_world(sensor) ∘ cam_from_world(reference)⁻¹ — what averaging saw — minus the adjusted "
                    "sensor_from_rig: rotation vector of R_implied·R_adjustedᵀ [arcsec] and projection-centre "
                    f"(lever arm) difference [{units} units], norm and components (paper 000 Fig. 13).")
     else:
-        png, caption = None, "Not drawn: the input scene was not passed to the report."
-    out.append(("fig-orientation-offsets", "Per-exposure relative-orientation offsets", png, caption))
+        svg, caption = None, "Not drawn: the input scene was not passed to the report."
+    out.append(("fig-orientation-offsets", "Per-exposure relative-orientation offsets", svg, caption))
     out.append(("fig-matches-matrix", "Matches distribution",
                 figures.matches_matrix(data.scene_obs_image, data.scene_obs_point, data.image_sensor,
                                        data.image_frame, names, data.num_points),
@@ -594,7 +593,7 @@ def _figure_data(report: dict, data: FigureData) -> list[tuple[str, str, bytes |
 
 
 def _figures_html(items) -> str:
-    return "".join(_png_tag(*item) for item in items)
+    return "".join(_figure_tag(*item) for item in items)
 
 
 def _thumbnails(thumbnails, scale: float, threshold: float) -> str:
