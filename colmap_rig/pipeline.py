@@ -149,7 +149,19 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
     """group → average → build → solve → figures, under the set-aside / re-admission policy of
     :mod:`colmap_rig.convergence` (points behind cameras, runaway points); with ``statistics.reject_outliers`` K, image points
     whose test statistic exceeds K are removed and the block re-adjusted (at most
-    ``max_rejection_rounds`` times); ``statistics.outlier_tests`` adds the tests to the report."""
+    ``max_rejection_rounds`` times); ``statistics.outlier_tests`` adds the tests to the report.
+
+    BLAS runs with ``solver.blas_threads`` threads throughout, the statistics included: their many small
+    products on a second OpenBLAS thread that spin-waits for a busy core took the Maltese block's outlier
+    tests from 0.3 s to 3–4 s at a load of 2."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=options.solver.blas_threads, user_api="blas"):
+        return _refine_scene(scene, options, source=source, parsed_rig_config=parsed_rig_config, progress=progress)
+
+
+def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, parsed_rig_config: list | None,
+                  progress) -> RefineOutcome:
     stats = options.statistics
     removed: list[dict] = []                   # by the χ² tests
     dropped: list[dict] = []                   # after them: inconsistent with the re-triangulated point, or untestable

@@ -13,7 +13,10 @@ V_p = Σ E_mᵀE_m (point p's 3×3 block) and W_p = Σ C_mᵀE_m (its n×3 coupl
 
     J_m N⁻¹ J_mᵀ = E_m V_p⁻¹ E_mᵀ + G_m S⁻¹ G_mᵀ,    G_m = C_m − E_m V_p⁻¹ W_pᵀ,
 
-where G_m is non-zero only on the columns K_p touched by point p's observations. Points are
+where G_m is non-zero on the columns K_p touched by point p's observations. Expanded,
+G_m S⁻¹ G_mᵀ = C_m S⁻¹ C_mᵀ − B_m F_mᵀ − F_m B_mᵀ + F_m (W_pᵀ S⁻¹ W_p) F_mᵀ with F_m = E_m V_p⁻¹
+and B_m = C_m S⁻¹ W_p: per point one S⁻¹[K_p, K_p] W_p (3|K_p|² flops), per observation only its own
+columns — not 2|K_p|² per observation (a point seen 35 times has |K_p| ≈ 230). Points are
 processed in chunks (sorted by |K_p|, padded), each with its gathered S⁻¹[K_p, K_p]. S⁻¹ is a dense
 inverse up to ``dense_inverse_max`` columns; above, only its entries on S's sparsity pattern (which
 holds every K_p × K_p) are solved for, in batches of columns, with the solver's factorisation.
@@ -120,8 +123,8 @@ class InverseEntries:
 
     def gather(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """S⁻¹[rows, cols] for broadcastable index arrays; index n (padding) gives 0."""
-        if self.dense is not None:
-            return self.dense[rows, cols]
+        if self.dense is not None:        # one flat take: faster than indexing with two broadcast arrays
+            return np.take(self.dense.ravel(), rows * (self.n + 1) + cols)
         rows, cols = np.broadcast_arrays(rows, cols)
         pad = (rows >= self.n) | (cols >= self.n)
         a, b = np.minimum(rows, self.n - 1), np.minimum(cols, self.n - 1)
@@ -249,17 +252,24 @@ def _chunk_blocks(out, chunk, upts, obs_first, Tp, Kp, first_of, ent_col, local,
     ti = np.broadcast_to(slot_t[:, None], loc.shape)
     for axis in range(2):                    # u, v rows; columns are unique per observation but slot K
         A[pi, ti, axis, loc] = C[members, axis, :]
-    A = A[..., :K]
+    A = A[..., :K].reshape(Pc, 2 * T, K)                               # the T observations' rows stacked
     Ep = np.zeros((Pc, T, 2, 3))
     Ep[slot_p, slot_t] = E[members]
-    Vi = v_inv[pts]                                                    # (Pc,3,3)
-    Wt = np.einsum("ptai,ptak->pik", Ep, A)                            # W_pᵀ (Pc,3,K)
-    EV = Ep @ Vi[:, None]                                              # (Pc,T,2,3)
-    G = A - EV @ Wt[:, None]                                           # (Pc,T,2,K)
-    Sig = inverse.gather(col_local[:, :, None], col_local[:, None, :])  # (Pc,K,K)
-    GS = G @ Sig[:, None]
-    H = np.einsum("ptak,ptbk->ptab", GS, G) + EV @ np.swapaxes(Ep, 2, 3)
-    R = np.eye(2) - H[slot_p, slot_t]
+    Wt = np.swapaxes(Ep.reshape(Pc, 2 * T, 3), 1, 2) @ A                # W_pᵀ (Pc,3,K)
+    Sig = inverse.gather(col_local[:, :, None], col_local[:, None, :])  # S⁻¹ on K_p (Pc,K,K)
+    Y = Sig @ np.swapaxes(Wt, 1, 2)                                    # S⁻¹ W_p (Pc,K,3)
+    Q = Wt @ Y                                                         # W_pᵀ S⁻¹ W_p (Pc,3,3)
+    # per observation, on its own columns only: G_m S⁻¹ G_mᵀ = C S⁻¹ Cᵀ − B EVᵀ − EV Bᵀ + EV Q EVᵀ
+    Cm, Em = C[members], E[members]                                    # (Mc,2,Kc), (Mc,2,3)
+    own = np.concatenate([col_local, np.full((Pc, 1), n)], axis=1)[slot_p[:, None], loc]    # (Mc,Kc), n: none
+    Smm = inverse.gather(own[:, :, None], own[:, None, :])             # (Mc,Kc,Kc)
+    Ym = np.concatenate([Y, np.zeros((Pc, 1, 3))], axis=1)[slot_p[:, None], loc]           # (Mc,Kc,3)
+    B = np.einsum("mak,mki->mai", Cm, Ym)                              # C_m S⁻¹ W_p (Mc,2,3)
+    EV = np.einsum("mai,mij->maj", Em, v_inv[pts][slot_p])             # E_m V_p⁻¹ (Mc,2,3)
+    EB = np.einsum("mai,mbi->mab", EV, B)
+    H = np.einsum("mak,mkl,mbl->mab", Cm, Smm, Cm, optimize=True) - EB - np.swapaxes(EB, 1, 2)
+    H += np.einsum("mai,mij,mbj->mab", EV, Q[slot_p], EV, optimize=True) + np.einsum("mai,mbi->mab", EV, Em)
+    R = np.eye(2) - H
     R[~ok[point[members]]] = np.nan
     out[obs[members]] = 0.5 * (R + np.swapaxes(R, 1, 2))
 
