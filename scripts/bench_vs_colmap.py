@@ -30,7 +30,8 @@ input) is printed as "base" so that the method's own share is peak − base.
 report.html with its figures, outlier tests, point covariances; imports included) against a plain
 pycolmap script (``_PYCOLMAP_SCRIPT``: read the model, ``pycolmap.bundle_adjustment`` with its
 defaults and the intrinsics fixed, write the model). Median wall time and peak resident set
-(``ru_maxrss`` of the child) of each, and our solve time from report.json.
+(``ru_maxrss`` of the child) of each, and our solve time from report.json. The package is
+byte-compiled first (``compileall``), as ``pip install`` leaves it.
 
 Threads: COLMAP uses all cores (Ceres num_threads −1). Ours runs with its defaults: the compiled
 loops (C, OpenMP) use all cores (COLMAP_RIG_NUM_THREADS to change), the solver limits BLAS to
@@ -43,6 +44,7 @@ the load average at the start.
 from __future__ import annotations
 
 import argparse
+import compileall
 import cProfile
 import io
 import json
@@ -196,6 +198,9 @@ def bench_cli(name: str, seed: int, repeats: int, workdir: Path) -> dict:
     write_model(make_problem(name, seed), model, overwrite=True)
     refine = (_REFINE, ["-q", "refine", str(model), str(workdir / f"{name}_ours"), "--overwrite"])
     script = (_PYCOLMAP_SCRIPT, [str(model), str(workdir / f"{name}_colmap")])
+    # byte-compiled as pip install leaves it: with PYTHONDONTWRITEBYTECODE set (as on these machines) every
+    # child would otherwise compile each module from source at its start (about 0.7 s of the command)
+    compileall.compile_dir(str(Path(__file__).resolve().parents[1] / "colmap_rig"), quiet=1)
     _run_child(*refine)               # a warm-up of each (the page cache; nothing is compiled at a first run)
     _run_child(*script)
     ours, colmap = [], []
