@@ -340,9 +340,11 @@ class Axes:
                 self.items.append(f'<path d="{path_data(px, py)} Z" fill="{colour}" fill-opacity="{opacity:g}"/>')
 
     def hline(self, y: float, colour: str = "#b3b3b3", *, width: float = 0.8, dash: str | None = None) -> None:
+        """A horizontal line across the box at data y."""
         self.line(self.xlim, [y, y], colour, width=width, dash=dash)
 
     def vline(self, x: float, colour: str = "#b3b3b3", *, width: float = 0.8, dash: str | None = None) -> None:
+        """A vertical line across the box at data x."""
         self.line([x, x], self.ylim, colour, width=width, dash=dash)
 
     def raster(self, rgb: np.ndarray, extent) -> None:
@@ -389,22 +391,24 @@ class Axes:
         self.decor.append(f'<rect x="{self.left:.1f}" y="{self.top:.1f}" width="{self.width:.1f}" '
                           f'height="{self.height:.1f}" fill="none" stroke="#000" stroke-width="0.8"/>')
 
+    def _strokes(self, x0, y0, x1, y1, *, opacity: float | None = None) -> None:
+        """Thin black segments (x0, y0) → (x1, y1) in figure px (arrays or scalars, broadcast)."""
+        x0, y0, x1, y1 = np.broadcast_arrays(*(np.asarray(v, np.float64) for v in (x0, y0, x1, y1)))
+        extra = f' stroke-opacity="{opacity:g}"' if opacity else ""
+        self.decor.append(f'<path d="{segments_data(x0, y0, x1, y1)}" stroke="#000"{extra} stroke-width="0.8"/>')
+
     def xticks(self, ticks=None, labels: list[str] | None = None, *, rotate: float = 0.0, size: float | None = None,
                grid: bool = False) -> None:
         """Ticks on the x axis: automatic (None) or at ``ticks`` with ``labels``; ``rotate`` 45 slants them."""
         if ticks is None:
             ticks, labels = linear_ticks(*self.xlim)
-        ticks = np.asarray(ticks, np.float64)
-        inside = (ticks >= self.xlim[0] - 1e-9 * abs(self.xlim[1] - self.xlim[0])) & \
-                 (ticks <= self.xlim[1] + 1e-9 * abs(self.xlim[1] - self.xlim[0]))
-        xs = self.left + self.px(ticks[inside])
-        labels = [lb for lb, k in zip(labels or [], inside) if k]
+        xs = self.left + self.px(ticks)
+        inside = (xs >= self.left - 0.5) & (xs <= self.left + self.width + 0.5)
+        xs, labels = xs[inside], [lb for lb, k in zip(labels or [], inside) if k]
         bottom = self.top + self.height
-        self.decor.append(f'<path d="{segments_data(xs, np.full(len(xs), bottom), xs, np.full(len(xs), bottom + 4))}" '
-                          'stroke="#000" stroke-width="0.8"/>')
+        self._strokes(xs, bottom, xs, bottom + 4)
         if grid:
-            self.decor.append(f'<path d="{segments_data(xs, np.full(len(xs), self.top), xs, np.full(len(xs), bottom))}" '
-                              'stroke="#000" stroke-opacity="0.15" stroke-width="0.8"/>')
+            self._strokes(xs, self.top, xs, bottom, opacity=0.15)
         size = size or self.fig.font_size - 2
         for xv, text in zip(xs, labels):
             if rotate:
@@ -418,15 +422,12 @@ class Axes:
         if ticks is None:
             lo, hi = self.ylim
             ticks, labels = log_ticks(lo, hi) if self.ylog else linear_ticks(lo, hi)
-        ticks = np.asarray(ticks, np.float64)
         ys = self.top + self.py(ticks)
         inside = (ys >= self.top - 0.5) & (ys <= self.top + self.height + 0.5)
         ys, labels = ys[inside], [lb for lb, k in zip(labels or [], inside) if k]
-        self.decor.append(f'<path d="{segments_data(np.full(len(ys), self.left - 4), ys, np.full(len(ys), self.left), ys)}" '
-                          'stroke="#000" stroke-width="0.8"/>')
+        self._strokes(self.left - 4, ys, self.left, ys)
         if grid:
-            self.decor.append(f'<path d="{segments_data(np.full(len(ys), self.left), ys, np.full(len(ys), self.left + self.width), ys)}" '
-                              'stroke="#000" stroke-opacity="0.15" stroke-width="0.8"/>')
+            self._strokes(self.left, ys, self.left + self.width, ys, opacity=0.15)
         size = size or self.fig.font_size - 2
         for yv, text in zip(ys, labels):
             self.fig.text(self.left - 6, yv + 0.35 * size, text, size=size, anchor="end")
