@@ -1,7 +1,7 @@
 """Benchmark: colmap-rig's refinement against COLMAP's rig bundle adjustment on the same inputs.
 
     python scripts/bench_vs_colmap.py [--problems S,M,L,street,maltese] [--repeats 3] [--seed 0]
-                                      [--json out.json] [--profile L] [--cli]
+                                      [--json out.json] [--profile L] [--cli] [--ttc]
 
 Problems (seeded synthetic blocks, every input a rig model: rigs, sensors, frames):
   S, M, L   generic 5-head rigs from ``pycolmap.synthesize_dataset`` (20/80/300 exposures), pruned
@@ -32,6 +32,22 @@ pycolmap script (``_PYCOLMAP_SCRIPT``: read the model, ``pycolmap.bundle_adjustm
 defaults and the intrinsics fixed, write the model). Median wall time and peak resident set
 (``ru_maxrss`` of the child) of each, and our solve time from report.json.
 
+``--ttc``: time to convergence instead (issue 12: ours below Ceres' own time-to-convergence on S, M, L).
+COLMAP's default adjustment is run as ``pycolmap.bundle_adjustment`` runs it (negative-depth
+observations filtered, every registered image, gauge TWO_CAMS_FROM_WORLD,
+``pycolmap.create_default_bundle_adjuster(BundleAdjustmentOptions())`` with the intrinsics fixed),
+but with Ceres' per-iteration log on (``logging_type PER_MINIMIZER_ITERATION``,
+``minimizer_progress_to_stdout``; pycolmap 4.2.1 binds no iteration callback and its solver summary
+carries no iteration list), read from file descriptor 1. Ceres' time to convergence is the
+``total_time`` (Ceres' ``cumulative_time_in_seconds``: from the start of ``Solve``, preprocessing
+included, COLMAP's building of the problem not) of the first iteration whose cost is within 1e-6
+(relative) of Ceres' final cost ½Σ‖r‖² (trivial loss, pixels; ``summary.final_cost``). The
+distance to the final cost is the sum of the later successful steps' ``cost_change``
+(``tr_ratio`` > ``min_relative_decrease``), which the log prints to 3 digits (its cost column has
+only 7). Ours: the wall time of the whole ``colmap_rig.refine`` (as in the main table), and the time
+from its start to the first accepted LM iteration of its last solve within 1e-6 of that solve's final
+cost (``progress`` callback). Medians of ``--repeats`` alternating runs.
+
 Threads: COLMAP uses all cores (Ceres num_threads −1). Ours runs with its defaults: the compiled
 loops (C, OpenMP) use all cores (COLMAP_RIG_NUM_THREADS to change), the solver limits BLAS to
 ``SolverOptions.blas_threads`` (1) itself; the rest of numpy uses its default unless
@@ -48,6 +64,7 @@ import io
 import json
 import os
 import pstats
+import re
 import statistics
 import subprocess
 import sys
@@ -209,6 +226,126 @@ def bench_cli(name: str, seed: int, repeats: int, workdir: Path) -> dict:
             "ours_times_s": [t for t, _ in ours], "colmap_times_s": [t for t, _ in colmap]}
 
 
+_CERES_LINE = re.compile(r"^\s*(\d+)\s+" + r"\s+".join([r"(\S+)"] * 9) + r"\s*$")
+_WITHIN = 1e-6     # relative distance to the final cost that counts as converged (issue 12)
+
+
+def _fd1_output(fn):
+    """``fn()`` with file descriptor 1 (where Ceres writes its log) sent to a file; (result, text)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 1)
+        try:
+            result = fn()
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+        tmp.seek(0)
+        return result, tmp.read().decode(errors="replace")
+
+
+def ceres_iterations(log: str) -> list[dict]:
+    """Ceres' per-iteration lines (``iter cost cost_change |gradient| |step| tr_ratio tr_radius ls_iter
+    iter_time total_time``) as dicts."""
+    rows = []
+    for line in log.splitlines():
+        m = _CERES_LINE.match(line)
+        if m:
+            v = m.groups()
+            rows.append({"iteration": int(v[0]), "cost": float(v[1]), "cost_change": float(v[2]),
+                         "tr_ratio": float(v[5]), "total_time_s": float(v[9])})
+    return rows
+
+
+def ceres_time_to_convergence(scene: Scene) -> dict:
+    """COLMAP's default bundle adjustment of ``scene`` (as ``pycolmap.bundle_adjustment``, intrinsics
+    fixed) with Ceres' iteration log: the Ceres time at which its cost first comes within 1e-6 of its
+    final cost, and what it is measured against."""
+    from colmap_rig.io.colmap_ba import _with_adjustable_points
+    from colmap_rig.io.colmap_model import reconstruction_from_scene, scene_from_reconstruction
+
+    rec = reconstruction_from_scene(_with_adjustable_points(scene))
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    options.refine_focal_length = options.refine_extra_params = options.refine_principal_point = False
+    solver = options.ceres.solver_options
+    solver.logging_type = type(solver.logging_type).PER_MINIMIZER_ITERATION
+    solver.minimizer_progress_to_stdout = True
+
+    def adjust():
+        t0 = time.perf_counter()
+        pycolmap.ObservationManager(rec).filter_observations_with_negative_depth()
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in rec.reg_image_ids():
+            config.add_image(image_id)
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+        return summary, time.perf_counter() - t0
+
+    (summary, wall), log = _fd1_output(adjust)
+    ceres = summary.ceres_summary
+    rows = ceres_iterations(log)
+    if not rows:
+        raise RuntimeError(f"no Ceres iteration lines in its log: {log[-500:]!r}")
+    final = float(ceres.final_cost)
+    gains = [r["cost_change"] if r["tr_ratio"] > solver.min_relative_decrease else 0.0 for r in rows]
+    above = np.cumsum(gains[::-1])[::-1].tolist()[1:] + [0.0]     # cost_k − final, k = 0..n−1
+    first = next(k for k, gap in enumerate(above) if gap <= _WITHIN * final)
+    return {"ceres_ttc_s": rows[first]["total_time_s"], "ceres_ttc_iteration": rows[first]["iteration"],
+            "ceres_total_s": float(ceres.total_time_in_seconds), "ceres_wall_s": wall,
+            "ceres_iterations": len(rows) - 1, "ceres_final_cost": final,
+            "ceres_cost_check": colmap_cost(scene_from_reconstruction(rec))}
+
+
+def ours_time_to_convergence(rec: pycolmap.Reconstruction) -> dict:
+    """``colmap_rig.refine`` on ``rec``: its wall time and the time from its start to the first accepted
+    iteration of its last solve whose cost is within 1e-6 of that solve's final cost."""
+    import colmap_rig
+
+    records: list[tuple[float, int, float, bool]] = []
+    t0 = time.perf_counter()
+    result = colmap_rig.refine(rec, progress=lambda r: records.append(
+        (time.perf_counter() - t0, r.iteration, r.cost, r.accepted)))
+    wall = time.perf_counter() - t0
+    final = result.summary.final_cost
+    last = max((k for k in range(1, len(records)) if records[k][1] <= records[k - 1][1]), default=0)
+    hits = [t for t, _, cost, accepted in records[last:] if accepted and cost - final <= _WITHIN * final]
+    return {"ours_s": wall, "ours_ttc_s": hits[0] if hits else float("nan"),
+            "ours_cost": colmap_cost(result.outcome.scene)}
+
+
+def bench_ttc(name: str, seed: int, repeats: int, workdir: Path) -> dict:
+    """Ours (whole refine, and to 1e-6 of its final cost) against Ceres' time to 1e-6 of its final cost."""
+    model = workdir / name
+    write_model(make_problem(name, seed), model, overwrite=True)
+    scene = read_model(model)
+    rec0 = pycolmap.Reconstruction(str(model))
+    ours, ceres = [], []
+    for _ in range(repeats):
+        ours.append(ours_time_to_convergence(pycolmap.Reconstruction(rec0)))
+        ceres.append(ceres_time_to_convergence(scene))
+    row = {"problem": name, "observations": int(len(scene.obs_image))}
+    for runs in (ours, ceres):
+        for key in runs[0]:
+            row[key] = statistics.median(r[key] for r in runs)
+    row["ours_times_s"] = [r["ours_s"] for r in ours]
+    row["ceres_ttc_times_s"] = [r["ceres_ttc_s"] for r in ceres]
+    return row
+
+
+def print_ttc_table(rows: list[dict]) -> None:
+    head = (f"{'problem':8s} {'#obs':>7s} {'ours s':>7s} {'(to 1e-6)':>9s} {'Ceres to 1e-6 s':>15s} {'(iter)':>6s} "
+            f"{'Ceres total s':>13s} {'(iters)':>7s} {'ours/Ceres-ttc':>14s} {'our cost':>13s} {'Ceres cost':>13s}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        print(f"{r['problem']:8s} {r['observations']:7d} {r['ours_s']:7.3f} {r['ours_ttc_s']:9.3f} "
+              f"{r['ceres_ttc_s']:15.3f} {r['ceres_ttc_iteration']:6.0f} {r['ceres_total_s']:13.3f} "
+              f"{r['ceres_iterations']:7.0f} {r['ours_s'] / r['ceres_ttc_s']:14.2f} {r['ours_cost']:13.6f} "
+              f"{r['ceres_final_cost']:13.6f}")
+
+
 def print_cli_table(rows: list[dict]) -> None:
     head = (f"{'problem':8s} {'refine s':>9s} {'(solve s)':>9s} {'pycolmap s':>10s} {'ratio':>6s} "
             f"{'refine MiB':>10s} {'pycolmap MiB':>12s} {'ratio':>6s}")
@@ -257,6 +394,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--profile", default=None, help="profile ours on this problem (cProfile, top 15)")
     parser.add_argument("--cli", action="store_true",
                         help="the whole command: colmap-rig refine against a plain pycolmap script (fresh processes)")
+    parser.add_argument("--ttc", action="store_true",
+                        help="time to convergence: ours against Ceres' time to within 1e-6 of its final cost")
     parser.add_argument("--child", choices=("ours", "colmap"), help=argparse.SUPPRESS)
     parser.add_argument("--model", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -279,9 +418,10 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_vs_colmap_") as tmp:
         for name in names:
-            rows.append((bench_cli if args.cli else bench_problem)(name, args.seed, args.repeats, Path(tmp)))
+            bench = bench_cli if args.cli else bench_ttc if args.ttc else bench_problem
+            rows.append(bench(name, args.seed, args.repeats, Path(tmp)))
             print(f"  {name}: done", file=sys.stderr)
-        (print_cli_table if args.cli else print_table)(rows)
+        (print_cli_table if args.cli else print_ttc_table if args.ttc else print_table)(rows)
         if args.json is not None:
             args.json.write_text(json.dumps(rows, indent=1))
         if args.profile:
