@@ -13,6 +13,8 @@ import os
 import re
 import tempfile
 from collections.abc import Callable, Sequence
+from itertools import chain
+from operator import attrgetter
 from pathlib import Path
 
 import numpy as np
@@ -221,7 +223,6 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
     sensor_rig_arr = np.array(sensor_rig, dtype=np.int64)
     sensor_camera = _index_of(np.array(sensor_cam_id, dtype=np.int64), cam_ids, file_of("cameras"),
                               "camera (of a rig sensor)")
-    sensor_of = {(int(r), int(c)): s for s, (r, c) in enumerate(zip(sensor_rig_arr, sensor_camera))}
 
     frame_ids = np.array(sorted(frames_map), dtype=np.int64)
     frames = [frames_map[int(f)] for f in frame_ids]
@@ -236,13 +237,12 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
 
     image_frame = _index_of(np.array([im.frame_id for im in images], dtype=np.int64), frame_ids,
                             file_of("frames"), "frame (of an image)")
-    image_sensor = np.empty(len(images), dtype=np.int64)
-    for i, (f, c) in enumerate(zip(image_frame, image_camera)):
-        s = sensor_of.get((int(frame_rig[f]), int(c)))
-        if s is None:
-            raise InputError(file_of("frames"), f"image {image_ids[i]} in frame {frame_ids[f]}: camera "
-                                                f"{cam_ids[c]} is not a sensor of rig {rig_ids[frame_rig[f]]}")
-        image_sensor[i] = s
+    image_sensor = _sensor_of_images(sensor_rig_arr, sensor_camera, frame_rig[image_frame], image_camera)
+    if np.any(image_sensor < 0):
+        i = int(np.flatnonzero(image_sensor < 0)[0])
+        f, c = image_frame[i], image_camera[i]
+        raise InputError(file_of("frames"), f"image {image_ids[i]} in frame {frame_ids[f]}: camera "
+                                            f"{cam_ids[c]} is not a sensor of rig {rig_ids[frame_rig[f]]}")
     pairs = image_frame * max(len(sensor_rig), 1) + image_sensor
     if len(np.unique(pairs)) != len(pairs):
         dup = np.flatnonzero(np.bincount(pairs) > 1)[0] // max(len(sensor_rig), 1)
@@ -261,24 +261,9 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
         frame_rig=frame_rig, frame_name=tuple(f"frame {f}" for f in frame_ids),
         image_sensor=image_sensor, image_frame=image_frame)
 
-    point_id = _int64(sorted(points_map), files["points3D"], "3D point id")
-    pts = [points_map[int(p)] for p in point_id]
-    points_world = np.array([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3)
-    point_color = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)
-
-    # keypoints and observations, one image at a time (pycolmap offers no array accessor)
-    keypoints = []
-    obs_image, obs_keypoint, obs_pid = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
-    for i, im in enumerate(images):
-        p2d = list(im.points2D)
-        keypoints.append(np.array([p.xy for p in p2d], dtype=np.float64).reshape(-1, 2))
-        k = np.array(im.get_observation_point2D_idxs(), dtype=np.int64)
-        obs_image.append(np.full(len(k), i, dtype=np.int64))
-        obs_keypoint.append(k)
-        obs_pid.append(_int64([p2d[j].point3D_id for j in k.tolist()], files["images"], "3D point id"))
-    obs_image_arr, obs_keypoint_arr = np.concatenate(obs_image), np.concatenate(obs_keypoint)
-    obs_point = _index_of(np.concatenate(obs_pid), point_id, file_of("points3D"), "3D point (observed in an image)")
-    obs_xy = np.concatenate([np.zeros((0, 2))] + [keypoints[i][k] for i, k in enumerate(obs_keypoint[1:])])
+    point_id, points_world, point_color = _points(points_map, files["points3D"])
+    keypoints, obs_image_arr, obs_keypoint_arr, obs_pid, obs_xy = _observations(images, files["images"])
+    obs_point = _index_of(obs_pid, point_id, file_of("points3D"), "3D point (observed in an image)")
 
     sensor_from_rig = _rigid_from_pycolmap(sensor_poses)
     centres = sensor_from_rig[image_sensor].compose(rig_from_world[image_frame]).target_origin_in_source()
@@ -293,6 +278,59 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
         obs_keypoint=obs_keypoint_arr, obs_xy=obs_xy, origin=origin)
     validate_scene(scene, files)
     return scene
+
+
+_XYZ, _COLOR = attrgetter("xyz"), attrgetter("color")
+_POINT3D_ID, _POINTS2D = attrgetter("point3D_id"), attrgetter("points2D")
+
+
+def _points(points_map, file: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ids (P,) int64 ascending, positions (P, 3) and colours (P, 3) uint8 of pycolmap's 3-D points.
+
+    pycolmap has no array accessor: one attribute read per point and value, no Python loop body.
+    """
+    items = list(points_map.items())
+    ids = _int64([pid for pid, _ in items], file, "3D point id")
+    order = np.argsort(ids, kind="stable")
+    points = [items[k][1] for k in order.tolist()]
+    xyz = np.array(list(map(_XYZ, points)), dtype=np.float64).reshape(-1, 3)
+    color = np.array(list(map(_COLOR, points)), dtype=np.uint8).reshape(-1, 3)
+    return ids[order], xyz, color
+
+
+def _observations(images: Sequence[pycolmap.Image], file: Path | None):
+    """Keypoints of each image (tuple of (K_i, 2)) and the observations, image by image in keypoint
+    order: image index (M,), keypoint index (M,), 3-D point id (M,) int64 and xy (M, 2).
+
+    All images' Point2D at once, read by ``Point2D.x``, ``.y``, ``.point3D_id`` (floats and ints: no
+    array per keypoint, as ``.xy`` makes); a keypoint is an observation when its point3D_id is valid
+    (``Image.get_observation_point2D_idxs``).
+    """
+    counts = np.array([im.num_points2D() for im in images], dtype=np.int64)
+    points2D = list(chain.from_iterable(map(_POINTS2D, images)))
+    xy = np.empty((len(points2D), 2))
+    xy[:, 0] = np.fromiter(map(pycolmap.Point2D.x, points2D), dtype=np.float64, count=len(points2D))
+    xy[:, 1] = np.fromiter(map(pycolmap.Point2D.y, points2D), dtype=np.float64, count=len(points2D))
+    pid = np.fromiter(map(_POINT3D_ID, points2D), dtype=np.uint64, count=len(points2D))
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    keypoints = tuple(np.split(xy, starts[1:-1])) if len(images) else ()
+    observed = np.flatnonzero(pid != np.uint64(pycolmap.INVALID_POINT3D_ID))
+    obs_image = np.repeat(np.arange(len(images), dtype=np.int64), counts)[observed]
+    obs_keypoint = observed - starts[obs_image]
+    return keypoints, obs_image, obs_keypoint, _int64(pid[observed], file, "3D point id"), xy[observed]
+
+
+def _sensor_of_images(sensor_rig: np.ndarray, sensor_camera: np.ndarray, image_rig: np.ndarray,
+                      image_camera: np.ndarray) -> np.ndarray:
+    """The sensor (S,) of each image (I,): the one of the image's rig with the image's camera; −1 if none."""
+    if len(sensor_rig) == 0:
+        return np.full(len(image_rig), -1, dtype=np.int64)
+    width = int(max(sensor_camera.max(initial=0), image_camera.max(initial=0))) + 1
+    keys = sensor_rig * width + sensor_camera
+    order = np.argsort(keys, kind="stable")
+    wanted = image_rig * width + image_camera
+    pos = np.minimum(np.searchsorted(keys[order], wanted), len(keys) - 1)
+    return np.where(keys[order][pos] == wanted, order[pos], -1).astype(np.int64)
 
 
 def _int64(values: Sequence[int], file: Path | None, what: str) -> np.ndarray:
