@@ -6,8 +6,10 @@ Per problem (the seeded inputs of ``scripts/bench_vs_colmap.py``, read back from
 as the benchmark does): the median over ``--repeats`` runs of the wall time of ``refine`` and of
 each stage in ``report["timing_s"]`` (grouping, averaging, build, solve and its linearize / schur /
 factorize / evaluate parts, statistics); "conversions" is refine's wall time minus the pipeline's
-total (pycolmap → Scene → pycolmap). Then one run under cProfile: the ``--top`` functions by
-internal time. The load average is printed with the header: the machine is shared.
+total: the pycolmap → Scene → pycolmap conversions ("read", "write back": the same two calls timed
+again on their own, after the run) and what refine does outside the timed stages ("outside stages":
+the problem built before the first solve, covariances, convergence rounds). Then one run under
+cProfile: the ``--top`` functions by internal time. The load average is printed with the header: the machine is shared.
 """
 
 from __future__ import annotations
@@ -29,16 +31,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_vs_colmap import PROBLEMS, make_problem  # noqa: E402
 
 import colmap_rig  # noqa: E402
-from colmap_rig.io.colmap_model import write_model  # noqa: E402
+from colmap_rig.io.colmap_model import (  # noqa: E402
+    scene_from_reconstruction, updated_reconstruction, write_model)
 
 
 def stage_times(rec: pycolmap.Reconstruction) -> dict[str, float]:
     """Wall time of one ``refine`` on a copy of ``rec`` and of its stages (s)."""
+    rec = pycolmap.Reconstruction(rec)
     t0 = time.perf_counter()
-    result = colmap_rig.refine(pycolmap.Reconstruction(rec))
+    result = colmap_rig.refine(rec)
     wall = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    scene = scene_from_reconstruction(rec)
+    t1 = time.perf_counter()
+    updated_reconstruction(rec, scene, result.outcome.scene)
+    t2 = time.perf_counter()
     timing = result.report["timing_s"]
-    out = {"refine": wall, "conversions": wall - timing["total"]}
+    out = {"refine": wall, "conversions": wall - timing["total"], "read": t1 - t0, "write back": t2 - t1,
+           "outside stages": wall - timing["total"] - (t2 - t0)}
     out.update({k: v for k, v in timing.items() if k not in ("total", "solve_stages")})
     out.update({f"solve.{k}": v for k, v in timing["solve_stages"].items()})
     out["iterations"] = float(result.summary.iterations)
