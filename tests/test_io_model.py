@@ -322,3 +322,14 @@ def test_sensor_names_from_image_folders(tmp_path):
     back = read_model(tmp_path / "named")
     assert back.image_name == names
     assert back.layout.sensor_name == tuple(f"cam{c % 3}/" for c in back.layout.sensor_camera)
+
+
+def test_sensor_of_images_by_rig_and_camera():
+    from colmap_rig.io.colmap_model import _sensor_of_images
+
+    sensor_rig, sensor_camera = np.array([0, 0, 1, 1]), np.array([2, 0, 0, 1])
+    image_rig, image_camera = np.array([1, 0, 0, 1, 1, 0]), np.array([1, 0, 2, 0, 2, 1])
+    np.testing.assert_array_equal(_sensor_of_images(sensor_rig, sensor_camera, image_rig, image_camera),
+                                  [3, 1, 0, 2, -1, -1])
+    np.testing.assert_array_equal(_sensor_of_images(sensor_rig[:0], sensor_camera[:0], image_rig, image_camera),
+                                  [-1] * 6)
