@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from colmap_rig.config import Mode, RefineOptions
 from colmap_rig.convergence import converge, false_alarms, inconsistent_rays, input_rows, subset_observations
@@ -149,7 +150,17 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
     """group → average → build → solve → figures, under the set-aside / re-admission policy of
     :mod:`colmap_rig.convergence` (points behind cameras, runaway points); with ``statistics.reject_outliers`` K, image points
     whose test statistic exceeds K are removed and the block re-adjusted (at most
-    ``max_rejection_rounds`` times); ``statistics.outlier_tests`` adds the tests to the report."""
+    ``max_rejection_rounds`` times); ``statistics.outlier_tests`` adds the tests to the report.
+
+    BLAS runs with ``options.solver.blas_threads`` threads throughout, the statistics included: an
+    OpenBLAS worker woken by a threaded call spins for about 0.1 s after it (numpy's and scipy's one
+    each), which took a core from the Python stages that follow (S: 90 ms of CPU in a 0.3 s refine)."""
+    with threadpool_limits(limits=options.solver.blas_threads, user_api="blas"):
+        return _refine_scene(scene, options, source=source, parsed_rig_config=parsed_rig_config, progress=progress)
+
+
+def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, parsed_rig_config: list | None,
+                  progress) -> RefineOutcome:
     stats = options.statistics
     removed: list[dict] = []                   # by the χ² tests
     dropped: list[dict] = []                   # after them: inconsistent with the re-triangulated point, or untestable
