@@ -146,30 +146,150 @@ def _test_pairs(cameras: CameraTable, image_camera: np.ndarray, cam_from_world: 
     return ii[inside], pp[inside], uv[inside]
 
 
+def _point_grid(points: np.ndarray, points_per_cell: int, cells_per_block: int = 4):
+    """A two-level grid over points (P, 3), all finite: cubes of a side halved from the points'
+    extent until the occupied ones hold about ``points_per_cell`` points each (at most 2^20 per
+    axis), inside blocks of ``cells_per_block``³ cubes. Returns ``order`` (P,) of the points by
+    block then cell, and for the occupied cells and blocks (G and B): ``cell_start`` (G+1,) into
+    ``order``, ``block_start`` (B+1,) into the cells, and (centre (n, 3), radius (n,)) of the
+    sphere about each one's points' bounding box, cells then blocks."""
+    lo = points.min(0)
+    extent = points.max(0) - lo
+    side = max(float(extent.max()), 1e-300)
+    target = max(1, len(points) // points_per_cell)
+    for _ in range(20):
+        counts = np.floor(extent / side).astype(np.int64) + 1
+        cell = np.minimum(np.floor((points - lo) / side).astype(np.int64), counts - 1)
+        key = (cell[:, 0] * counts[1] + cell[:, 1]) * counts[2] + cell[:, 2]
+        if len(np.unique(key)) >= target:
+            break
+        side /= 2.0
+    block = cell // cells_per_block
+    block_counts = counts // cells_per_block + 1
+    block_key = (block[:, 0] * block_counts[1] + block[:, 1]) * block_counts[2] + block[:, 2]
+    order = np.lexsort((key, block_key))
+
+    def runs(sorted_key):
+        return np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1], True])
+
+    cell_start = runs(key[order])
+    block_start = runs(block_key[order][cell_start[:-1]])
+    ordered = points[order]
+    low = np.minimum.reduceat(ordered, cell_start[:-1])
+    high = np.maximum.reduceat(ordered, cell_start[:-1])
+    block_low = np.minimum.reduceat(low, block_start[:-1])
+    block_high = np.maximum.reduceat(high, block_start[:-1])
+
+    def spheres(lo, hi):
+        return 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1)
+
+    return order, cell_start, block_start, spheres(low, high), spheres(block_low, block_high)
+
+
+def _frustum_planes(cameras: CameraTable, image_camera: np.ndarray, cam_from_world: Rigid,
+                    visibility: Visibility) -> tuple[np.ndarray, np.ndarray]:
+    """Half-spaces n·X + b ≥ 0 (unit n, world frame) that every visible point of each image lies in:
+    normals (I, 5, 3) and offsets (I, 5). Plane 0 is z > min_depth (every model); planes 1–4 are
+    the image borders (with the margin) of SIMPLE_PINHOLE and PINHOLE cameras, which bound the
+    pinhole's pyramid for z > 0 (other models: zero rows, no bound)."""
+    border = np.zeros((len(cameras), 5, 3))
+    border[:, 0, 2] = 1.0
+    if visibility.min_depth >= 1e-12:           # z > 0, and the pinhole kernel's z clamp (1e-12) never applies
+        m = visibility.margin_px
+        for c, (name, w, h, q) in enumerate(zip(cameras.model, cameras.width, cameras.height, cameras.params)):
+            if name in ("SIMPLE_PINHOLE", "PINHOLE"):
+                fx, fy, cx, cy = (q[0], q[0], q[1], q[2]) if name == "SIMPLE_PINHOLE" else q[:4]
+                # u = fx x/z + cx ≥ m  ⇔  fx x + (cx − m) z ≥ 0 (z > 0); likewise the other three borders
+                border[c, 1:] = [[fx, 0.0, cx - m], [-fx, 0.0, w - m - cx], [0.0, fy, cy - m], [0.0, -fy, h - m - cy]]
+    length = np.linalg.norm(border, axis=2, keepdims=True)
+    border = np.divide(border, length, out=np.zeros_like(border), where=length > 0)
+    a = border[image_camera]                                                   # (I, 5, 3) camera frame
+    normals = a @ cam_from_world.rotation                                      # a·(R X + t) = (Rᵀa)·X + a·t
+    offsets = np.einsum("iab,ib->ia", a, cam_from_world.translation)
+    offsets[:, 0] -= visibility.min_depth
+    return normals, offsets
+
+
+def _spheres_meet(normals: np.ndarray, offsets: np.ndarray, centres: np.ndarray, max_range: float,
+                  centre: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """(K,) whether spheres (centre (K, 3), radius ``reach`` (K,)) meet every half-space of their
+    image (normals (K, 5, 3), offsets (K, 5); :func:`_frustum_planes`) and the ball of ``max_range``
+    about its centre (K, 3)."""
+    meet = np.all(np.einsum("kab,kb->ka", normals, centre) + offsets >= -reach[:, None], axis=1)
+    if np.isfinite(max_range):
+        meet &= np.sum((centre - centres) ** 2, axis=1) <= (max_range + reach) ** 2
+    return meet
+
+
+def _expand(first: np.ndarray, count: np.ndarray, owner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ranges [first, first + count) (K,) concatenated, and the ``owner`` (K,) of each element."""
+    offset = np.cumsum(count) - count
+    return np.repeat(first - offset, count) + np.arange(count.sum()), np.repeat(owner, count)
+
+
+def _candidate_pairs(cameras: CameraTable, image_camera: np.ndarray, cam_from_world: Rigid, centres: np.ndarray,
+                     points: np.ndarray, visibility: Visibility, chunk_pairs: int, points_per_cell: int = 16):
+    """Chunks (image (K,), point (K,)) of the pairs that may be visible: a superset of the visible
+    pairs of :func:`_test_pairs`. The blocks of a grid over the points (:func:`_point_grid`) whose
+    bounding spheres meet an image's half-spaces (:func:`_frustum_planes`) and range, then their
+    cells that do, give the image's candidates (spheres widened by 1e-9 of the coordinates, against
+    rounding); points with a non-finite coordinate are candidates in every image."""
+    n_img = len(cam_from_world)
+    finite = np.flatnonzero(np.all(np.isfinite(points), axis=1))
+    if len(finite) < len(points):
+        other = np.setdiff1d(np.arange(len(points)), finite)
+        yield np.repeat(np.arange(n_img), len(other)), np.tile(other, n_img)
+    if not len(finite) or not n_img:
+        return
+    order, cell_start, block_start, (cell_centre, cell_radius), (block_centre, block_radius) = \
+        _point_grid(points[finite], points_per_cell)
+    order = finite[order]
+    normals, offsets = _frustum_planes(cameras, image_camera, cam_from_world, visibility)
+    # rounding: pc = R X + t and its pixel are exact to a few ε (|X| + |t|); 1e-9 of that is far more
+    image_scale = 1e-9 * (np.linalg.norm(centres, axis=1) + np.linalg.norm(cam_from_world.translation, axis=1) + 1.0)
+    cell_reach = cell_radius * (1.0 + 1e-9) + 1e-9 * np.linalg.norm(cell_centre, axis=1)
+    block_reach = block_radius * (1.0 + 1e-9) + 1e-9 * np.linalg.norm(block_centre, axis=1)
+    n_blocks = len(block_centre)
+    step = max(1, chunk_pairs // n_blocks)
+    for s in range(0, n_img, step):
+        img = np.repeat(np.arange(s, min(s + step, n_img)), n_blocks)
+        blk = np.tile(np.arange(n_blocks), len(img) // n_blocks)
+        meet = _spheres_meet(normals[img], offsets[img], centres[img], visibility.max_range,
+                             block_centre[blk], block_reach[blk] + image_scale[img])
+        cell, img = _expand(block_start[blk[meet]], np.diff(block_start)[blk[meet]], img[meet])
+        meet = _spheres_meet(normals[img], offsets[img], centres[img], visibility.max_range,
+                             cell_centre[cell], cell_reach[cell] + image_scale[img])
+        at, ii = _expand(cell_start[cell[meet]], np.diff(cell_start)[cell[meet]], img[meet])
+        pp = order[at]
+        for c in range(0, len(ii), chunk_pairs):
+            yield ii[c:c + chunk_pairs], pp[c:c + chunk_pairs]
+
+
 def visible_pairs(cameras: CameraTable, image_camera: np.ndarray, cam_from_world: Rigid,
                   points_in_world: np.ndarray, visibility: Visibility, normals: np.ndarray | None = None,
                   pairs: tuple[np.ndarray, np.ndarray] | None = None, chunk_pairs: int = 1_000_000):
     """Project points (P, 3) into images (I) and return the visible image-point pairs.
 
-    ``pairs`` (image (K,), point (K,)) to test; None: every point in every image. ``normals``
-    (P, 3) unit surface normals (None: no incidence test). Returns ``(pair_image (K',),
-    pair_point (K',), uv (K', 2))`` sorted by image then point; vectorised over chunks of
+    ``pairs`` (image (K,), point (K,)) to test; None: every point in every image, of which only
+    the candidates of a spatial pre-filter (:func:`_candidate_pairs`: a grid over the points against
+    each image's frustum and range, conservative) are tested; the result is the same as testing
+    all. ``normals`` (P, 3) unit surface normals (None: no incidence test). Returns ``(pair_image
+    (K',), pair_point (K',), uv (K', 2))`` sorted by image then point; vectorised over chunks of
     ``chunk_pairs`` pairs (memory).
     """
     points_in_world = np.asarray(points_in_world, dtype=np.float64)
     if points_in_world.ndim != 2 or points_in_world.shape[1] != 3:
         raise ValueError(f"{points_in_world.shape=} but expected (N,3)")
-    n_img, n_pts = len(cam_from_world), len(points_in_world)
     centres = cam_from_world.target_origin_in_source()
     if pairs is None:
-        step = max(1, chunk_pairs // max(n_img, 1))
-        chunks = ((np.repeat(np.arange(n_img), min(step, n_pts - s)),
-                   np.tile(np.arange(s, min(s + step, n_pts)), n_img)) for s in range(0, n_pts, step))
+        chunks = _candidate_pairs(cameras, image_camera, cam_from_world, centres, points_in_world, visibility,
+                                  chunk_pairs)
     else:
         chunks = ((pairs[0][s:s + chunk_pairs], pairs[1][s:s + chunk_pairs])
                   for s in range(0, len(pairs[0]), chunk_pairs))
-    found = [_test_pairs(cameras, image_camera, cam_from_world, centres, points_in_world, normals, visibility, ii, pp)
-             for ii, pp in chunks]
+    empty = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
+    found = [empty] + [_test_pairs(cameras, image_camera, cam_from_world, centres, points_in_world, normals,
+                                   visibility, ii, pp) for ii, pp in chunks]
     pair_image, pair_point, uv = (np.concatenate(parts) for parts in zip(*found))
     order = np.lexsort((pair_point, pair_image))
     return pair_image[order], pair_point[order], uv[order]
