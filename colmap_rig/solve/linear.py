@@ -100,6 +100,8 @@ def factorize(S: np.ndarray | sp.spmatrix, *, overwrite: bool = False,
         return None if factor is None else Factorization(LinearSolver.SPARSE, n, factor)
     if n == 0:
         return Factorization(LinearSolver.DENSE, 0, (np.zeros((0, 0)), False))
+    if overwrite and S.flags.c_contiguous:
+        S = _fortran_symmetric(S)        # factorised in place: no n × n copy
     try:
         factor = scipy.linalg.cho_factor(S, lower=False, overwrite_a=overwrite, check_finite=False)
     except np.linalg.LinAlgError:
@@ -109,12 +111,65 @@ def factorize(S: np.ndarray | sp.spmatrix, *, overwrite: bool = False,
     return Factorization(LinearSolver.DENSE, n, factor)
 
 
-def rank_deficiency(S: np.ndarray, rtol: float) -> tuple[int, np.ndarray]:
+def _fortran_symmetric(S: np.ndarray, rows: int = 256) -> np.ndarray:
+    """The C-contiguous S (n × n, its upper triangle taken) as a Fortran-ordered array on the same memory,
+    which LAPACK factorises in place (a C-ordered one it copies first): S's upper triangle is mirrored
+    onto its lower, ``rows`` rows at a time, and the transpose returned — the same values in the upper
+    triangle that LAPACK reads, so the factor is the one of S itself, bit for bit."""
+    n = S.shape[0]
+    for i0 in range(0, n, rows):
+        i1 = min(i0 + rows, n)
+        S[i1:, i0:i1] = S[i0:i1, i1:].T
+        diagonal = S[i0:i1, i0:i1]
+        below = np.tri(i1 - i0, k=-1, dtype=bool)
+        diagonal[below] = diagonal.T[below]
+    return S.T
+
+
+def _max_column_abs_sum(S: np.ndarray, scale: np.ndarray | None = None, columns: int = 256) -> float:
+    """‖S‖₁ = max_j Σ_i |S_ij| of a dense S (n × n), or of diag(scale) S diag(scale), ``columns``
+    columns at a time (no n × n temporary)."""
+    def sums(j: int) -> np.ndarray:
+        block = np.abs(S[:, j:j + columns])
+        if scale is None:
+            return block.sum(axis=0)
+        block *= scale[:, None]
+        return block.sum(axis=0) * scale[j:j + columns]
+    return max((float(sums(j).max()) for j in range(0, S.shape[1], columns)), default=0.0)
+
+
+def _scaled(S: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    scaled = S * scale[:, None]
+    scaled *= scale[None, :]
+    return scaled
+
+
+def _inverse_norm1_estimate(solve, n: int) -> float:
+    """An estimate of ‖A⁻¹‖₁ for a symmetric A (n × n) from ``solve(b) = A⁻¹b``: Hager's method with
+    Higham's alternating-sign vector, the estimator of LAPACK's dlacn2 (and so of dpocon), a few
+    solves with the factor at hand instead of a factorisation of its own."""
+    x = np.full(n, 1.0 / n)
+    estimate, last = 0.0, -1
+    for _ in range(5):
+        y = solve(x)
+        estimate = max(estimate, float(np.abs(y).sum()))
+        z = solve(np.where(y >= 0.0, 1.0, -1.0))
+        j = int(np.argmax(np.abs(z)))
+        if abs(z[j]) <= z @ x or j == last:
+            break
+        x, last = np.zeros(n), j
+        x[j] = 1.0
+    alternating = np.where(np.arange(n) % 2 == 0, 1.0, -1.0) * (1.0 + np.arange(n) / max(n - 1, 1))
+    return max(estimate, 2.0 * float(np.abs(solve(alternating)).sum()) / (3.0 * n))
+
+
+def rank_deficiency(S: np.ndarray, rtol: float, factorization: Factorization | None = None) -> tuple[int, np.ndarray]:
     """Numerical rank deficiency of a dense symmetric PSD S (n × n) and its 10 smallest eigenvalues
     (none when a condition estimate already proves full rank).
 
     Eigenvalues of the Jacobi-scaled matrix D^-½ S D^-½ (D = diag S, zeros left unscaled) below
-    ``rtol`` times the largest count as deficient.
+    ``rtol`` times the largest count as deficient. ``factorization``: S's dense one when at hand,
+    for the condition estimate (no n × n array of its own).
     """
     S = np.asarray(S, dtype=np.float64)
     if S.ndim != 2 or S.shape[0] != S.shape[1]:
@@ -123,18 +178,26 @@ def rank_deficiency(S: np.ndarray, rtol: float) -> tuple[int, np.ndarray]:
         return 0, np.zeros(0)
     d = np.diagonal(S)
     scale = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
-    scaled = S * scale[:, None]
-    scaled *= scale[None, :]
-    # fast path: a Cholesky factor and LAPACK's 1-norm condition estimate prove full rank in O(n³/3)
-    # where the eigenvalues cost ~10× more; the estimate is within a small factor of the truth, so
-    # only a clearly well-conditioned matrix (rcond ≥ 100·rtol) skips the eigenvalues
-    try:
-        norm1 = np.abs(scaled).sum(axis=0).max()
-        factor = scipy.linalg.cholesky(scaled, lower=False, check_finite=False)
-        rcond, info = scipy.linalg.lapack.dpocon(factor, norm1)
-        if info == 0 and rcond >= 100.0 * rtol:
+    # fast path: a Cholesky factor and a 1-norm condition estimate prove full rank in O(n³/3) (O(n²)
+    # with S's factor at hand) where the eigenvalues cost ~10× more; the estimate is within a small
+    # factor of the truth, so only a clearly well-conditioned matrix (rcond ≥ 100·rtol) skips the
+    # eigenvalues. The scaled matrix's own factor overwrites the scaled copy (one n × n array, not three).
+    if factorization is not None and factorization.kind is LinearSolver.DENSE and factorization.size == S.shape[0]:
+        norm1 = _max_column_abs_sum(S, scale)
+        inverse_norm1 = _inverse_norm1_estimate(lambda b: factorization.solve(b / scale) / scale, S.shape[0])
+        if norm1 * inverse_norm1 <= 1.0 / (100.0 * rtol):
             return 0, np.zeros(0)
-    except np.linalg.LinAlgError:
-        pass
-    eig = scipy.linalg.eigvalsh(scaled, check_finite=False)
+    else:
+        scaled = _scaled(S, scale)
+        try:
+            norm1 = _max_column_abs_sum(scaled)
+            factor = scipy.linalg.cholesky(_fortran_symmetric(scaled), lower=False, overwrite_a=True,
+                                           check_finite=False)
+            rcond, info = scipy.linalg.lapack.dpocon(factor, norm1)
+            if info == 0 and rcond >= 100.0 * rtol:
+                return 0, np.zeros(0)
+        except np.linalg.LinAlgError:
+            pass
+        scaled = factor = None
+    eig = scipy.linalg.eigvalsh(_scaled(S, scale), overwrite_a=True, check_finite=False)
     return int(np.count_nonzero(eig <= rtol * eig[-1])), eig[:10]

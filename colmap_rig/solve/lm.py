@@ -315,12 +315,13 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         reduced, factorization = clock("schur", system.reduce, 0.0, sparse), None
     deficiency, smallest = None, ()
     finite = bool(np.isfinite(cost)) and bool(np.all(np.isfinite(reduced.rhs)))
-    if finite and lin.num_columns <= options.rank_check_max_unknowns:      # by size, whichever the solver
-        matrix = reduced.matrix.toarray() if sparse else reduced.matrix
-        deficiency, eig = clock("factorize", rank_deficiency, matrix, options.rank_tolerance)
-        smallest = tuple(float(e) for e in eig)
     if finite and factorization is None:
         factorization = clock("factorize", factorize, reduced.matrix, analysis=analysis)
+    if finite and lin.num_columns <= options.rank_check_max_unknowns:      # by size, whichever the solver
+        matrix = reduced.matrix.toarray() if sparse else reduced.matrix
+        deficiency, eig = clock("factorize", rank_deficiency, matrix, options.rank_tolerance,
+                                None if sparse else factorization)
+        smallest = tuple(float(e) for e in eig)
     summary = SolveSummary(
         status=status, message=message, iterations=iteration, initial_cost=initial_cost, final_cost=cost,
         cost_history=tuple(history),
