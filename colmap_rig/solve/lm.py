@@ -23,6 +23,7 @@ plain IRLS normal equations.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 from dataclasses import dataclass
@@ -75,14 +76,22 @@ class Problem(Protocol):
 @dataclass(frozen=True)
 class SolveResult:
     """The solution, its summary, the Linearization and weighted normal blocks at it, and the
-    undamped reduced system there (factorised when positive definite, else None: gauge freedom)."""
+    undamped reduced system there (factorised when positive definite, else None: gauge freedom).
+
+    ``linearization`` is computed at the solution when first used (``linearize(state)``: the same,
+    bit for bit, as the solver's last one): the solver frees the Jacobians once the normal blocks are
+    built, and only the statistics need them again (they were 37 MiB of the L benchmark's peak)."""
 
     state: Any
     summary: SolveSummary
-    linearization: Linearization
     system: ReducedSystem
     reduced: Reduced
     factorization: Factorization | None
+    linearize: Callable[[Any], Linearization] = dataclasses.field(repr=False, compare=False)
+
+    @functools.cached_property
+    def linearization(self) -> Linearization:
+        return self.linearize(self.state)
 
 
 @dataclass(frozen=True)
@@ -200,20 +209,22 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
     structure = clock("schur", SchurStructure, lin)
     cost, weights = cost_of(lin.residual, lin.all_prior_residual)
     system = clock("schur", ReducedSystem, structure, lin, weights, options.min_diagonal)
+    residual, prior_residual, num_columns = lin.residual, lin.all_prior_residual, lin.num_columns
+    lin = None                  # the Jacobians: in the normal blocks now (SolveResult.linearization)
     system_is_robust_model = False
     second_order = False      # once IRLS proves too cautious (gain ratio > _SECOND_ORDER_RHO): _robust_model
     front = clock("evaluate", problem.cheirality, state)
-    kind = choose_solver(lin.num_columns, options.dense_max_unknowns)
+    kind = choose_solver(num_columns, options.dense_max_unknowns)
     sparse = kind is LinearSolver.SPARSE
     analysis = SparseAnalysis() if sparse else None    # the sparse pattern's ordering, found once
-    inliers_initial = int(np.count_nonzero(loss.inliers(lin.residual)))
+    inliers_initial = int(np.count_nonzero(loss.inliers(residual)))
     initial_cost = cost
     history = [cost]
     lam, nu = float(options.initial_lambda), 2.0
     rejected = cheirality_rejected = iteration = 0
     gauss_newton_rejected = False   # at the current linearisation: then the damped prediction decides
     logger.info("LM: %d observations, %d points eliminated, %d reduced unknowns (%s), loss %s, cost %.6e",
-                lin.residual.shape[0], structure.num_eliminated, lin.num_columns, kind.value,
+                residual.shape[0], structure.num_eliminated, num_columns, kind.value,
                 loss.kind.value, cost)
 
     def record(accepted: bool, cost_change: float, step_norm: float, note: str) -> None:
@@ -296,7 +307,8 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
             model = _robust_model(lin, weights, loss) if second_order else lin
             system_is_robust_model = model is not lin
             system = clock("schur", ReducedSystem, structure, model, weights, options.min_diagonal)
-            model = None
+            residual, prior_residual = lin.residual, lin.all_prior_residual
+            model = lin = None
             record(True, change, step_norm, note + f"rho {rho:.3f}")
         else:
             rejected += 1
@@ -306,9 +318,11 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
                                                      else f"rejected: rho {rho:.3f}"))
 
     if system is not None and system_is_robust_model:     # statistics use the IRLS normal equations
-        final_step = None
-        system = clock("schur", ReducedSystem, structure, lin, cost_of(lin.residual, lin.all_prior_residual)[1],
+        final_step = system = None
+        lin = clock("linearize", problem.linearize, state)
+        system = clock("schur", ReducedSystem, structure, lin, cost_of(residual, prior_residual)[1],
                        options.min_diagonal)
+        lin = None
     if final_step is not None and final_step.reduced is not None:       # the undamped system is at hand
         reduced, factorization = final_step.reduced, final_step.factorization
     else:
@@ -317,7 +331,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
     finite = bool(np.isfinite(cost)) and bool(np.all(np.isfinite(reduced.rhs)))
     if finite and factorization is None:
         factorization = clock("factorize", factorize, reduced.matrix, analysis=analysis)
-    if finite and lin.num_columns <= options.rank_check_max_unknowns:      # by size, whichever the solver
+    if finite and num_columns <= options.rank_check_max_unknowns:      # by size, whichever the solver
         matrix = reduced.matrix.toarray() if sparse else reduced.matrix
         deficiency, eig = clock("factorize", rank_deficiency, matrix, options.rank_tolerance,
                                 None if sparse else factorization)
@@ -327,13 +341,13 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         cost_history=tuple(history),
         timings=Timings(total=time.perf_counter() - t_start, **clock.totals),
         num_rejected_steps=rejected, num_cheirality_rejections=cheirality_rejected,
-        num_observations=int(lin.residual.shape[0]), num_inliers_initial=inliers_initial,
-        num_inliers_final=int(np.count_nonzero(loss.inliers(lin.residual))),
+        num_observations=int(residual.shape[0]), num_inliers_initial=inliers_initial,
+        num_inliers_final=int(np.count_nonzero(loss.inliers(residual))),
         loss=loss.kind, loss_scale_px=float(options.loss_scale_px), linear_solver=kind,
-        num_columns=int(lin.num_columns), num_eliminated_points=int(structure.num_eliminated),
+        num_columns=int(num_columns), num_eliminated_points=int(structure.num_eliminated),
         num_degenerate_points=reduced.num_degenerate_points, final_lambda=lam,
         final_gradient_cosine=system.gradient_cosine(), rank_deficiency=deficiency, smallest_eigenvalues=smallest)
     logger.info("LM %s after %d iterations: %s; cost %.6e -> %.6e", status.value, iteration, message,
                 initial_cost, cost)
-    return SolveResult(state=state, summary=summary, linearization=lin, system=system, reduced=reduced,
-                       factorization=factorization)
+    return SolveResult(state=state, summary=summary, system=system, reduced=reduced, factorization=factorization,
+                       linearize=problem.linearize)
