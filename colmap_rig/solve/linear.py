@@ -45,18 +45,23 @@ class Factorization:
             return scipy.linalg.cho_solve(self.factor, b, check_finite=False)
         return self.factor.solve(b)
 
-    def inverse_form(self, A: np.ndarray) -> np.ndarray:
-        """Aᵀ S⁻¹ A (m × m) for A (n × m): one triangular solve, ZᵀZ with Z = U⁻ᵀA (S = UᵀU) or L⁻¹PA."""
+    def half_solve(self, A: np.ndarray, *, overwrite: bool = False) -> np.ndarray:
+        """Z (n × m) with ZᵀZ = Aᵀ S⁻¹ A for A (n × m): one triangular solve, Z = U⁻ᵀA (S = UᵀU) or
+        L⁻¹PA. ``overwrite``: Z may take A's memory (dense: a Fortran-ordered A is then not copied)."""
         A = np.asarray(A, dtype=np.float64)
         if A.ndim != 2 or A.shape[0] != self.size:
             raise ValueError(f"{A.shape=} but expected ({self.size}, m)")
         if self.kind is LinearSolver.DENSE and self.size:
             U, lower = self.factor
-            Z = scipy.linalg.solve_triangular(U, A, trans="N" if lower else "T", lower=lower, check_finite=False)
-            return Z.T @ Z
+            return scipy.linalg.solve_triangular(U, A, trans="N" if lower else "T", lower=lower, overwrite_b=overwrite,
+                                                 check_finite=False)
         if self.size == 0:
-            return np.zeros((A.shape[1], A.shape[1]))
-        Z = self.factor.half_solve(A)
+            return np.zeros((0, A.shape[1]))
+        return self.factor.half_solve(A)
+
+    def inverse_form(self, A: np.ndarray) -> np.ndarray:
+        """Aᵀ S⁻¹ A (m × m) for A (n × m): ZᵀZ with Z = :meth:`half_solve` (A)."""
+        Z = self.half_solve(A)
         return Z.T @ Z
 
 

@@ -143,18 +143,21 @@ def exposure_centres_inner_constraint(outcome: Adjusted, *, sigma0: float | None
         return frames, np.full((K, 3, 3), np.nan)
     J = lever_arm_jacobian(pose)                                          # (K, 3, 6): ∂c/∂[δθ, δt], c = −Rᵀt
     columns = problem.frame_columns[frames]                               # (K, 6), −1 held
-    A = np.zeros((problem.num_columns, 3 * K))                            # Jᵀ on the reduced system's columns
+    A = np.zeros((problem.num_columns, 3 * K), order="F")                 # Jᵀ on the reduced system's columns
     k, j = np.nonzero(columns >= 0)
     A[columns[k, j][:, None], 3 * k[:, None] + np.arange(3)] = J[k, :, j]
-    sigma_c = s0 ** 2 * solution.factorization.inverse_form(A)            # (3K, 3K): σ0² J S⁻¹ Jᵀ
+    # σ0² J S⁻¹ Jᵀ = σ0² ZᵀZ, Z = half_solve(A) in A's memory; only its 3 × 3 diagonal blocks are
+    # wanted, so neither the (3K)² covariance nor the (3K)² projector is formed: P Σ Pᵀ = (PZᵀ)(PZᵀ)ᵀ
+    Zt = solution.factorization.half_solve(A, overwrite=True).T          # (3K, n), C-ordered
     del A
-    for_rows = np.arange(K)
     d = int(problem.counts["datum_defect"])
     if d > 0:
         G = inner_constraint_basis(pose.target_origin_in_source(), d).reshape(3 * K, d)
-        Pm = np.eye(3 * K) - G @ np.linalg.solve(G.T @ G, G.T)
-        sigma_c = Pm @ sigma_c @ Pm.T
-    blocks = sigma_c.reshape(K, 3, K, 3)[for_rows, :, for_rows, :]
+        H = np.linalg.solve(G.T @ G, G.T)                                 # P = I − G H
+        for c in range(0, Zt.shape[1], 256):      # in column blocks: no second (3K, n) array
+            Zt[:, c:c + 256] -= G @ (H @ Zt[:, c:c + 256])
+    Zk = Zt.reshape(K, 3, -1)
+    blocks = s0 ** 2 * (Zk @ Zk.transpose(0, 2, 1))
     return frames, 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
 
 
