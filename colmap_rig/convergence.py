@@ -201,6 +201,7 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
         nonlocal outcome, state, iterations, rounds
         rounds += 1
         keep = np.setdiff1d(np.arange(len(scene.obs_image)), problem.obs_index[aside])
+        outcome = None       # the last adjustment's problem and normal blocks: freed before the next is built
         outcome = adjust(scene, options, state, full) if not aside.any() else \
             adjust(subset_observations(scene, keep), options, state, None)
         state = outcome.solution.state
