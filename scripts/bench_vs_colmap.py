@@ -1,11 +1,13 @@
 """Benchmark: colmap-rig's refinement against COLMAP's rig bundle adjustment on the same inputs.
 
-    python scripts/bench_vs_colmap.py [--problems S,M,L,street,maltese] [--repeats 3] [--seed 0]
+    python scripts/bench_vs_colmap.py [--problems S,M,L,street,maltese,sfm] [--repeats 3] [--seed 0]
                                       [--json out.json] [--profile L] [--cli]
 
 Problems (seeded synthetic blocks, every input a rig model: rigs, sensors, frames):
   S, M, L   generic 5-head rigs from ``pycolmap.synthesize_dataset`` (20/80/300 exposures), pruned
             tracks, 3-axis perturbations, 0.5 px noise (``colmap_rig.simulate.generic``);
+  sfm       the size of a real SfM block: the generic 5-head rig, 32 exposures (160 images) and
+            150 000 points, ≈ 750 000 image points (track length 2–8);
   street    the forward-moving 6-head street rig; maltese  the 5-head Maltese-cross block. Both are
             simulated unconstrained and grouped into their rig (``--frame-pattern sensor/frame``)
             with averaged relative orientations, so that COLMAP gets a rig model too.
@@ -63,7 +65,7 @@ from colmap_rig.io.colmap_ba import colmap_cost, run_colmap_bundle_adjustment
 from colmap_rig.io.colmap_model import read_model, write_model
 from colmap_rig.scene.types import Scene
 
-PROBLEMS = ("S", "M", "L", "street", "maltese")
+PROBLEMS = ("S", "M", "L", "street", "maltese", "sfm")
 _PATTERN = r"(?P<sensor>[^/]+)/(?P<frame>[^/]+)"
 
 
@@ -71,11 +73,13 @@ def make_problem(name: str, seed: int) -> Scene:
     """The rig scene (perturbed initial values, noisy observations) of benchmark problem ``name``."""
     from colmap_rig.pipeline import group_scene
     from colmap_rig.simulate.forward_rig import forward_rig_block
-    from colmap_rig.simulate.generic import generic_size
+    from colmap_rig.simulate.generic import generic_block, generic_size
     from colmap_rig.simulate.maltese import maltese_block
 
     if name in ("S", "M", "L"):
         return generic_size(name, seed=seed, with_rigs=True).observed
+    if name == "sfm":       # 749 229 image points at seed 0 (a real 160-image SfM block had 740 592)
+        return generic_block(num_frames_per_rig=32, num_points3D=150_000, seed=seed, with_rigs=True).observed
     if name == "street":
         block, ref = forward_rig_block(seed=seed), "front"
     elif name == "maltese":
