@@ -34,6 +34,30 @@ class Factorization:
     kind: LinearSolver
     size: int
     factor: object
+    diagonal: np.ndarray | None = None    # S's diagonal when the factor shares S's memory (factorize(share=True))
+
+    def matrix(self) -> np.ndarray:
+        """S rebuilt from a factorisation that shares its memory (``factorize(S, share=True)``): S's strict
+        upper triangle is where LAPACK left it (the Fortran-ordered factor's strict lower), its diagonal
+        apart; S as it was when its triangles were equal (as :meth:`ReducedSystem.reduce` makes them)."""
+        if self.diagonal is None:
+            raise ValueError("the factorisation does not hold S")
+        S = np.array(self.factor[0].T)
+        mirror_upper(S)
+        np.fill_diagonal(S, self.diagonal)
+        return S
+
+    def scaled_norm1(self, scale: np.ndarray, rows: int = 256) -> float:
+        """‖D S D‖₁ (D = diag(scale)) of the S this factorisation shares its memory with, from its strict
+        upper triangle and diagonal, ``rows`` rows at a time (S is not rebuilt)."""
+        B = self.factor[0].T                      # C-ordered: S's strict upper triangle above the diagonal
+        n = B.shape[0]
+        column_part, row_part = np.zeros(n), np.zeros(n)
+        for r in range(0, n, rows):
+            upper = np.abs(np.triu(B[r:r + rows], k=r + 1))
+            column_part += scale[r:r + rows] @ upper
+            row_part[r:r + rows] = upper @ scale
+        return float(np.max(scale * (column_part + row_part) + np.abs(self.diagonal) * scale * scale, initial=0.0))
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         b = np.asarray(b, dtype=np.float64)
@@ -87,11 +111,13 @@ class SparseAnalysis:
         return self.symbolic
 
 
-def factorize(S: np.ndarray | sp.spmatrix, *, overwrite: bool = False,
+def factorize(S: np.ndarray | sp.spmatrix, *, overwrite: bool = False, share: bool = False,
               analysis: SparseAnalysis | None = None) -> Factorization | None:
     """Factorise a symmetric S (dense ndarray or scipy sparse); None when it is not positive definite.
 
-    A sparse S is analysed by ``analysis`` (a fresh one when None)."""
+    A sparse S is analysed by ``analysis`` (a fresh one when None). ``share`` (a dense C-contiguous S):
+    the factor takes S's memory and keeps S's diagonal, so that S stays at hand in the same n × n array
+    (:meth:`Factorization.matrix`; S's lower triangle is taken to equal its upper one)."""
     n = S.shape[0]
     if S.shape != (n, n):
         raise ValueError(f"{S.shape=} but expected (n,n)")
@@ -105,22 +131,26 @@ def factorize(S: np.ndarray | sp.spmatrix, *, overwrite: bool = False,
         return None if factor is None else Factorization(LinearSolver.SPARSE, n, factor)
     if n == 0:
         return Factorization(LinearSolver.DENSE, 0, (np.zeros((0, 0)), False))
-    if overwrite and S.flags.c_contiguous:
-        S = _fortran_symmetric(S)        # factorised in place: no n × n copy
+    share = share and S.flags.c_contiguous
+    diagonal = np.diagonal(S).copy() if share else None
+    if (overwrite or share) and S.flags.c_contiguous:
+        mirror_upper(S)                  # factorised in place, Fortran-ordered: no n × n copy
+        S, overwrite = S.T, True
     try:
         factor = scipy.linalg.cho_factor(S, lower=False, overwrite_a=overwrite, check_finite=False)
     except np.linalg.LinAlgError:
         return None
     if not np.all(np.isfinite(np.diagonal(factor[0]))):
         return None
-    return Factorization(LinearSolver.DENSE, n, factor)
+    return Factorization(LinearSolver.DENSE, n, factor, diagonal)
 
 
-def _fortran_symmetric(S: np.ndarray, rows: int = 256) -> np.ndarray:
-    """The C-contiguous S (n × n, its upper triangle taken) as a Fortran-ordered array on the same memory,
-    which LAPACK factorises in place (a C-ordered one it copies first): S's upper triangle is mirrored
-    onto its lower, ``rows`` rows at a time, and the transpose returned — the same values in the upper
-    triangle that LAPACK reads, so the factor is the one of S itself, bit for bit."""
+def mirror_upper(S: np.ndarray, rows: int = 256) -> None:
+    """Copy the upper triangle of the square S onto its lower one in place, ``rows`` rows at a time.
+
+    For a C-contiguous S, S.T is then the same matrix Fortran-ordered, which LAPACK factorises in
+    place (a C-ordered one it copies first), reading the same upper-triangle values as it would in S:
+    the factor is S's own, bit for bit."""
     n = S.shape[0]
     for i0 in range(0, n, rows):
         i1 = min(i0 + rows, n)
@@ -128,7 +158,6 @@ def _fortran_symmetric(S: np.ndarray, rows: int = 256) -> np.ndarray:
         diagonal = S[i0:i1, i0:i1]
         below = np.tri(i1 - i0, k=-1, dtype=bool)
         diagonal[below] = diagonal.T[below]
-    return S.T
 
 
 def _max_column_abs_sum(S: np.ndarray, scale: np.ndarray | None = None, columns: int = 256) -> float:
@@ -168,36 +197,46 @@ def _inverse_norm1_estimate(solve, n: int) -> float:
     return max(estimate, 2.0 * float(np.abs(solve(alternating)).sum()) / (3.0 * n))
 
 
-def rank_deficiency(S: np.ndarray, rtol: float, factorization: Factorization | None = None) -> tuple[int, np.ndarray]:
+def rank_deficiency(S, rtol: float, factorization: Factorization | None = None) -> tuple[int, np.ndarray]:
     """Numerical rank deficiency of a dense symmetric PSD S (n × n) and its 10 smallest eigenvalues
     (none when a condition estimate already proves full rank).
 
     Eigenvalues of the Jacobi-scaled matrix D^-½ S D^-½ (D = diag S, zeros left unscaled) below
-    ``rtol`` times the largest count as deficient. ``factorization``: S's dense one when at hand,
-    for the condition estimate (no n × n array of its own).
+    ``rtol`` times the largest count as deficient. ``factorization``: S's dense one when at hand, for
+    the condition estimate (no n × n array of its own); when it shares S's memory
+    (``factorize(share=True)``), S may be given as a function returning it, called only when the
+    eigenvalues are needed.
     """
-    S = np.asarray(S, dtype=np.float64)
-    if S.ndim != 2 or S.shape[0] != S.shape[1]:
-        raise ValueError(f"{S.shape=} but expected (n,n)")
-    if S.shape[0] == 0:
+    shared = factorization is not None and factorization.kind is LinearSolver.DENSE and \
+        factorization.diagonal is not None
+    if callable(S) and not shared:
+        S = S()
+    if not callable(S):
+        S = np.asarray(S, dtype=np.float64)
+        if S.ndim != 2 or S.shape[0] != S.shape[1]:
+            raise ValueError(f"{S.shape=} but expected (n,n)")
+    n = factorization.size if shared else S.shape[0]
+    if n == 0:
         return 0, np.zeros(0)
-    d = np.diagonal(S)
+    d = factorization.diagonal if shared else np.diagonal(S)
     scale = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
     # fast path: a Cholesky factor and a 1-norm condition estimate prove full rank in O(n³/3) (O(n²)
     # with S's factor at hand) where the eigenvalues cost ~10× more; the estimate is within a small
     # factor of the truth, so only a clearly well-conditioned matrix (rcond ≥ 100·rtol) skips the
     # eigenvalues. The scaled matrix's own factor overwrites the scaled copy (one n × n array, not three).
-    if factorization is not None and factorization.kind is LinearSolver.DENSE and factorization.size == S.shape[0]:
-        norm1 = _max_column_abs_sum(S, scale)
-        inverse_norm1 = _inverse_norm1_estimate(lambda b: factorization.solve(b / scale) / scale, S.shape[0])
+    if factorization is not None and factorization.kind is LinearSolver.DENSE and factorization.size == n:
+        norm1 = factorization.scaled_norm1(scale) if shared else _max_column_abs_sum(S, scale)
+        inverse_norm1 = _inverse_norm1_estimate(lambda b: factorization.solve(b / scale) / scale, n)
         if norm1 * inverse_norm1 <= 1.0 / (100.0 * rtol):
             return 0, np.zeros(0)
+        if callable(S):
+            S = S()
     else:
         scaled = _scaled(S, scale)
         try:
             norm1 = _max_column_abs_sum(scaled)
-            factor = scipy.linalg.cholesky(_fortran_symmetric(scaled), lower=False, overwrite_a=True,
-                                           check_finite=False)
+            mirror_upper(scaled)
+            factor = scipy.linalg.cholesky(scaled.T, lower=False, overwrite_a=True, check_finite=False)
             rcond, info = scipy.linalg.lapack.dpocon(factor, norm1)
             if info == 0 and rcond >= 100.0 * rtol:
                 return 0, np.zeros(0)

@@ -149,14 +149,16 @@ def _robust_model(lin: Linearization, weights: np.ndarray, loss: RobustLoss) -> 
 def _step(system: ReducedSystem, lam: float, analysis: SparseAnalysis | None, clock: _Clock) -> _Step | None:
     """The damped step at λ, or None when the reduced system is not positive definite.
 
-    At λ = 0 the reduced system and its factorisation are kept (the matrix is not overwritten):
-    when the solver stops there they are the undamped system at the solution.
+    At λ = 0 the reduced system and its factorisation are kept (in one n × n array when dense:
+    ``factorize(share=True)``): when the solver stops there they are the undamped system at the solution.
     """
     reduced = clock("schur", system.reduce, lam, analysis is not None)
     keep = lam == 0.0
-    factor = clock("factorize", factorize, reduced.matrix, overwrite=not keep, analysis=analysis)
+    factor = clock("factorize", factorize, reduced.matrix, overwrite=not keep, share=keep, analysis=analysis)
     if factor is None:
         return None
+    if factor.diagonal is not None:
+        reduced = dataclasses.replace(reduced, stored=factor.matrix)
     dc = clock("factorize", factor.solve, reduced.rhs)
     dp = clock("schur", system.back_substitute, dc, reduced)
     if not (np.all(np.isfinite(dc)) and np.all(np.isfinite(dp))):
@@ -332,7 +334,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
     if finite and factorization is None:
         factorization = clock("factorize", factorize, reduced.matrix, analysis=analysis)
     if finite and num_columns <= options.rank_check_max_unknowns:      # by size, whichever the solver
-        matrix = reduced.matrix.toarray() if sparse else reduced.matrix
+        matrix = reduced.matrix.toarray() if sparse else reduced.stored      # (S rebuilt only if needed)
         deficiency, eig = clock("factorize", rank_deficiency, matrix, options.rank_tolerance,
                                 None if sparse else factorization)
         smallest = tuple(float(e) for e in eig)

@@ -20,12 +20,14 @@ intrinsics, …) of B instances × k dofs; all instances of all types are number
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 
 from colmap_rig.problem.linearization import Linearization
+from colmap_rig.solve.linear import mirror_upper
 from colmap_rig.solve.kernels import (column_gradient, coupling_blocks, gram_blocks, negated_triplets, point_blocks,
                                       subtract_from_dense, target_blocks, w_times, w_transpose_times)
 
@@ -297,13 +299,20 @@ class SchurStructure:
 
 @dataclass(frozen=True)
 class Reduced:
-    """S (n×n, dense ndarray or scipy CSR) and right-hand side (n,) at one λ, with the damped V⁻¹ (Pe,3,3)."""
+    """S (n×n, dense ndarray or scipy CSR) and right-hand side (n,) at one λ, with the damped V⁻¹ (Pe,3,3).
 
-    matrix: np.ndarray | sp.csr_matrix
+    ``stored``: S, or a function that rebuilds it (the undamped dense S the solver keeps at the solution
+    shares its memory with its factor: ``Factorization.matrix``); ``matrix`` is S either way."""
+
+    stored: np.ndarray | sp.csr_matrix | Callable[[], np.ndarray]
     rhs: np.ndarray
     lam: float
     v_inverse: np.ndarray
     num_degenerate_points: int
+
+    @property
+    def matrix(self) -> np.ndarray | sp.csr_matrix:
+        return self.stored() if callable(self.stored) else self.stored
 
 
 class ReducedSystem:
@@ -421,7 +430,8 @@ class ReducedSystem:
             S_flat[:: n + 1] += lam * self.D_columns
             if self.prior_columns.size:
                 S[np.ix_(self.prior_columns, self.prior_columns)] += (self._prior_block.T @ self._prior_block).toarray()
-        return Reduced(matrix=S, rhs=rhs, lam=lam, v_inverse=v_inv, num_degenerate_points=int(np.count_nonzero(~ok)))
+            mirror_upper(S)      # exactly symmetric (the factor reads the upper triangle; so does Factorization.matrix)
+        return Reduced(stored=S, rhs=rhs, lam=lam, v_inverse=v_inv, num_degenerate_points=int(np.count_nonzero(~ok)))
 
     def back_substitute(self, delta_columns: np.ndarray, reduced: Reduced) -> np.ndarray:
         """Point steps δp = (V + λD_p)⁻¹ (−g_p − Wᵀ δc) for all points -> (P, 3) (0 for held points)."""
