@@ -302,7 +302,9 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
             nu = 2.0
             gauss_newton_rejected = False
             history.append(cost)
-            lin = system = step = None      # not needed any more: freed before their successors are built
+            # not needed any more: freed before their successors are built (the trial's residuals too:
+            # the new linearisation has its own)
+            lin = system = step = image = prior = weights = residual = prior_residual = None
             lin = clock("linearize", problem.linearize, state)
             _, weights = cost_of(lin.residual, lin.all_prior_residual)
             second_order |= rho > _SECOND_ORDER_RHO and loss.kind is not Loss.TRIVIAL
