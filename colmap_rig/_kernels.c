@@ -492,6 +492,23 @@ void supernodal_solve(i64 num_snodes, const i64 *snode_col, const i64 *row_ptr, 
         }
 }
 
+/* ---- S⁻¹ blocks of the statistics (stats/outliers.py) ------------------------------------------ */
+
+/* out[p] = inverse[cols[p], cols[p]] (k×k) for each of num index rows cols[p] (k,), inverse n1×n1 row-major */
+void gather_square(const double *inverse, i64 n1, const i64 *cols, i64 num, i64 k, double *out, int threads)
+{
+    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+    for (i64 p = 0; p < num; ++p) {
+        const i64 *c = cols + p * k;
+        double *o = out + p * k * k;
+        for (i64 i = 0; i < k; ++i) {
+            const double *row = inverse + c[i] * n1;
+            for (i64 j = 0; j < k; ++j)
+                o[i * k + j] = row[c[j]];
+        }
+    }
+}
+
 /* ---- network figures (stats/network.py) ------------------------------------------------------- */
 
 void min_cosine(const double *rays, const i64 *starts, const i64 *counts, i64 num_points, double *out, int threads)

@@ -52,6 +52,7 @@ _SIGNATURES = {
     "place_blocks": "ppppppqppipqpppi",
     "gram_blocks": "pqpqppqppi",
     "min_cosine": "pppqpi",
+    "gather_square": "pqpqqpi",
     "trace_scene": "pppqqpqqpippppqppppi",
     "shade_pixels": "pppq" + "p" * 19 + "i",
     "minimum_degree": "pppqpp",

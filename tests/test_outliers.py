@@ -206,3 +206,16 @@ def test_s_inverse_is_computed_once_per_factorisation(outcome):
     del copy
     gc.collect()
     assert key not in ol._INVERSES
+
+
+def test_square_blocks_of_s_inverse_equal_numpy_indexing(outcome):
+    """The compiled gather of S⁻¹[K, K] blocks (dense inverse) equals numpy's indexing, padding index n → 0."""
+    sol = outcome.solution
+    dense = ol.inverse_entries(sol.reduced.matrix, sol.factorization, ol.DENSE_INVERSE_MAX)
+    n = dense.n
+    cols = np.random.default_rng(3).integers(0, n + 1, (40, 9))
+    cols[:, -1] = n
+    blocks = dense.square(cols)
+    np.testing.assert_array_equal(blocks, dense.dense[cols[:, :, None], cols[:, None, :]])
+    assert np.all(blocks[:, -1, :] == 0.0) and np.all(blocks[:, :, -1] == 0.0)
+    assert dense.square(np.zeros((0, 4), dtype=np.int64)).shape == (0, 4, 4)

@@ -47,6 +47,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy import special   # the normal cdf for χ²₁ p-values; scipy.stats took 1.4 s to import
 
+from colmap_rig.compiled import LIBRARY, pointer, threads_for
 from colmap_rig.problem.problem import Problem
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult
@@ -121,10 +122,22 @@ class InverseEntries:
         self.values = values
         logger.debug("S^-1 solved on S's pattern: %d entries of %d columns", values.size, n)
 
+    def square(self, cols: np.ndarray) -> np.ndarray:
+        """S⁻¹[cols[i], cols[i]] (N,K,K) for index rows cols (N,K); index n (padding) gives 0."""
+        cols = np.ascontiguousarray(cols, dtype=np.int64)
+        if self.dense is None:
+            return self.gather(cols[:, :, None], cols[:, None, :])
+        N, K = cols.shape
+        out = np.empty((N, K, K))
+        if out.size:
+            LIBRARY.gather_square(pointer(self.dense), self.n + 1, pointer(cols, np.int64), N, K, pointer(out),
+                                  threads_for(out.size))
+        return out
+
     def gather(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """S⁻¹[rows, cols] for broadcastable index arrays; index n (padding) gives 0."""
-        if self.dense is not None:        # one flat take: faster than indexing with two broadcast arrays
-            return np.take(self.dense.ravel(), rows * (self.n + 1) + cols)
+        if self.dense is not None:
+            return self.dense[rows, cols]
         rows, cols = np.broadcast_arrays(rows, cols)
         pad = (rows >= self.n) | (cols >= self.n)
         a, b = np.minimum(rows, self.n - 1), np.minimum(cols, self.n - 1)
@@ -187,7 +200,7 @@ def _redundancy(outcome: Adjusted, dense_inverse_max: int) -> tuple[np.ndarray, 
     held = np.flatnonzero(obs_pe < 0)
     if held.size:
         c = np.where(cols[held] >= 0, cols[held], n)
-        Sig = inverse.gather(c[:, :, None], c[:, None, :])
+        Sig = inverse.square(c)
         out[held] = np.eye(2) - C[held] @ Sig @ np.swapaxes(C[held], 1, 2)
 
     # eliminated points: entries (point, column), local column index per observation slot
@@ -256,13 +269,13 @@ def _chunk_blocks(out, chunk, upts, obs_first, Tp, Kp, first_of, ent_col, local,
     Ep = np.zeros((Pc, T, 2, 3))
     Ep[slot_p, slot_t] = E[members]
     Wt = np.swapaxes(Ep.reshape(Pc, 2 * T, 3), 1, 2) @ A                # W_pᵀ (Pc,3,K)
-    Sig = inverse.gather(col_local[:, :, None], col_local[:, None, :])  # S⁻¹ on K_p (Pc,K,K)
+    Sig = inverse.square(col_local)                                    # S⁻¹ on K_p (Pc,K,K)
     Y = Sig @ np.swapaxes(Wt, 1, 2)                                    # S⁻¹ W_p (Pc,K,3)
     Q = Wt @ Y                                                         # W_pᵀ S⁻¹ W_p (Pc,3,3)
     # per observation, on its own columns only: G_m S⁻¹ G_mᵀ = C S⁻¹ Cᵀ − B EVᵀ − EV Bᵀ + EV Q EVᵀ
     Cm, Em = C[members], E[members]                                    # (Mc,2,Kc), (Mc,2,3)
     own = np.concatenate([col_local, np.full((Pc, 1), n)], axis=1)[slot_p[:, None], loc]    # (Mc,Kc), n: none
-    Smm = inverse.gather(own[:, :, None], own[:, None, :])             # (Mc,Kc,Kc)
+    Smm = inverse.square(own)                                          # (Mc,Kc,Kc)
     Ym = np.concatenate([Y, np.zeros((Pc, 1, 3))], axis=1)[slot_p[:, None], loc]           # (Mc,Kc,3)
     B = np.einsum("mak,mki->mai", Cm, Ym)                              # C_m S⁻¹ W_p (Mc,2,3)
     EV = np.einsum("mai,mij->maj", Em, v_inv[pts][slot_p])             # E_m V_p⁻¹ (Mc,2,3)

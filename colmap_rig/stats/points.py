@@ -106,7 +106,7 @@ def _gauge_blocks(c: _Coupling, inverse: InverseEntries, n: int, which: np.ndarr
         e = np.where(valid, c.start[pts][:, None] + slot[None, :], 0)
         cols = np.where(valid, c.column[e], n)
         Y = np.where(valid[:, :, None], c.y[e], 0.0)                               # (Pc,kmax,3)
-        Sig = inverse.gather(cols[:, :, None], cols[:, None, :])                 # (Pc,kmax,kmax)
+        Sig = inverse.square(cols)                                                # (Pc,kmax,kmax)
         out[chunk] = c.v_inv[pts] + np.swapaxes(Y, 1, 2) @ Sig @ Y
         start += size
     return 0.5 * (out + np.swapaxes(out, 1, 2))
