@@ -78,7 +78,8 @@ def test_axes_map_data_into_their_box():
 
 
 def test_every_text_is_escaped():
-    fig = svg.Figure(300, 200, title="<a & b>")
+    fig = svg.Figure(300, 200)
+    fig.text(150, 18, "<a & b>")
     ax = fig.axes(40, 30, 200, 120, (0, 1), (0, 1))
     ax.labels("x <px>", 'y "q"', "t&")
     ax.xticks()

@@ -142,23 +142,22 @@ def _power_label(t: float) -> str:
 class Figure:
     """An SVG figure of ``width`` × ``height`` px; axes, text and legends are added, :meth:`svg` returns it."""
 
-    def __init__(self, width: float, height: float, *, title: str | None = None, font_size: float = 12.0):
-        self.width, self.height, self.font_size = float(width), float(height), font_size
+    font_size = 12.0               # px; tick labels 2 px smaller, axis labels 1 px
+
+    def __init__(self, width: float, height: float):
+        self.width, self.height = float(width), float(height)
         self.items: list = []          # markup strings and Axes (rendered by str)
-        if title:
-            self.text(self.width / 2, 18, title, size=font_size + 1)
 
     def axes(self, left: float, top: float, width: float, height: float, xlim, ylim, **kw) -> "Axes":
         """An axes whose box is (left, top, width, height) px; keywords as :class:`Axes`."""
         return Axes(self, left, top, width, height, xlim, ylim, **kw)
 
     def text(self, x: float, y: float, s: str, *, size: float | None = None, anchor: str = "middle",
-             colour: str = "#000", rotate: float = 0.0, weight: str | None = None) -> None:
+             colour: str = "#000", rotate: float = 0.0) -> None:
         """``s`` at (x, y) px (baseline), ``anchor`` start/middle/end, rotated by ``rotate`` degrees about (x, y)."""
         transform = f' transform="rotate({rotate:g} {x:.1f} {y:.1f})"' if rotate else ""
-        bold = f' font-weight="{weight}"' if weight else ""
         self.items.append(f'<text x="{x:.1f}" y="{y:.1f}" font-size="{size or self.font_size:g}" '
-                          f'text-anchor="{anchor}" fill="{colour}"{bold}{transform}>{esc(s)}</text>')
+                          f'text-anchor="{anchor}" fill="{colour}"{transform}>{esc(s)}</text>')
 
     def legend(self, x: float, y: float, entries: list[tuple[str, str, str]], *, anchor: str = "start",
                columns: int = 1, size: float | None = None) -> None:
@@ -270,12 +269,11 @@ class Axes:
         return t * self.height if self.y_down else (1.0 - t) * self.height
 
     # ---- data (clipped to the box)
-    def line(self, x, y, colour: str = BLUE, *, width: float = 1.5, dash: str | None = None,
-             opacity: float | None = None) -> None:
+    def line(self, x, y, colour: str = BLUE, *, width: float = 1.5, dash: str | None = None) -> None:
         """A polyline through (x, y) (N,), broken at non-finite values."""
         d = path_data(self.px(x), self.py(y))
         if d:
-            extra = (f' stroke-dasharray="{dash}"' if dash else "") + (f' stroke-opacity="{opacity:g}"' if opacity else "")
+            extra = f' stroke-dasharray="{dash}"' if dash else ""
             self.items.append(f'<path d="{d}" fill="none" stroke="{colour}" stroke-width="{width:g}" '
                               f'stroke-linejoin="round"{extra}/>')
 
@@ -357,7 +355,7 @@ class Axes:
                           f'height="{abs(py[1] - py[0]):.1f}" preserveAspectRatio="none" '
                           f'style="image-rendering:pixelated" href="data:image/png;base64,{data}"/>')
 
-    def markers(self, x, y, fills: list[str], *, shape: str = "o", size: float = 9.0, edge: str = "#000") -> None:
+    def markers(self, x, y, fills: list[str], *, shape: str = "o", size: float = 9.0) -> None:
         """One marker per point (N,): a circle ("o") or triangle ("^") of ``size`` px, filled per point
         (``fills``: colours or "none")."""
         px, py = self.px(x), self.py(y)
@@ -367,9 +365,9 @@ class Axes:
                 continue
             if shape == "^":
                 self.items.append(f'<path d="M{cx:.1f},{cy - r:.1f}L{cx + r:.1f},{cy + 0.75 * r:.1f}'
-                                  f'L{cx - r:.1f},{cy + 0.75 * r:.1f}Z" fill="{fill}" stroke="{edge}"/>')
+                                  f'L{cx - r:.1f},{cy + 0.75 * r:.1f}Z" fill="{fill}" stroke="#000"/>')
             else:
-                self.items.append(f'<circle cx="{cx:.1f}" cy="{cy:.1f}" r="{r:.1f}" fill="{fill}" stroke="{edge}"/>')
+                self.items.append(f'<circle cx="{cx:.1f}" cy="{cy:.1f}" r="{r:.1f}" fill="{fill}" stroke="#000"/>')
 
     def rect(self, x0: float, y0: float, x1: float, y1: float, *, colour: str = GOLD, width: float = 2.2) -> None:
         """An unfilled rectangle between the data corners (x0, y0) and (x1, y1)."""
@@ -433,7 +431,7 @@ class Axes:
             self.fig.text(self.left - 6, yv + 0.35 * size, text, size=size, anchor="end")
 
     def labels(self, xlabel: str | None = None, ylabel: str | None = None, title: str | None = None, *,
-               title_anchor: str = "middle", xlabel_offset: float = 34.0, ylabel_offset: float = 48.0) -> None:
+               xlabel_offset: float = 34.0, ylabel_offset: float = 48.0) -> None:
         """Axis labels and a title above the box."""
         f = self.fig
         if xlabel:
@@ -441,8 +439,7 @@ class Axes:
         if ylabel:
             f.text(self.left - ylabel_offset, self.top + self.height / 2, ylabel, size=f.font_size - 1, rotate=-90)
         if title:
-            x = self.left if title_anchor == "start" else self.left + self.width / 2
-            f.text(x, self.top - 8, title, anchor=title_anchor)
+            f.text(self.left + self.width / 2, self.top - 8, title)
 
     def __str__(self) -> str:
         return (f'<svg x="{self.left:.1f}" y="{self.top:.1f}" width="{self.width:.1f}" height="{self.height:.1f}" '
