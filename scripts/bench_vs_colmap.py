@@ -343,11 +343,15 @@ def bench_ttc(name: str, seed: int, repeats: int, workdir: Path) -> dict:
     return row
 
 
+def _print_head(head: str) -> None:
+    print(head)
+    print("-" * len(head))
+
+
 def print_ttc_table(rows: list[dict]) -> None:
     head = (f"{'problem':8s} {'#obs':>7s} {'ours s':>7s} {'(to 1e-6)':>9s} {'Ceres to 1e-6 s':>15s} {'(iter)':>6s} "
             f"{'Ceres total s':>13s} {'(iters)':>7s} {'ours/Ceres-ttc':>14s} {'our cost':>13s} {'Ceres cost':>13s}")
-    print(head)
-    print("-" * len(head))
+    _print_head(head)
     for r in rows:
         print(f"{r['problem']:8s} {r['observations']:7d} {r['ours_s']:7.3f} {r['ours_ttc_s']:9.3f} "
               f"{r['ceres_ttc_s']:15.3f} {r['ceres_ttc_iteration']:6.0f} {r['ceres_total_s']:13.3f} "
@@ -358,8 +362,7 @@ def print_ttc_table(rows: list[dict]) -> None:
 def print_cli_table(rows: list[dict]) -> None:
     head = (f"{'problem':8s} {'refine s':>9s} {'(solve s)':>9s} {'pycolmap s':>10s} {'ratio':>6s} "
             f"{'refine MiB':>10s} {'pycolmap MiB':>12s} {'ratio':>6s}")
-    print(head)
-    print("-" * len(head))
+    _print_head(head)
     for r in rows:
         print(f"{r['problem']:8s} {r['ours_s']:9.2f} {r['ours_solve_s']:9.2f} {r['colmap_s']:10.2f} "
               f"{r['ours_s'] / r['colmap_s']:6.2f} {r['ours_peak_mib']:10.0f} {r['colmap_peak_mib']:12.0f} "
@@ -370,8 +373,7 @@ def print_table(rows: list[dict]) -> None:
     head = (f"{'problem':8s} {'#obs':>8s} {'ours s':>8s} {'colmap s':>9s} {'ratio':>6s} {'our cost':>13s} "
             f"{'colmap cost':>13s} {'rel diff':>10s} {'our MiB':>8s} {'colmap MiB':>10s} {'ratio':>6s} "
             f"{'base MiB o/c':>13s}")
-    print(head)
-    print("-" * len(head))
+    _print_head(head)
     for r in rows:
         print(f"{r['problem']:8s} {r['observations']:8d} {r['ours_s']:8.3f} {r['colmap_s']:9.3f} "
               f"{r['ours_s'] / r['colmap_s']:6.2f} {r['ours_cost']:13.6f} {r['colmap_cost']:13.6f} "

@@ -69,6 +69,13 @@ def png_bytes(rgb: np.ndarray) -> bytes:
             + chunk(b"IDAT", zlib.compress(rows.tobytes(), 6)) + chunk(b"IEND", b""))
 
 
+def image_tag(left: float, top: float, width: float, height: float, rgb: np.ndarray) -> str:
+    """An ``<image>`` of the raster rgb (H, W, 3) uint8 stretched over the box, pixels kept square-edged."""
+    data = base64.b64encode(png_bytes(rgb)).decode("ascii")
+    return (f'<image x="{left:.1f}" y="{top:.1f}" width="{width:.1f}" height="{height:.1f}" '
+            f'preserveAspectRatio="none" style="image-rendering:pixelated" href="data:image/png;base64,{data}"/>')
+
+
 def _fmt(a: np.ndarray) -> np.ndarray:
     """Coordinates (N,) as strings with one decimal (CSS px)."""
     return np.char.mod("%.1f", np.round(np.asarray(a, dtype=np.float64), 1) + 0.0)
@@ -189,7 +196,7 @@ class Figure:
         """A vertical colour bar of ``cmap`` over [lo, hi] (log₁₀ scale when ``log``) with ticks and a label."""
         steps = np.linspace(1.0, 0.0, 128)[:, None]
         bar = np.repeat(colormap(cmap, steps), 2, axis=1)
-        self.image(left, top, width, height, bar)
+        self.items.append(image_tag(left, top, width, height, bar))
         self.items.append(f'<rect x="{left:.1f}" y="{top:.1f}" width="{width:.1f}" height="{height:.1f}" '
                           f'fill="none" stroke="#000" stroke-width="0.8"/>')
         if log:
@@ -204,13 +211,6 @@ class Figure:
         for yv, text in zip(ys, labels):
             self.text(left + width + 6, yv + 4, text, size=self.font_size - 2, anchor="start")
         self.text(left + width + 52, top + height / 2, label, size=self.font_size - 1, rotate=-90)
-
-    def image(self, left: float, top: float, width: float, height: float, rgb: np.ndarray) -> None:
-        """The raster rgb (H, W, 3) uint8 stretched over the box, pixels kept square-edged."""
-        data = base64.b64encode(png_bytes(rgb)).decode("ascii")
-        self.items.append(f'<image x="{left:.1f}" y="{top:.1f}" width="{width:.1f}" height="{height:.1f}" '
-                          f'preserveAspectRatio="none" style="image-rendering:pixelated" '
-                          f'href="data:image/png;base64,{data}"/>')
 
     def empty(self, left: float, top: float, width: float, height: float, text: str = "no observations") -> None:
         """An empty frame saying why it is empty."""
@@ -350,10 +350,8 @@ class Axes:
         x0, x1, y0, y1 = (float(v) for v in extent)
         px, py = self.px([x0, x1]), self.py([y0, y1])
         flip = py[0] > py[1]                     # row 0 drawn at the bottom: flip rows
-        data = base64.b64encode(png_bytes(rgb[::-1] if flip else rgb)).decode("ascii")
-        self.items.append(f'<image x="{px.min():.1f}" y="{py.min():.1f}" width="{abs(px[1] - px[0]):.1f}" '
-                          f'height="{abs(py[1] - py[0]):.1f}" preserveAspectRatio="none" '
-                          f'style="image-rendering:pixelated" href="data:image/png;base64,{data}"/>')
+        self.items.append(image_tag(px.min(), py.min(), abs(px[1] - px[0]), abs(py[1] - py[0]),
+                                    rgb[::-1] if flip else rgb))
 
     def markers(self, x, y, fills: list[str], *, shape: str = "o", size: float = 9.0) -> None:
         """One marker per point (N,): a circle ("o") or triangle ("^") of ``size`` px, filled per point
