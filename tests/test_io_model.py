@@ -12,6 +12,7 @@ import pytest
 from colmap_rig.errors import InputError
 from colmap_rig.io.colmap_model import (read_model, reconstruction_from_scene, scene_from_reconstruction,
                                         write_model)
+from colmap_rig.io import colmap_model
 from colmap_rig.io.output import output_folder
 
 GEO_OFFSET = np.array([4.2e6, 1.1e6, 4.7e6])
@@ -87,7 +88,10 @@ def test_round_trip_with_rigs(tmp_path, text_in, text_out):
         assert {d.id for d in back.frames[fid].data_ids} == {d.id for d in frame.data_ids}
 
 
-def test_scene_layout_matches_pycolmap(rig_model):
+@pytest.mark.parametrize("chunk", [7, 4096])
+def test_scene_layout_matches_pycolmap(rig_model, chunk, monkeypatch):
+    """Also read 7 keypoints at a time: chunks that end inside an image and span several."""
+    monkeypatch.setattr(colmap_model, "_POINTS2D_CHUNK", chunk)
     rec = pycolmap.Reconstruction(str(rig_model))
     scene = read_model(rig_model)
     lay = scene.layout

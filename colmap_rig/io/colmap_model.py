@@ -13,7 +13,7 @@ import os
 import re
 import tempfile
 from collections.abc import Callable, Sequence
-from itertools import chain
+from itertools import chain, islice
 from operator import attrgetter
 from pathlib import Path
 
@@ -282,6 +282,9 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
 
 _XYZ, _COLOR = attrgetter("xyz"), attrgetter("color")
 _POINT3D_ID, _POINTS2D = attrgetter("point3D_id"), attrgetter("points2D")
+# Point2D wrappers held at once while reading: each is about 290 bytes (M benchmark: 39 850 of them at
+# once took 9 MiB of resident memory, 4 096 at a time 3 MiB, in the same time)
+_POINTS2D_CHUNK = 4096
 
 
 def _points(points_map, file: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -302,17 +305,21 @@ def _observations(images: Sequence[pycolmap.Image], file: Path | None):
     """Keypoints of each image (tuple of (K_i, 2)) and the observations, image by image in keypoint
     order: image index (M,), keypoint index (M,), 3-D point id (M,) int64 and xy (M, 2).
 
-    All images' Point2D at once, read by ``Point2D.x``, ``.y``, ``.point3D_id`` (floats and ints: no
-    array per keypoint, as ``.xy`` makes); a keypoint is an observation when its point3D_id is valid
-    (``Image.get_observation_point2D_idxs``).
+    Every image's Point2D in one pass, ``_POINTS2D_CHUNK`` at a time, read by ``Point2D.x``, ``.y``,
+    ``.point3D_id`` (floats and ints: no array per keypoint, as ``.xy`` makes); a keypoint is an
+    observation when its point3D_id is valid (``Image.get_observation_point2D_idxs``).
     """
     counts = np.array([im.num_points2D() for im in images], dtype=np.int64)
-    points2D = list(chain.from_iterable(map(_POINTS2D, images)))
-    xy = np.empty((len(points2D), 2))
-    xy[:, 0] = np.fromiter(map(pycolmap.Point2D.x, points2D), dtype=np.float64, count=len(points2D))
-    xy[:, 1] = np.fromiter(map(pycolmap.Point2D.y, points2D), dtype=np.float64, count=len(points2D))
-    pid = np.fromiter(map(_POINT3D_ID, points2D), dtype=np.uint64, count=len(points2D))
     starts = np.concatenate([[0], np.cumsum(counts)])
+    total = int(starts[-1])
+    xy, pid = np.empty((total, 2)), np.empty(total, dtype=np.uint64)
+    points2D = chain.from_iterable(map(_POINTS2D, images))
+    for begin in range(0, total, _POINTS2D_CHUNK):
+        chunk = list(islice(points2D, _POINTS2D_CHUNK))
+        end = begin + len(chunk)
+        xy[begin:end, 0] = np.fromiter(map(pycolmap.Point2D.x, chunk), dtype=np.float64, count=len(chunk))
+        xy[begin:end, 1] = np.fromiter(map(pycolmap.Point2D.y, chunk), dtype=np.float64, count=len(chunk))
+        pid[begin:end] = np.fromiter(map(_POINT3D_ID, chunk), dtype=np.uint64, count=len(chunk))
     keypoints = tuple(np.split(xy, starts[1:-1])) if len(images) else ()
     observed = np.flatnonzero(pid != np.uint64(pycolmap.INVALID_POINT3D_ID))
     obs_image = np.repeat(np.arange(len(images), dtype=np.int64), counts)[observed]
