@@ -99,24 +99,51 @@ void pinhole_family(const double *points_in_cam, const double *table, const i64 
 
 /* ---- Schur complement (solve/kernels.py) ------------------------------------------------------ */
 
-void count_pairs(const i64 *point_major_instance, const i64 *point_ptr, i64 num_points, i64 *counts)
+/* The target blocks of every instance g (row): the distinct instances g' >= g it shares a point with,
+   found through g's own entries with a marker per instance (mark (G,), -1 on entry); nothing per
+   entry pair is stored. count_targets: counts[g + 1] = their number; returns the number of entry
+   pairs summed into them. fill_targets: them, ascending, at cols[ptr[g]:ptr[g + 1]]. */
+static int compare_i64(const void *a, const void *b)
 {
-    for (i64 p = 0; p < num_points; ++p) {
-        const i64 start = point_ptr[p], end = point_ptr[p + 1];
-        for (i64 q = start; q < end; ++q)
-            counts[point_major_instance[q] + 1] += end - q;
-    }
+    const i64 x = *(const i64 *)a, y = *(const i64 *)b;
+    return (x > y) - (x < y);
 }
 
-void fill_pairs(const i64 *point_major_instance, const i64 *point_ptr, i64 num_points, i64 *fill, i64 *out)
+i64 count_targets(const i64 *point_major_instance, const i64 *point_ptr, const i64 *entry_point,
+                  const i64 *entry_position, const i64 *instance_entry_ptr, i64 num_instances, i64 *mark,
+                  i64 *counts)
 {
-    for (i64 p = 0; p < num_points; ++p) {
-        const i64 start = point_ptr[p], end = point_ptr[p + 1];
-        for (i64 q = start; q < end; ++q) {
-            const i64 g = point_major_instance[q];
-            for (i64 r = q; r < end; ++r)
-                out[fill[g]++] = point_major_instance[r];
+    i64 pairs = 0;
+    for (i64 g = 0; g < num_instances; ++g)
+        for (i64 e = instance_entry_ptr[g]; e < instance_entry_ptr[g + 1]; ++e) {
+            const i64 end = point_ptr[entry_point[e] + 1];
+            pairs += end - entry_position[e];
+            for (i64 q = entry_position[e]; q < end; ++q) {
+                const i64 partner = point_major_instance[q];
+                if (mark[partner] != g) {
+                    mark[partner] = g;
+                    ++counts[g + 1];
+                }
+            }
         }
+    return pairs;
+}
+
+void fill_targets(const i64 *point_major_instance, const i64 *point_ptr, const i64 *entry_point,
+                  const i64 *entry_position, const i64 *instance_entry_ptr, i64 num_instances, i64 *mark,
+                  const i64 *ptr, i64 *cols)
+{
+    for (i64 g = 0; g < num_instances; ++g) {
+        i64 fill = ptr[g];
+        for (i64 e = instance_entry_ptr[g]; e < instance_entry_ptr[g + 1]; ++e)
+            for (i64 q = entry_position[e]; q < point_ptr[entry_point[e] + 1]; ++q) {
+                const i64 partner = point_major_instance[q];
+                if (mark[partner] != g) {
+                    mark[partner] = g;
+                    cols[fill++] = partner;
+                }
+            }
+        qsort(cols + ptr[g], (size_t)(fill - ptr[g]), sizeof(i64), compare_i64);
     }
 }
 

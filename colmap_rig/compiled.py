@@ -43,8 +43,8 @@ _SIGNATURES = {
     "points_in_cam": "ppppppppqpi",
     "chain_jacobians": "pppppppqppppi",
     "pinhole_family": "ppppqppppii",
-    "count_pairs": "ppqp",
-    "fill_pairs": "ppqpp",
+    "count_targets": "pppppqpp",
+    "fill_targets": "pppppqppp",
     "coupling_blocks": "pppppppppqpppqpi",
     "point_blocks": "pppqpppqppqppppi",
     "column_gradient": "pqqpppppp",
@@ -59,7 +59,7 @@ _SIGNATURES = {
     "supernodal_cholesky": "qppppppppqppppppppp",
     "supernodal_solve": "qppppppqiippp",
 }
-_RESTYPES = {"minimum_degree": ctypes.c_int, "supernodal_cholesky": ctypes.c_int64}
+_RESTYPES = {"count_targets": ctypes.c_int64, "minimum_degree": ctypes.c_int, "supernodal_cholesky": ctypes.c_int64}
 _CTYPES = {"p": ctypes.c_void_p, "q": ctypes.c_int64, "i": ctypes.c_int}
 
 

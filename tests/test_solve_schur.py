@@ -181,3 +181,24 @@ def test_rank_deficiency_counts_null_space():
     assert deficiency == 1
     assert smallest[0] < 1e-12
     assert linear.rank_deficiency(A.T @ A + np.eye(12), rtol=1e-10)[0] == 0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_target_blocks_are_every_pair_of_instances_sharing_a_point_once(seed):
+    """The compiled pattern (a marker per instance, nothing stored per entry pair) against every pair
+    (g ≤ g') of the instances of each eliminated point, enumerated and deduplicated in numpy."""
+    structure = SchurStructure(random_linearization(seed, num_frames=9, num_sensors=4, num_points=60))
+    entries, targets = structure.entries, structure.targets
+    pairs, count = set(), 0
+    for p in range(entries.point_ptr.size - 1):
+        g = entries.point_major_instance[entries.point_ptr[p]:entries.point_ptr[p + 1]]
+        assert np.all(np.diff(g) > 0)
+        a, b = np.triu_indices(g.size)
+        pairs.update(zip(g[a].tolist(), g[b].tolist()))
+        count += a.size
+    rows = np.repeat(np.arange(targets.ptr.size - 1), np.diff(targets.ptr))
+    assert sorted(zip(rows.tolist(), targets.col.tolist())) == sorted(pairs)
+    assert len(pairs) == targets.col.size
+    for g in range(targets.ptr.size - 1):
+        assert np.all(np.diff(targets.col[targets.ptr[g]:targets.ptr[g + 1]]) > 0)
+    assert targets.num_pairs == count

@@ -24,28 +24,23 @@ def _f64(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
-def target_blocks(point_major_instance: np.ndarray, point_ptr: np.ndarray,
-                  num_instances: int) -> tuple[np.ndarray, np.ndarray, int]:
-    """The block pattern of W V⁻¹ Wᵀ's upper triangle: (G+1,) row offsets, (T,) sorted columns g'
-    and the number of entry pairs summed into it.
-
-    point_major_instance (E,): the global instance of the entries sorted by point, then instance;
-    point_ptr (Pe+1,) their point segments.
+def target_blocks(entries) -> tuple[np.ndarray, np.ndarray, int]:
+    """The block pattern of W V⁻¹ Wᵀ's upper triangle: (G+1,) row offsets, (T,) columns g' (ascending in
+    each row) and the number of entry pairs summed into it, from the index arrays of ``entries``
+    (:class:`colmap_rig.solve.schur.SchurStructure`'s) — O(G + T) memory, not O(pairs).
     """
-    point_major_instance, point_ptr = _i64(point_major_instance), _i64(point_ptr)
-    num_points = point_ptr.size - 1
-    offsets = np.zeros(num_instances + 1, dtype=np.int64)
-    LIBRARY.count_pairs(pointer(point_major_instance, np.int64), pointer(point_ptr, np.int64), num_points,
-                        pointer(offsets, np.int64))
-    np.cumsum(offsets, out=offsets)
-    partner, fill = np.empty(offsets[-1], dtype=np.int64), offsets[:-1].copy()
-    LIBRARY.fill_pairs(pointer(point_major_instance, np.int64), pointer(point_ptr, np.int64), num_points,
-                       pointer(fill, np.int64), pointer(partner, np.int64))
-    row = np.repeat(np.arange(num_instances, dtype=np.int64), np.diff(offsets))
-    keys = np.unique(row * num_instances + partner)
-    target_row, target_col = keys // num_instances, keys % num_instances
-    target_ptr = np.searchsorted(target_row, np.arange(num_instances + 1)).astype(np.int64)
-    return target_ptr, target_col, int(offsets[-1])
+    index = [_i64(a) for a in (entries.point_major_instance, entries.point_ptr, entries.point, entries.position,
+                               entries.instance_ptr)]
+    num_instances = index[-1].size - 1
+    args = [pointer(a, np.int64) for a in index] + [num_instances]
+    ptr = np.zeros(num_instances + 1, dtype=np.int64)
+    num_pairs = LIBRARY.count_targets(*args, pointer(np.full(num_instances, -1, dtype=np.int64), np.int64),
+                                      pointer(ptr, np.int64))
+    np.cumsum(ptr, out=ptr)
+    col = np.empty(ptr[-1], dtype=np.int64)
+    LIBRARY.fill_targets(*args, pointer(np.full(num_instances, -1, dtype=np.int64), np.int64),
+                         pointer(ptr, np.int64), pointer(col, np.int64))
+    return ptr, col, int(num_pairs)
 
 
 def coupling_blocks(v_inv: np.ndarray, w_point_major: np.ndarray, entries, targets) -> np.ndarray:

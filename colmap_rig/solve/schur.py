@@ -139,7 +139,7 @@ class _Targets:
     @staticmethod
     def of(entries: _Entries) -> "_Targets":
         G = entries.instance_k.size
-        ptr, col, num_pairs = target_blocks(entries.point_major_instance, entries.point_ptr, G)
+        ptr, col, num_pairs = target_blocks(entries)
         row = np.repeat(np.arange(G), np.diff(ptr))
         k_row, k_col = entries.instance_k[row], entries.instance_k[col]
         free_sum = np.concatenate([[0], np.cumsum(entries.instance_columns >= 0)])
