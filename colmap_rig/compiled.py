@@ -143,6 +143,18 @@ def _num_threads() -> int:
 
 LIBRARY = _load()
 NUM_THREADS = _num_threads()
+_BLAS_CONTROLLER = None
+
+
+def blas_threads(limit: int):
+    """A context in which BLAS runs on ``limit`` threads (threadpoolctl). The loaded BLAS libraries are
+    found once, at the first call (2.5 ms each time through ``threadpool_limits``): the solver's modules
+    have loaded numpy's and scipy's by then."""
+    global _BLAS_CONTROLLER
+    if _BLAS_CONTROLLER is None:
+        from threadpoolctl import ThreadpoolController
+        _BLAS_CONTROLLER = ThreadpoolController()
+    return _BLAS_CONTROLLER.limit(limits=limit, user_api="blas")
 
 
 def threads_for(work: int) -> int:

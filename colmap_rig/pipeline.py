@@ -14,8 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
+from colmap_rig.compiled import blas_threads
 from colmap_rig.config import Mode, RefineOptions
 from colmap_rig.convergence import converge, false_alarms, inconsistent_rays, input_rows, subset_observations
 from colmap_rig.errors import AdjustmentError, InputError
@@ -156,7 +156,7 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
     many small products on a second OpenBLAS thread that spin-waits for a busy core took the Maltese
     block's outlier tests from 0.3 s to 3–4 s at a load of 2, and a worker woken by a threaded call
     spins for about 0.1 s after it (S: 90 ms of CPU in a 0.3 s refine)."""
-    with threadpool_limits(limits=options.solver.blas_threads, user_api="blas"):
+    with blas_threads(options.solver.blas_threads):
         return _refine_scene(scene, options, source=source, parsed_rig_config=parsed_rig_config, progress=progress)
 
 

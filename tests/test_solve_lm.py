@@ -232,6 +232,31 @@ def test_dense_and_sparse_paths_agree():
     assert sparse.summary.final_cost == pytest.approx(dense.summary.final_cost, rel=1e-12)
 
 
+def test_blas_runs_on_the_configured_threads_during_the_solve(monkeypatch):
+    """Inside solve every BLAS library runs on ``blas_threads`` (and on as many as before afterwards),
+    in a second solve too (the libraries are found once)."""
+    from threadpoolctl import threadpool_info
+
+    from colmap_rig.solve import lm
+
+    def blas_counts():
+        return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+    before, seen = blas_counts(), []
+    inner = lm._solve
+
+    def spy(*args, **kwargs):
+        seen.append(blas_counts())
+        return inner(*args, **kwargs)
+
+    monkeypatch.setattr(lm, "_solve", spy)
+    toy = ToyRig()
+    for _ in range(2):
+        solve(toy, toy.initial_state(), dataclasses.replace(TIGHT, blas_threads=1))
+    assert before and seen == [[1] * len(before)] * 2
+    assert blas_counts() == before
+
+
 @pytest.mark.parametrize("loss", [Loss.HUBER, Loss.CAUCHY, Loss.SOFT_L1])
 def test_robust_loss_is_stationary_and_downweights_outlier(loss):
     sigma = 0.5

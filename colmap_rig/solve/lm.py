@@ -30,8 +30,8 @@ from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
+from colmap_rig.compiled import blas_threads
 from colmap_rig.config import Loss, SolverOptions
 from colmap_rig.problem.linearization import Linearization
 from colmap_rig.solve.linear import (Factorization, LinearSolver, SparseAnalysis, choose_solver, factorize,
@@ -190,7 +190,7 @@ def solve(problem: Problem, initial_state: Any, options: SolverOptions, *,
 
     BLAS runs with ``options.blas_threads`` threads meanwhile (threadpoolctl).
     """
-    with threadpool_limits(limits=options.blas_threads, user_api="blas"):
+    with blas_threads(options.blas_threads):
         return _solve(problem, initial_state, options, progress)
 
 
