@@ -33,13 +33,12 @@ def target_blocks(entries) -> tuple[np.ndarray, np.ndarray, int]:
                                entries.instance_ptr)]
     num_instances = index[-1].size - 1
     args = [pointer(a, np.int64) for a in index] + [num_instances]
-    ptr = np.zeros(num_instances + 1, dtype=np.int64)
-    num_pairs = LIBRARY.count_targets(*args, pointer(np.full(num_instances, -1, dtype=np.int64), np.int64),
-                                      pointer(ptr, np.int64))
+    ptr, mark = np.zeros(num_instances + 1, dtype=np.int64), np.full(num_instances, -1, dtype=np.int64)
+    num_pairs = LIBRARY.count_targets(*args, pointer(mark, np.int64), pointer(ptr, np.int64))
     np.cumsum(ptr, out=ptr)
     col = np.empty(ptr[-1], dtype=np.int64)
-    LIBRARY.fill_targets(*args, pointer(np.full(num_instances, -1, dtype=np.int64), np.int64),
-                         pointer(ptr, np.int64), pointer(col, np.int64))
+    mark.fill(-1)
+    LIBRARY.fill_targets(*args, pointer(mark, np.int64), pointer(ptr, np.int64), pointer(col, np.int64))
     return ptr, col, int(num_pairs)
 
 
