@@ -21,7 +21,13 @@ Wall time: in this process, ours and COLMAP alternating, ``--repeats`` times eac
 the same input; the median is reported. Ours is timed around ``refine`` (Reconstruction in →
 Reconstruction out, conversions included); COLMAP around ``pycolmap.bundle_adjustment`` only.
 Final cost: Ceres' ½Σ‖r‖² (pixels) of both outputs, evaluated by the same function with COLMAP's own
-camera models (``colmap_ba.colmap_cost``). Relative cost difference = (ours − COLMAP) / COLMAP.
+camera models (``colmap_ba.colmap_cost``), both over the observations COLMAP's output holds
+(``ColmapBAResult.kept_observations``). Relative cost difference = (ours − COLMAP) / COLMAP.
+``pycolmap.bundle_adjustment`` first deletes the observations with negative depth, then the points
+this leaves seen once; such a point is not adjusted by COLMAP and would add its stale residuals to
+COLMAP's side (sfm at seed 0: one point with track length 2, one observation at depth −2.5, 1 762 px²
+of 132 900). A footnote under the table counts what COLMAP dropped and gives our cost over every
+observation.
 Peak memory: a fresh child process per method and problem reads the model from disk and runs
 the method once; its peak resident set ``VmHWM`` from /proc/self/status is reported (MiB), which
 sees C++ allocations (tracemalloc does not). The resident set just before the run (imports +
@@ -80,7 +86,7 @@ import numpy as np
 import pycolmap
 
 from colmap_rig.config import GroupingOptions, RefineOptions
-from colmap_rig.io.colmap_ba import colmap_cost, run_colmap_bundle_adjustment
+from colmap_rig.io.colmap_ba import colmap_cost, observation_keys, run_colmap_bundle_adjustment
 from colmap_rig.io.colmap_model import read_model, write_model
 from colmap_rig.scene.types import Scene
 
@@ -119,10 +125,11 @@ def run_ours(rec: pycolmap.Reconstruction) -> tuple[float, Scene]:
     return wall, result.outcome.scene
 
 
-def run_colmap(scene: Scene) -> tuple[float, Scene]:
-    """Wall time of ``pycolmap.bundle_adjustment`` (defaults, intrinsics fixed) and its result."""
+def run_colmap(scene: Scene) -> tuple[float, Scene, np.ndarray]:
+    """Wall time of ``pycolmap.bundle_adjustment`` (defaults, intrinsics fixed), its result and the
+    (M,) bool observations of ``scene`` it kept."""
     out, summary = run_colmap_bundle_adjustment(scene, defaults=True)
-    return summary.wall_time_s, out
+    return summary.wall_time_s, out, summary.kept_observations
 
 
 def _status_mib(key: str) -> float:
@@ -141,7 +148,7 @@ def child(method: str, model: Path) -> None:
     else:
         scene = read_model(model)
         base = _status_mib("VmRSS")
-        wall, _ = run_colmap(scene)
+        wall, _, _ = run_colmap(scene)
     print(json.dumps({"wall_s": wall, "peak_mib": _status_mib("VmHWM"), "base_mib": base}))
 
 
@@ -162,9 +169,10 @@ def bench_problem(name: str, seed: int, repeats: int, workdir: Path) -> dict:
     for _ in range(repeats):
         t, ours_out = run_ours(pycolmap.Reconstruction(rec0))
         ours_t.append(t)
-        t, colmap_out = run_colmap(scene)
+        t, colmap_out, kept = run_colmap(scene)
         colmap_t.append(t)
-    ours_cost, colmap_cost_ = colmap_cost(ours_out), colmap_cost(colmap_out)
+    ours_kept = np.isin(observation_keys(ours_out), observation_keys(scene)[kept])
+    ours_cost, colmap_cost_ = colmap_cost(ours_out, ours_kept), colmap_cost(colmap_out, kept)
     mem_ours, mem_colmap = measure_memory("ours", model), measure_memory("colmap", model)
     return {
         "problem": name, "observations": int(len(scene.obs_image)), "images": int(scene.num_images),
@@ -173,6 +181,9 @@ def bench_problem(name: str, seed: int, repeats: int, workdir: Path) -> dict:
         "ours_times_s": ours_t, "colmap_times_s": colmap_t,
         "ours_cost": ours_cost, "colmap_cost": colmap_cost_,
         "rel_cost_diff": (ours_cost - colmap_cost_) / colmap_cost_,
+        "colmap_dropped_obs": int(np.count_nonzero(~kept)),
+        "colmap_dropped_points": int(len(np.unique(scene.obs_point[~kept]))),
+        "ours_cost_all_obs": colmap_cost(ours_out),
         "ours_peak_mib": mem_ours["peak_mib"], "colmap_peak_mib": mem_colmap["peak_mib"],
         "ours_base_mib": mem_ours["base_mib"], "colmap_base_mib": mem_colmap["base_mib"],
     }
@@ -380,6 +391,12 @@ def print_table(rows: list[dict]) -> None:
               f"{r['rel_cost_diff']:10.2e} {r['ours_peak_mib']:8.1f} {r['colmap_peak_mib']:10.1f} "
               f"{r['ours_peak_mib'] / r['colmap_peak_mib']:6.2f} "
               f"{r['ours_base_mib']:6.0f}/{r['colmap_base_mib']:<6.0f}")
+    for r in rows:
+        if r["colmap_dropped_obs"]:
+            print(f"{r['problem']}: COLMAP deleted {r['colmap_dropped_obs']} observations of "
+                  f"{r['colmap_dropped_points']} points before adjusting (negative depth, then tracks left "
+                  f"shorter than 2); both costs are over the other {r['observations'] - r['colmap_dropped_obs']}; "
+                  f"our cost over all {r['observations']}: {r['ours_cost_all_obs']:.6f}")
 
 
 def profile_ours(name: str, seed: int, workdir: Path) -> str:

@@ -236,6 +236,36 @@ def test_without_negative_depth_drops_points_behind_and_short_tracks():
     assert colmap_cost(moved) != pytest.approx(colmap_cost(scene), rel=1e-6)
 
 
+def test_defaults_run_tells_which_observations_it_kept():
+    """pycolmap.bundle_adjustment drops an observation with negative depth, then the point it leaves
+    seen once: that point comes back at its input position while the cameras moved, so its other
+    observation is stale, and the costs of two outputs compare over ``kept_observations`` (benchmark sfm)."""
+    scene, _, _ = _run("2x3x20-pinhole")
+    p = int(np.flatnonzero(np.bincount(scene.obs_point) == 2)[0])
+    obs = np.flatnonzero(scene.obs_point == p)
+    cam = scene.cam_from_world()
+    a, b = cam[scene.obs_image[obs[:1]]], cam[scene.obs_image[obs[1:]]]
+
+    def on_axis_of_b(s: float) -> np.ndarray:
+        return b.inverse().apply(np.array([[0.0, 0.0, s]]))
+
+    d1, d2 = (a.apply(on_axis_of_b(s))[0, 2] for s in (1.0, 2.0))
+    s = 1.0 + (-1.0 - d1) / (d2 - d1)            # depth −1 in the first image, s in front of the second
+    assert s > 0
+    points = scene.points_in_world.copy()
+    points[p] = on_axis_of_b(s)[0]
+    moved = scene.with_changes(points_in_world=points)
+    out, res = run_colmap_bundle_adjustment(moved, defaults=True)
+    assert not np.any(res.kept_observations[obs])
+    assert np.count_nonzero(res.kept_observations) == len(moved.obs_point) - 2
+    assert res.num_residuals == 2 * (len(moved.obs_point) - 2)
+    np.testing.assert_array_equal(out.points_in_world[p], moved.points_in_world[p])
+    assert colmap_cost(out, res.kept_observations) == pytest.approx(res.final_cost, rel=1e-12)
+    stale = colmap_cost(out, ~res.kept_observations)
+    assert stale > 1.0
+    assert colmap_cost(out) == pytest.approx(res.final_cost + stale, rel=1e-12)
+
+
 @pytest.mark.parametrize("case, loss, scale_px", [("2x3x20-pinhole", "huber", 2.0), ("2x3x20-radial", "cauchy", 3.0)])
 def test_robust_loss_parity(case, loss, scale_px):
     """Ceres' Huber / Cauchy (cost ½Σρ(‖r‖²), scale in pixels) against our IRLS losses."""

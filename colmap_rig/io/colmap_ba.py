@@ -87,7 +87,11 @@ class ColmapBAResult:
     Ceres problem and solving it (``defaults=True``: the whole ``pycolmap.bundle_adjustment`` call),
     not the Scene ↔ Reconstruction conversion. ``linear_solver``: the Ceres linear solver used
     ("auto" for ``defaults=True``: COLMAP picks dense Schur up to 50 images, sparse Schur up to
-    1000, iterative Schur above).
+    1000, iterative Schur above). ``kept_observations`` (M,) bool over the input scene's observations:
+    those COLMAP's output still holds. It drops the observations of points seen fewer than twice and,
+    with ``defaults=True``, those with negative depth and the points this leaves seen once; such a
+    point comes back at its input position, unadjusted, so compare costs over these observations
+    (``colmap_cost(scene, kept_observations)``), over which ``final_cost`` is taken.
     """
 
     initial_cost: float
@@ -98,6 +102,7 @@ class ColmapBAResult:
     wall_time_s: float
     num_residuals: int
     linear_solver: str
+    kept_observations: np.ndarray
 
 
 def run_colmap_bundle_adjustment(
@@ -144,7 +149,7 @@ def run_colmap_bundle_adjustment(
         result = ColmapBAResult(initial_cost=initial_cost, final_cost=colmap_cost(out), iterations=None,
                                 termination="pycolmap.bundle_adjustment (no summary returned)", usable=None,
                                 wall_time_s=wall, num_residuals=2 * int(rec.compute_num_observations()),
-                                linear_solver="auto")
+                                linear_solver="auto", kept_observations=observations_held(scene, out))
     else:
         options.refine_sensor_from_rig = refine_sensor_from_rig
         options.refine_rig_from_world = refine_rig_from_world
@@ -169,31 +174,46 @@ def run_colmap_bundle_adjustment(
         summary = adjuster.solve()
         wall = time.perf_counter() - t0
         ceres = summary.ceres_summary
-        adjusted = _merge_back(scene, scene_from_reconstruction(rec))
+        out = scene_from_reconstruction(rec)
+        adjusted = _merge_back(scene, out)
         result = ColmapBAResult(
             initial_cost=float(ceres.initial_cost), final_cost=float(ceres.final_cost),
             iterations=int(ceres.num_successful_steps + ceres.num_unsuccessful_steps),
             termination=str(ceres.message), usable=bool(summary.is_solution_usable()),
             wall_time_s=wall, num_residuals=int(ceres.num_residuals),
-            linear_solver=str(ceres.linear_solver_type_used).rpartition(".")[2])
+            linear_solver=str(ceres.linear_solver_type_used).rpartition(".")[2],
+            kept_observations=observations_held(scene, out))
     log.info("COLMAP bundle adjustment: cost %.6g -> %.6g, %s iterations, %.3f s (%s)",
              result.initial_cost, result.final_cost, result.iterations, result.wall_time_s, result.termination)
     return adjusted, result
 
 
-def colmap_cost(scene: Scene) -> float:
+def colmap_cost(scene: Scene, observations: np.ndarray | None = None) -> float:
     """Ceres' trivial-loss cost ½ Σ ‖projected − observed‖² (pixels) of every observation in a
-    posed image, projected with COLMAP's camera models (``Camera.img_from_cam`` with
-    ``check_cheirality=True``: a point behind the camera contributes 0, as in COLMAP's cost)."""
+    posed image (of those ``observations`` (M,) bool marks, if given), projected with COLMAP's camera
+    models (``Camera.img_from_cam`` with ``check_cheirality=True``: a point behind the camera
+    contributes 0, as in COLMAP's cost)."""
     xyz_cam, cam = _points_in_cam(scene)
     uv = np.full((len(xyz_cam), 2), np.nan)
     for c in np.unique(cam):
         sel = cam == c
         uv[sel] = _pycolmap_camera(scene, int(c)).img_from_cam(xyz_cam[sel], check_cheirality=True)
-    posed = scene.image_posed[scene.obs_image]
-    r = (uv - scene.obs_xy)[posed]
+    used = scene.image_posed[scene.obs_image]
+    if observations is not None:
+        used = used & observations
+    r = (uv - scene.obs_xy)[used]
     r = r[np.all(np.isfinite(r), axis=1)]
     return 0.5 * float(np.sum(r * r))
+
+
+def observation_keys(scene: Scene) -> np.ndarray:
+    """(M,) int64 key COLMAP image id · 2³² + point2D index of every observation."""
+    return scene.image_id[scene.obs_image] * (1 << 32) + scene.obs_keypoint
+
+
+def observations_held(scene: Scene, out: Scene) -> np.ndarray:
+    """(M,) bool: the observations of ``scene`` that ``out`` holds too (matched by :func:`observation_keys`)."""
+    return np.isin(observation_keys(scene), observation_keys(out))
 
 
 def _points_in_cam(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
