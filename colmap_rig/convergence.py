@@ -40,6 +40,7 @@ import numpy as np
 
 from colmap_rig.config import RefineOptions
 from colmap_rig.geometry.triangulation import max_intersection_angle, triangulate_robust
+from colmap_rig.indexsets import distinct, member, without
 from colmap_rig.problem import Problem
 from colmap_rig.problem.state import State
 from colmap_rig.scene.types import Scene
@@ -135,7 +136,7 @@ def runaway_points(problem: Problem, state: State, in_cost: np.ndarray) -> np.nd
     Block centre: the median projection centre; radius: the larger of the 90th percentile of the
     centres' distances from it and the median distance of the points."""
     all_centres = problem.cam_from_world(state).target_origin_in_source()
-    centres = all_centres[np.unique(problem.obs_image)]
+    centres = all_centres[distinct(problem.obs_image)]
     centre = np.median(centres, axis=0)
     seen = np.zeros(len(state.points), dtype=bool)
     seen[problem.obs_point[in_cost]] = True
@@ -193,14 +194,14 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
         aside[rows] = True
         reason[rows] = why
         stages.append({"stage": "set_aside", "round": round_, "reason": why, "observations": int(rows.size),
-                       "points": int(np.unique(problem.obs_point[rows]).size)})
+                       "points": int(distinct(problem.obs_point[rows]).size)})
         log.info("round %d: %d observations of %d points set aside (%s)", round_, rows.size,
                  stages[-1]["points"], why)
 
     def run(round_: int):
         nonlocal outcome, state, iterations, rounds
         rounds += 1
-        keep = np.setdiff1d(np.arange(len(scene.obs_image)), problem.obs_index[aside])
+        keep = without(len(scene.obs_image), problem.obs_index[aside])
         outcome = None       # the last adjustment's problem and normal blocks: freed before the next is built
         outcome = adjust(scene, options, state, full) if not aside.any() else \
             adjust(subset_observations(scene, keep), options, state, None)
@@ -216,7 +217,7 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
         behind = own & ~aside & ~problem.cheirality(state)
         if behind.any():       # the point is inconsistent: all its observations go, the behind ones first
             set_aside(np.flatnonzero(behind), BEHIND_AT_START, round_)
-            others = np.flatnonzero(own & ~aside & np.isin(problem.obs_point, problem.obs_point[behind]))
+            others = np.flatnonzero(own & ~aside & member(problem.obs_point, problem.obs_point[behind]))
             if others.size:
                 set_aside(others, POINT_BEHIND, round_)
         run(round_)
@@ -249,7 +250,7 @@ def input_rows(outcome, num_rows: int) -> np.ndarray:
     """Rows (of the ``num_rows`` observations of the scene :func:`converge` was given) that
     ``outcome.input_scene`` holds, in its order: all but the finally excluded ones."""
     excluded = [e["observation"] for e in outcome.report["convergence"]["excluded"]]
-    return np.setdiff1d(np.arange(num_rows), np.asarray(excluded, dtype=np.int64))
+    return without(num_rows, excluded)
 
 
 class _Readmission(NamedTuple):
@@ -283,7 +284,7 @@ def best_positions(problem: Problem, state: State, points: np.ndarray, factor: f
     moved = points[ok & better[points]]
     out = state.points.copy()
     out[moved] = trial[moved]
-    return out, np.where(np.isin(problem.obs_point, moved), then, now), ok, moved
+    return out, np.where(member(problem.obs_point, moved), then, now), ok, moved
 
 
 def _readmission(problem: Problem, outcome, aside: np.ndarray, reason: np.ndarray, factor: float,
@@ -292,7 +293,7 @@ def _readmission(problem: Problem, outcome, aside: np.ndarray, reason: np.ndarra
     state = outcome.solution.state
     sigma0 = float(outcome.report["sigma0"])
     candidates = aside & (reason != RAN_AWAY_AGAIN)
-    points_aside = np.unique(problem.obs_point[candidates])
+    points_aside = distinct(problem.obs_point[candidates])
     bound_px = factor * max(sigma0, 1.0) * problem.obs_sigma_px
     points, plausible, ok, moved = best_positions(problem, state, points_aside, factor, sigma0)
     rows = np.flatnonzero(candidates & plausible)
@@ -300,7 +301,7 @@ def _readmission(problem: Problem, outcome, aside: np.ndarray, reason: np.ndarra
                    "triangulated": int(np.count_nonzero(ok)), "moved": int(moved.size),
                    "inlier_bound_px": float(np.median(bound_px))})
     stages.append({"stage": "readmit", "round": round_, "observations": int(rows.size),
-                   "points": int(np.unique(problem.obs_point[rows]).size),
+                   "points": int(distinct(problem.obs_point[rows]).size),
                    "still_aside": int(np.count_nonzero(aside) - rows.size)})
     log.info("round %d: %d points re-triangulated (%d moved), %d of %d set-aside observations re-admitted",
              round_, int(np.count_nonzero(ok)), moved.size, rows.size, int(np.count_nonzero(aside)))
@@ -358,18 +359,18 @@ def inconsistent_rays(outcome, thinned: np.ndarray, alpha: float) -> tuple[np.nd
     along the epipolar line there: measured, one such point of a 600-point block doubled its Helmert RMS).
     Returns the rows and their reasons (``INCONSISTENT``, ``UNTESTABLE``)."""
     problem, state = outcome.problem, outcome.solution.state
-    points = np.unique(problem.obs_point)
+    points = distinct(problem.obs_point)
     factor, sigma0 = plausibility_factor(alpha), float(outcome.report["sigma0"])
     new, ok = retriangulate(problem, state, points, factor * max(sigma0, 1.0) * problem.obs_sigma_px)
     trial = state.points.copy()
     trial[points[ok]] = new[ok]
     plausible, _ = _plausible(problem, _state_with_points(state, trial), factor, sigma0)
-    pairs = np.unique(problem.obs_point * (int(problem.obs_frame.max()) + 1) + problem.obs_frame)
+    pairs = distinct(problem.obs_point * (int(problem.obs_frame.max()) + 1) + problem.obs_frame)
     exposures = np.bincount(pairs // (int(problem.obs_frame.max()) + 1), minlength=len(state.points))
-    thinned = np.intersect1d(thinned, points)
+    thinned = distinct(thinned[member(thinned, points)])
     short = thinned[exposures[thinned] < 3]     # rays from two exposures: an error along the epipolar line is invisible
-    inconsistent = np.isin(problem.obs_point, points[ok]) & ~plausible
-    untestable = np.isin(problem.obs_point, short) & ~inconsistent
+    inconsistent = member(problem.obs_point, points[ok]) & ~plausible
+    untestable = member(problem.obs_point, short) & ~inconsistent
     rows = problem.obs_index[inconsistent | untestable]
     why = np.where(inconsistent, INCONSISTENT, UNTESTABLE)[inconsistent | untestable]
     own = rows < len(outcome.input_scene.obs_image)
@@ -386,8 +387,9 @@ def false_alarms(outcome, problem: Problem, removed_rows: np.ndarray, alpha: flo
     rays from two exposures, tripled the block's Helmert RMS)."""
     state = outcome.solution.state
     factor = plausibility_factor(alpha)
-    points = np.unique(problem.obs_point[np.isin(problem.obs_index, removed_rows)])
+    removed = member(problem.obs_index, removed_rows)
+    points = distinct(problem.obs_point[removed])
     positions, plausible, _, _ = best_positions(problem, state, points, factor, float(outcome.report["sigma0"]))
     support = np.bincount(outcome.problem.obs_point, minlength=len(state.points))
-    rows = np.flatnonzero(np.isin(problem.obs_index, removed_rows) & plausible & (support[problem.obs_point] >= 2))
+    rows = np.flatnonzero(removed & plausible & (support[problem.obs_point] >= 2))
     return np.sort(problem.obs_index[rows]), _state_with_points(state, positions)

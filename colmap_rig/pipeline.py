@@ -21,6 +21,7 @@ from colmap_rig.convergence import converge, false_alarms, inconsistent_rays, in
 from colmap_rig.errors import AdjustmentError, InputError
 from colmap_rig.geometry.averaging import AveragingResult, average_rig
 from colmap_rig.georeference import control_report, georeference
+from colmap_rig.indexsets import distinct
 from colmap_rig.io import colmap_model, rig_config
 from colmap_rig.io.grouping_sources import read_grouping_sources
 from colmap_rig.io.cameras_yaml import write_cameras_yaml
@@ -194,7 +195,7 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
                 log.info("round %d: removing %d image points with a test statistic above %g", round_ + 1, rows.size,
                          stats.reject_outliers)
             else:       # the χ² tests are done: rays that disagree with their robustly re-triangulated points go
-                rows, reasons = inconsistent_rays(outcome, np.unique(touched), stats.alpha)
+                rows, reasons = inconsistent_rays(outcome, distinct(touched), stats.alpha)
                 touched = np.zeros(0, dtype=np.int64)
                 if rows.size == 0:
                     break
@@ -219,7 +220,7 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
                                        tested_out, stats.alpha)
             if back.size:      # once: what the rounds then remove again stays out
                 log.info("re-admitting %d image points removed by the tests and plausible at the solution", back.size)
-                kept = np.union1d(kept, back)
+                kept = distinct(np.concatenate([kept, back]))
                 readmitted = [{"input_row": int(r), "image_name": given.image_name[int(given.obs_image[r])],
                                "point_id": int(given.point_id[int(given.obs_point[r])])} for r in back]
                 outcome, _ = rejection_rounds(adjust_kept(start), rounds)

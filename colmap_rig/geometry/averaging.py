@@ -27,6 +27,7 @@ from colmap_rig.config import AveragingOptions
 from colmap_rig.errors import InputError
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.indexsets import distinct
 
 if TYPE_CHECKING:
     from colmap_rig.scene.grouping import GivenRigPoses
@@ -215,7 +216,7 @@ def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayo
     table = np.full((n_frames, n_sensors), -1, dtype=np.int64)
     posed_idx = np.flatnonzero(image_posed)
     cell = layout.image_frame[posed_idx] * n_sensors + layout.image_sensor[posed_idx]
-    if np.unique(cell).size != cell.size:
+    if distinct(cell).size != cell.size:
         raise ValueError("layout has two posed images of one sensor in one frame")
     table[layout.image_frame[posed_idx], layout.image_sensor[posed_idx]] = posed_idx
     centres = cam_from_world.target_origin_in_source()

@@ -22,6 +22,7 @@ import pycolmap
 
 from colmap_rig.errors import InputError
 from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.indexsets import distinct
 from colmap_rig.io.binary_layout import check_binary_model
 from colmap_rig.io.output import output_folder
 from colmap_rig.io.text_layout import check_text_model
@@ -244,7 +245,7 @@ def _build_scene(rec: pycolmap.Reconstruction, file_of: FileOf) -> Scene:
         raise InputError(file_of("frames"), f"image {image_ids[i]} in frame {frame_ids[f]}: camera "
                                             f"{cam_ids[c]} is not a sensor of rig {rig_ids[frame_rig[f]]}")
     pairs = image_frame * max(len(sensor_rig), 1) + image_sensor
-    if len(np.unique(pairs)) != len(pairs):
+    if len(distinct(pairs)) != len(pairs):
         dup = np.flatnonzero(np.bincount(pairs) > 1)[0] // max(len(sensor_rig), 1)
         raise InputError(file_of("frames"), f"frame {frame_ids[dup]} holds two images of one sensor")
 

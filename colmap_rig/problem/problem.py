@@ -19,6 +19,7 @@ from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
 import scipy.sparse as sp
 
+from colmap_rig.indexsets import distinct, member
 from colmap_rig.problem.chain import chain_jacobians, points_in_cam
 from colmap_rig.problem.intrinsics import Intrinsics, build_intrinsics, write_back_cameras
 from colmap_rig.problem.linearization import CameraBlock, Linearization
@@ -375,7 +376,7 @@ def _select_observations(scene: Scene, controlled: np.ndarray) -> tuple[np.ndarr
     when all its coordinates are controlled: ``controlled (P,)``) and point_free (P,)."""
     P = len(scene.point_id)
     posed = np.flatnonzero(scene.image_posed[scene.obs_image])
-    pairs = np.unique(scene.obs_point[posed] * scene.num_images + scene.obs_image[posed])
+    pairs = distinct(scene.obs_point[posed] * scene.num_images + scene.obs_image[posed])
     views = np.bincount(pairs // scene.num_images, minlength=P)
     point_free = (views >= 2) | (controlled & (views >= 1))
     keep = posed[point_free[scene.obs_point[posed]]]
@@ -606,7 +607,7 @@ def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig
     datum_defect = 6 if scale_fixed else 7
     exposure_priors = _exposure_priors(exposure, scene, mode, image_frame, frame_free)
     if len(point_priors.point) or exposure_priors is not None:
-        observed = np.isin(point_priors.point, obs_point)
+        observed = member(point_priors.point, obs_point)
         positions = [state.points[point_priors.point[observed]]]     # where they are in the model: always finite
         axes = [((point_priors.inv_sigma > 0) | point_priors.held[point_priors.point])[observed]]
         if exposure_priors is not None:

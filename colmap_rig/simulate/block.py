@@ -17,6 +17,7 @@ import numpy as np
 from colmap_rig.camera.models import get_model
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.indexsets import distinct, without
 from colmap_rig.io.colmap_model import write_model
 from colmap_rig.jsonio import write_json
 from colmap_rig.io.output import output_folder
@@ -161,7 +162,7 @@ def _point_grid(points: np.ndarray, points_per_cell: int, cells_per_block: int =
         counts = np.floor(extent / side).astype(np.int64) + 1
         cell = np.minimum(np.floor((points - lo) / side).astype(np.int64), counts - 1)
         key = (cell[:, 0] * counts[1] + cell[:, 1]) * counts[2] + cell[:, 2]
-        if len(np.unique(key)) >= target:
+        if len(distinct(key)) >= target:
             break
         side /= 2.0
     block = cell // cells_per_block
@@ -237,7 +238,7 @@ def _candidate_pairs(cameras: CameraTable, image_camera: np.ndarray, cam_from_wo
     n_img = len(cam_from_world)
     finite = np.flatnonzero(np.all(np.isfinite(points), axis=1))
     if len(finite) < len(points):
-        other = np.setdiff1d(np.arange(len(points)), finite)
+        other = without(len(points), finite)
         yield np.repeat(np.arange(n_img), len(other)), np.tile(other, n_img)
     if not len(finite) or not n_img:
         return
@@ -431,7 +432,7 @@ def assemble_block(*, cameras_truth: CameraTable, cameras_observed: CameraTable,
     pairs = None
     if images_per_point is not None:
         draw = rng.integers(0, n_i, (len(candidates), images_per_point))
-        key = np.unique(np.arange(len(candidates))[:, None] * n_i + draw)
+        key = distinct(np.arange(len(candidates))[:, None] * n_i + draw)
         pairs = (key % n_i, key // n_i)
     pair_image, pair_point, uv = visible_pairs(cameras_truth, image_camera_truth, cam_from_world,
                                                candidates, visibility, normals, pairs)
@@ -444,7 +445,7 @@ def assemble_block(*, cameras_truth: CameraTable, cameras_observed: CameraTable,
         use = prune_tracks(pair_image, pair_point, len(candidates), lengths, rng)
         pair_image, pair_point, uv = pair_image[use], pair_point[use], uv[use]
     # drop points seen from fewer than two exposures (no baseline), renumber densely
-    exposures = np.unique(pair_point * len(rig_from_world) + layout.image_frame[pair_image]) // len(rig_from_world)
+    exposures = distinct(pair_point * len(rig_from_world) + layout.image_frame[pair_image]) // len(rig_from_world)
     seen = np.bincount(exposures, minlength=len(candidates))
     use = seen[pair_point] >= 2
     pair_image, pair_point, uv = pair_image[use], pair_point[use], uv[use]

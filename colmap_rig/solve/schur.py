@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from colmap_rig.indexsets import distinct
 from colmap_rig.problem.linearization import Linearization
 from colmap_rig.solve.linear import mirror_upper
 from colmap_rig.solve.kernels import (column_gradient, coupling_blocks, gram_blocks, negated_triplets, point_blocks,
@@ -216,7 +217,7 @@ class SchurStructure:
             types.append(_BlockType(name=block.name, k=k, num_instances=B, columns=columns, obs_block=ob,
                                     ent_inst=ent_keys // max(Pe, 1), ent_point=ent_keys % max(Pe, 1)))
         used = np.concatenate([t.columns[t.columns >= 0] for t in types]) if types else np.zeros(0, np.int64)
-        if np.unique(used).size != used.size:
+        if distinct(used).size != used.size:
             raise ValueError("camera blocks share reduced-system columns")
         self.types = tuple(types)
         self.entries = self._entries(types, entry_obs, Pe, M)
@@ -345,7 +346,7 @@ class ReducedSystem:
 
         self.prior_jacobian = sp.csr_matrix(lin.prior_jacobian, dtype=np.float64)
         self.prior_residual = np.asarray(lin.prior_residual, dtype=np.float64)
-        self.prior_columns = np.unique(self.prior_jacobian.indices)
+        self.prior_columns = distinct(self.prior_jacobian.indices)
         self._prior_block = self.prior_jacobian[:, self.prior_columns]                        # (Q, |prior cols|)
         on_diag = st.u_rows == st.u_cols
         jtj_diag = np.bincount(st.u_rows[on_diag], weights=self.U_vals[on_diag], minlength=n).astype(np.float64)

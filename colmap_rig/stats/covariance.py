@@ -33,6 +33,7 @@ import numpy as np
 from colmap_rig.config import Mode
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.indexsets import distinct
 from colmap_rig.problem.problem import Problem
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult
@@ -82,7 +83,7 @@ def block_covariance(problem: Problem, solution: SolveResult, columns: np.ndarra
                        solution.reduced.num_degenerate_points)
     n = problem.num_columns
     cols = columns[adjusted]                                    # (K', 6)
-    wanted = np.unique(cols[cols >= 0])
+    wanted = distinct(cols[cols >= 0])
     position = np.full(n, -1, dtype=np.int64)
     position[wanted] = np.arange(wanted.size)
     unit = np.zeros((n, wanted.size))
@@ -136,7 +137,7 @@ def exposure_centres_inner_constraint(outcome: Adjusted, *, sigma0: float | None
     """
     problem, solution = outcome.problem, outcome.solution
     s0 = report_sigma0(outcome, sigma0)
-    frames = np.unique(problem.obs_frame)
+    frames = distinct(problem.obs_frame)
     pose = solution.state.rig_from_world[frames]
     K = len(frames)
     if solution.factorization is None or not np.isfinite(s0):
@@ -286,7 +287,7 @@ def covariance_report(outcome: Adjusted, *, correlation_threshold: float = 0.95)
             "high_correlations": [{"dofs": [DOF_NAMES[upper_i[k]], DOF_NAMES[upper_j[k]]], "rho": float(r[k])}
                                   for k in high],
         })
-    if len(np.unique(outcome.problem.obs_frame)) <= MAX_INNER_CONSTRAINT_EXPOSURES:
+    if len(distinct(outcome.problem.obs_frame)) <= MAX_INNER_CONSTRAINT_EXPOSURES:
         frames, centre_cov = exposure_centres_inner_constraint(outcome)
         names = outcome.rig_scene.layout.frame_name if Mode(outcome.problem.mode) != Mode.UNCONSTRAINED \
             else outcome.rig_scene.image_name

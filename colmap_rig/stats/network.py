@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from colmap_rig.compiled import LIBRARY, pointer, threads_for
 from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.indexsets import distinct
 
 
 def rays_per_point(obs_point: np.ndarray, num_points: int) -> np.ndarray:
@@ -40,7 +41,7 @@ def coverage(obs_xy: np.ndarray, obs_image: np.ndarray, width: np.ndarray, heigh
     """
     col = np.clip((obs_xy[:, 0] / width[obs_image] * cells).astype(np.int64), 0, cells - 1)
     row = np.clip((obs_xy[:, 1] / height[obs_image] * cells).astype(np.int64), 0, cells - 1)
-    occupied = np.unique(obs_image * cells * cells + row * cells + col) // (cells * cells)
+    occupied = distinct(obs_image * cells * cells + row * cells + col) // (cells * cells)
     return np.bincount(occupied, minlength=num_images) / float(cells * cells)
 
 
