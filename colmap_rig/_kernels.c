@@ -153,10 +153,13 @@ void coupling_blocks(const double *v_inv, const double *w_point_major, const i64
                      const i64 *target_ptr, const i64 *target_col, const i64 *target_offset, i64 max_k,
                      double *out, int threads)
 {
-    /* instances dealt round-robin; a target block is written by its row instance's thread only */
+    /* instances dealt round-robin; a target block is written by its row instance's thread only.
+       Blocks are stored column by column (o[j·ka + i]) and y = W_e V_p⁻¹ transposed (y[b·ka + i]), so
+       that the innermost loop runs along contiguous memory in both: it vectorises, and each entry
+       is summed in the same order as element by element. */
     #pragma omp parallel num_threads(threads) if (threads > 1)
     {
-        double *y = malloc(sizeof(double) * 3 * (size_t)(max_k > 0 ? max_k : 1));
+        double *restrict y = malloc(sizeof(double) * 3 * (size_t)(max_k > 0 ? max_k : 1));
         #pragma omp for schedule(static, 1)
         for (i64 g = 0; g < num_instances; ++g) {
             const i64 ka = instance_k[g];
@@ -164,9 +167,9 @@ void coupling_blocks(const double *v_inv, const double *w_point_major, const i64
                 const i64 p = entry_point[e], qa = entry_position[e];
                 const double *wa = w_point_major + point_major_offset[qa];
                 const double *vi = v_inv + 9 * p;
-                for (i64 i = 0; i < ka; ++i)                   /* y = W_e V_p⁻¹ (ka × 3) */
+                for (i64 i = 0; i < ka; ++i)
                     for (int b = 0; b < 3; ++b)
-                        y[3 * i + b] = wa[3 * i] * vi[b] + wa[3 * i + 1] * vi[3 + b] + wa[3 * i + 2] * vi[6 + b];
+                        y[b * ka + i] = wa[3 * i] * vi[b] + wa[3 * i + 1] * vi[3 + b] + wa[3 * i + 2] * vi[6 + b];
                 i64 t = target_ptr[g];
                 for (i64 q = qa; q < point_ptr[p + 1]; ++q) {
                     const i64 gb = point_major_instance[q];
@@ -174,19 +177,19 @@ void coupling_blocks(const double *v_inv, const double *w_point_major, const i64
                         ++t;
                     const i64 kb = instance_k[gb];
                     const double *wb = w_point_major + point_major_offset[q];
-                    double *o = out + target_offset[t];
-                    if (ka == 6 && kb == 6) {                   /* poses: the hot case, unrolled */
-                        for (int i = 0; i < 6; ++i) {
-                            const double y0 = y[3 * i], y1 = y[3 * i + 1], y2 = y[3 * i + 2];
-                            for (int j = 0; j < 6; ++j)
-                                o[6 * i + j] += y0 * wb[3 * j] + y1 * wb[3 * j + 1] + y2 * wb[3 * j + 2];
+                    double *restrict o = out + target_offset[t];
+                    if (ka == 6 && kb == 6) {                   /* poses: the hot case, fixed trip counts */
+                        for (int j = 0; j < 6; ++j) {
+                            const double w0 = wb[3 * j], w1 = wb[3 * j + 1], w2 = wb[3 * j + 2];
+                            for (int i = 0; i < 6; ++i)
+                                o[6 * j + i] += y[i] * w0 + y[6 + i] * w1 + y[12 + i] * w2;
                         }
                         continue;
                     }
-                    for (i64 i = 0; i < ka; ++i) {
-                        const double y0 = y[3 * i], y1 = y[3 * i + 1], y2 = y[3 * i + 2];
-                        for (i64 j = 0; j < kb; ++j)
-                            o[i * kb + j] += y0 * wb[3 * j] + y1 * wb[3 * j + 1] + y2 * wb[3 * j + 2];
+                    for (i64 j = 0; j < kb; ++j) {
+                        const double w0 = wb[3 * j], w1 = wb[3 * j + 1], w2 = wb[3 * j + 2];
+                        for (i64 i = 0; i < ka; ++i)
+                            o[j * ka + i] += y[i] * w0 + y[ka + i] * w1 + y[2 * ka + i] * w2;
                     }
                 }
             }
@@ -294,7 +297,7 @@ void place_blocks(const double *blocks, const i64 *target_ptr, const i64 *target
                     const i64 col = instance_columns[cb + j];
                     if (col < 0)
                         continue;
-                    const double v = B[i * kb + j];
+                    const double v = B[j * ka + i];          /* blocks column by column */
                     if (dense) {
                         S[r * n + col] -= v;
                         if (gb != g)          /* the mirror block, in a row band of g' > g: no other writer */

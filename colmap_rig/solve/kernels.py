@@ -43,7 +43,8 @@ def target_blocks(entries) -> tuple[np.ndarray, np.ndarray, int]:
 
 
 def coupling_blocks(v_inv: np.ndarray, w_point_major: np.ndarray, entries, targets) -> np.ndarray:
-    """Σ_p W_gp V_p⁻¹ W_g'pᵀ of every target block (g, g'), flat (Σ k_g·k_g',) row-major blocks.
+    """Σ_p W_gp V_p⁻¹ W_g'pᵀ of every target block (g, g'), flat (Σ k_g·k_g',): k_g × k_g' blocks stored
+    column by column.
 
     v_inv (Pe,3,3); w_point_major the entries' k×3 blocks in point-major order; ``entries`` and
     ``targets`` the index arrays of :class:`colmap_rig.solve.schur.SchurStructure`.

@@ -127,8 +127,8 @@ class _Entries:
 @dataclass(frozen=True)
 class _Targets:
     """Upper-triangle blocks (g, g') of W V⁻¹ Wᵀ: row segments ``ptr`` (G+1,), columns ``col`` (T,),
-    flat value offsets ``offset`` (T+1,) of k_g × k_g' row-major blocks, ``triplet_offset`` (T+1,)
-    of their entries on free dofs, mirror images included, in a sparse S's triplets;
+    flat value offsets ``offset`` (T+1,) of k_g × k_g' blocks stored column by column, ``triplet_offset``
+    (T+1,) of their entries on free dofs, mirror images included, in a sparse S's triplets;
     ``num_pairs``: the entry pairs summed into them."""
 
     ptr: np.ndarray
