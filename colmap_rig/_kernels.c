@@ -3,8 +3,8 @@
  * Built by `pip install` (setup.py) or, in a source checkout, on first use by compiled.py. Every
  * array is C-contiguous float64 (double) or int64 (the renderer's pixels and textures also float32,
  * int8, uint8); shapes are in the Python wrappers' docstrings (problem/chain.py, problem/projection.py,
- * solve/kernels.py, stats/network.py, simulate/raycast.py), whose numpy references the tests hold
- * these loops equal to. `threads` is the number of OpenMP threads of a
+ * solve/kernels.py, stats/network.py, stats/schur_inverse.py, simulate/raycast.py), whose numpy
+ * references the tests hold these loops equal to. `threads` is the number of OpenMP threads of a
  * loop; a loop on one thread opens no parallel region.
  */
 
@@ -492,7 +492,7 @@ void supernodal_solve(i64 num_snodes, const i64 *snode_col, const i64 *row_ptr, 
         }
 }
 
-/* ---- S⁻¹ blocks of the statistics (stats/outliers.py) ------------------------------------------ */
+/* ---- S⁻¹ blocks of the statistics (stats/schur_inverse.py) ------------------------------------- */
 
 /* out[p] = inverse[cols[p], cols[p]] (k×k) for each of num index rows cols[p] (k,), inverse n1×n1 row-major */
 void gather_square(const double *inverse, i64 n1, const i64 *cols, i64 num, i64 k, double *out, int threads)
@@ -506,6 +506,39 @@ void gather_square(const double *inverse, i64 n1, const i64 *cols, i64 num, i64 
             for (i64 j = 0; j < k; ++j)
                 o[i * k + j] = row[c[j]];
         }
+    }
+}
+
+/* Per point p (entries start[p] .. start[p] + count[p]: columns column[e], W rows w[e] (3,)):
+   y[e] = Σ_f inverse[column[e], column[f]] w[f] (the rows of S⁻¹[K_p, K_p] W_p, K_p × 3) and
+   q[p] = Σ_e w[e]ᵀ y[e] (W_pᵀ S⁻¹ W_p, 3×3 row-major); inverse n1×n1 row-major (stats/schur_inverse.py) */
+void coupling_inverse(const double *inverse, i64 n1, const i64 *start, const i64 *count, i64 num_points,
+                      const i64 *column, const double *w, double *y, double *q, int threads)
+{
+    #pragma omp parallel for schedule(dynamic, 16) num_threads(threads) if (threads > 1)
+    for (i64 p = 0; p < num_points; ++p) {
+        const i64 s = start[p], k = count[p];
+        double qp[9] = {0.0};
+        for (i64 e = s; e < s + k; ++e) {
+            const double *row = inverse + column[e] * n1;
+            double y0 = 0.0, y1 = 0.0, y2 = 0.0;
+            for (i64 f = s; f < s + k; ++f) {
+                const double v = row[column[f]];
+                y0 += v * w[3 * f];
+                y1 += v * w[3 * f + 1];
+                y2 += v * w[3 * f + 2];
+            }
+            y[3 * e] = y0;
+            y[3 * e + 1] = y1;
+            y[3 * e + 2] = y2;
+            for (int a = 0; a < 3; ++a) {
+                qp[3 * a] += w[3 * e + a] * y0;
+                qp[3 * a + 1] += w[3 * e + a] * y1;
+                qp[3 * a + 2] += w[3 * e + a] * y2;
+            }
+        }
+        for (int a = 0; a < 9; ++a)
+            q[9 * p + a] = qp[a];
     }
 }
 

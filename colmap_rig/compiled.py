@@ -53,6 +53,7 @@ _SIGNATURES = {
     "gram_blocks": "pqpqppqppi",
     "min_cosine": "pppqpi",
     "gather_square": "pqpqqpi",
+    "coupling_inverse": "pqppqppppi",
     "trace_scene": "pppqqpqqpippppqppppi",
     "shade_pixels": "pppq" + "p" * 19 + "i",
     "minimum_degree": "pppqpp",

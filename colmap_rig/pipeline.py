@@ -41,6 +41,7 @@ from colmap_rig.stats.intrinsics import intrinsics_report
 from colmap_rig.stats.network import network_report
 from colmap_rig.stats.outliers import outlier_report_and_tests, outlier_table, point_tests, rejected_observations
 from colmap_rig.stats.points import point_precision_report
+from colmap_rig.stats.schur_inverse import SchurInverse
 
 log = logging.getLogger(__name__)
 
@@ -169,6 +170,7 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
     given = scene
     kept = np.arange(len(scene.obs_image))     # rows of ``given`` still in the adjustment
     tested_out = np.zeros(0, dtype=np.int64)   # rows of ``given`` removed by the tests
+    inverse = None                             # S⁻¹ products of the solution tested last
 
     def adjust_kept(start):
         return converge(
@@ -180,10 +182,11 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
 
     def rejection_rounds(outcome, first: int):
         """χ² rounds, then the rays inconsistent with their re-triangulated points, until neither removes any."""
-        nonlocal kept, tested_out, touched, removed, dropped
+        nonlocal kept, tested_out, touched, removed, dropped, inverse
         for round_ in range(first, first + stats.max_rejection_rounds):
             scene = outcome.input_scene
-            tests = point_tests(outcome, alpha=stats.alpha)
+            inverse = SchurInverse(outcome.solution)
+            tests = point_tests(outcome, alpha=stats.alpha, inverse=inverse)
             rows = rejected_observations(outcome, tests, stats.reject_outliers)
             rows = rows[rows < len(scene.obs_image)]   # the input's image points; marks (added after them) stay
             if rows.size:
@@ -227,17 +230,20 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
     if stats.variance_components:
         outcome = _with_variance_components(outcome, options, source=source, parsed_rig_config=parsed_rig_config,
                                             progress=progress)
+    if inverse is None or inverse.solution is not outcome.solution:
+        inverse = SchurInverse(outcome.solution)   # S⁻¹ and W_pᵀS⁻¹W_p, computed once for the tests and covariances
     if stats.outlier_tests or stats.reject_outliers is not None:
         with stage("outlier tests (redundancy numbers)"):
             outcome.report["outliers"], tests = outlier_report_and_tests(outcome, alpha=stats.alpha,
-                                                                         threshold=stats.reject_outliers)
+                                                                         threshold=stats.reject_outliers,
+                                                                         inverse=inverse)
         outcome.report["outliers"]["removed"] = removed
         outcome.report["outliers"]["removed_after_tests"] = dropped
         outcome.report["outliers"]["readmitted"] = outcome.report.pop("outliers_readmitted", [])
         outcome = dataclasses.replace(outcome, observation_tests=tests)
     if stats.point_covariances:
         with stage("point covariances"):
-            outcome.report["points"], _ = point_precision_report(outcome)
+            outcome.report["points"], _ = point_precision_report(outcome, inverse=inverse)
     return outcome
 
 

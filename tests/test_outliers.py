@@ -18,6 +18,7 @@ from colmap_rig.simulate.generic import generic_block
 from colmap_rig.simulate.maltese import maltese_block
 from colmap_rig.solve.loss import RobustLoss
 from colmap_rig.stats import outliers as ol
+from colmap_rig.stats.schur_inverse import SchurInverse
 
 TIGHT = SolverOptions(function_tolerance=1e-15, gradient_tolerance=1e-13, parameter_tolerance=1e-13)
 NOISE_PX = 0.5
@@ -184,34 +185,45 @@ def test_bad_alpha(outcome):
         ol.point_tests(outcome, alpha=1.5)
 
 
-def test_s_inverse_is_computed_once_per_factorisation(outcome):
-    """The outlier tests and the point covariances share one S⁻¹; it goes with its factorisation."""
-    import gc
+def test_one_schur_inverse_serves_the_tests_and_the_point_covariances(outcome):
+    """S⁻¹ and W_pᵀS⁻¹W_p are computed once for both statistics and give what each computes alone."""
+    from colmap_rig.stats import points as pc
 
-    from colmap_rig.solve.linear import Factorization
+    shared = SchurInverse(outcome.solution)
+    R = ol.redundancy_blocks(outcome, inverse=shared)
+    entries, q = shared.entries, shared.q
+    _, cov = pc.point_covariances(outcome, inverse=shared)
+    assert shared.entries is entries and shared.q is q                    # not computed again
+    np.testing.assert_array_equal(R, ol.redundancy_blocks(outcome))
+    np.testing.assert_array_equal(cov, pc.point_covariances(outcome)[1])
+    tests = ol.outlier_report_and_tests(outcome, inverse=shared)[1]
+    np.testing.assert_array_equal(tests["redundancy"], R)
 
+
+def test_coupling_products_equal_numpy(outcome):
+    """Y_p = S⁻¹[K_p, K_p] W_p and Q_p = W_pᵀ Y_p of the compiled loop (dense S⁻¹) equal numpy's per point,
+    and the chunked products on S's pattern equal them."""
     sol = outcome.solution
-    first = ol.inverse_entries(sol.reduced.matrix, sol.factorization, ol.DENSE_INVERSE_MAX)
-    assert ol.inverse_entries(sol.reduced.matrix, sol.factorization, ol.DENSE_INVERSE_MAX) is first
-    sparse = ol.inverse_entries(sol.reduced.matrix, sol.factorization, 0)       # the pattern path
-    assert sparse is not first
+    dense, sparse = SchurInverse(sol), SchurInverse(sol, dense_inverse_max=0)
+    assert dense.entries.dense is not None and sparse.entries.dense is None
+    inv = np.linalg.inv(np.asarray(sol.reduced.matrix))
+    c = dense.coupling
+    for p in range(c.count.size):           # the reference, point by point
+        e = slice(c.start[p], c.start[p] + c.count[p])
+        Y = inv[np.ix_(c.column[e], c.column[e])] @ c.w[e]
+        np.testing.assert_allclose(dense.y[e], Y, rtol=1e-9, atol=1e-9 * np.abs(Y).max())
+        np.testing.assert_allclose(dense.q[p], c.w[e].T @ Y, rtol=1e-9, atol=1e-9 * np.abs(dense.q[p]).max())
+    np.testing.assert_allclose(sparse.y, dense.y, rtol=1e-9, atol=1e-9 * np.abs(dense.y).max())
+    np.testing.assert_allclose(sparse.q, dense.q, rtol=1e-9, atol=1e-9 * np.abs(dense.q).max())
     rows, cols = np.triu_indices(sol.reduced.matrix.shape[0])
     keep = np.asarray(sol.reduced.matrix)[rows, cols] != 0
-    np.testing.assert_allclose(sparse.gather(rows[keep], cols[keep]), first.gather(rows[keep], cols[keep]),
-                               rtol=1e-9, atol=1e-12)
-    copy = Factorization(sol.factorization.kind, sol.factorization.size, sol.factorization.factor)
-    ol.inverse_entries(sol.reduced.matrix, copy, ol.DENSE_INVERSE_MAX)
-    key = (id(copy), ol.DENSE_INVERSE_MAX)
-    assert key in ol._INVERSES
-    del copy
-    gc.collect()
-    assert key not in ol._INVERSES
+    np.testing.assert_allclose(sparse.entries.gather(rows[keep], cols[keep]),
+                               dense.entries.gather(rows[keep], cols[keep]), rtol=1e-9, atol=1e-12)
 
 
 def test_square_blocks_of_s_inverse_equal_numpy_indexing(outcome):
     """The compiled gather of S⁻¹[K, K] blocks (dense inverse) equals numpy's indexing, padding index n → 0."""
-    sol = outcome.solution
-    dense = ol.inverse_entries(sol.reduced.matrix, sol.factorization, ol.DENSE_INVERSE_MAX)
+    dense = SchurInverse(outcome.solution).entries
     n = dense.n
     cols = np.random.default_rng(3).integers(0, n + 1, (40, 9))
     cols[:, -1] = n

@@ -17,6 +17,7 @@ from colmap_rig.problem.problem import PointControl
 from colmap_rig.solve.lm import solve
 from colmap_rig.solve.loss import RobustLoss
 from colmap_rig.stats import points as pc
+from colmap_rig.stats.schur_inverse import SchurInverse
 from tests.test_problem import make_scene
 
 from tests.test_covariance import TIGHT, block, outcome  # noqa: F401  (the same block and its fixtures)
@@ -87,8 +88,8 @@ def test_blocks_equal_the_dense_inverse_of_the_normal_matrix(block, outcome, den
     np.testing.assert_array_equal(i2, sub)
     np.testing.assert_allclose(prior * s0 ** 2, cov[[7, 2, 40]], rtol=1e-12)
     # the correction term V⁻¹WᵀS⁻¹WV⁻¹ matters: V⁻¹ alone (cameras known) is clearly smaller
-    c = pc._Coupling.of(out.solution)
-    assert np.median(np.trace(cov, axis1=1, axis2=2) / np.trace(s0 ** 2 * c.v_inv, axis1=1, axis2=2)) > 1.2
+    v_inv = SchurInverse(out.solution).coupling.v_inv
+    assert np.median(np.trace(cov, axis1=1, axis2=2) / np.trace(s0 ** 2 * v_inv, axis1=1, axis2=2)) > 1.2
 
 
 def test_invalid_points_raise(outcome):

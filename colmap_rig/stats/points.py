@@ -4,12 +4,12 @@ Whitened, weighted normal matrix at the solution N = [[U, W], [Wᵀ, V]] (camera
 points p; IRLS weights, priors and control rows as in the solve). With S = U − W V⁻¹ Wᵀ the reduced
 camera system, the point block of N⁻¹ is, per point p,
 
-    Σ_pp = σ0² (V_p⁻¹ + V_p⁻¹ W_pᵀ S⁻¹ W_p V_p⁻¹) = σ0² (V_p⁻¹ + Y_pᵀ S⁻¹[K_p, K_p] Y_p),
+    Σ_pp = σ0² (V_p⁻¹ + V_p⁻¹ Q_p V_p⁻¹),    Q_p = W_pᵀ S⁻¹[K_p, K_p] W_p,
 
-Y_p = W_p V_p⁻¹ (K_p × 3) over the K_p columns point p is coupled to. V_p is the solver's undamped
-block (control-point rows and held-axis unit pivots included) and S⁻¹[K_p, K_p] is gathered from
-the factorisation the solver left at the solution (``colmap_rig.stats.outliers``' selected inverse),
-points in chunks padded to the chunk's largest K_p; N is never formed or inverted.
+over the K_p columns point p is coupled to. V_p is the solver's undamped block (control-point rows
+and held-axis unit pivots included); Q_p is formed once per solution from the factorisation the
+solver left there (``colmap_rig.stats.schur_inverse``, shared with the outlier tests); N is never
+formed or inverted.
 
 Datum: the datum of the adjustment — the gauge the problem holds (docs/conventions.md "Datum defect,
 gauge") in a free network, or the control points / exposure priors when they define it (d = 0).
@@ -25,7 +25,6 @@ when S was singular or factorised damped.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -34,9 +33,8 @@ import scipy.sparse as sp
 from colmap_rig.problem.problem import Problem
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult
-from colmap_rig.solve.schur import symmetric_inverse_3x3
 from colmap_rig.stats.covariance import inner_constraint_basis, report_sigma0
-from colmap_rig.stats.outliers import CHUNK_FLOATS, DENSE_INVERSE_MAX, InverseEntries, inverse_entries
+from colmap_rig.stats.schur_inverse import DENSE_INVERSE_MAX, SchurInverse
 
 logger = logging.getLogger(__name__)
 
@@ -50,66 +48,23 @@ class Adjusted(Protocol):
     report: dict           # "sigma0": a-posteriori σ0 (unit weight)
 
 
-@dataclass(frozen=True)
-class _Coupling:
-    """Per (eliminated point, free column) entry e, sorted point-major: Y rows y_e = w_e V_p⁻¹."""
-
-    point: np.ndarray       # (Ne,) eliminated-point index
-    column: np.ndarray      # (Ne,) reduced-system column
-    y: np.ndarray           # (Ne,3) rows of Y_p = W_p V_p⁻¹
-    start: np.ndarray       # (Pe,) first entry of each point
-    count: np.ndarray       # (Pe,) K_p
-    v_inv: np.ndarray       # (Pe,3,3) V_p⁻¹, held axes' rows and columns 0
-    ok: np.ndarray          # (Pe,) the point block was invertible
-
-    @staticmethod
-    def of(solution) -> "_Coupling":
-        system = solution.system
-        st = system.structure
-        Pe = st.num_eliminated
-        v_inv, ok = symmetric_inverse_3x3(system.V)
-        held = solution.linearization.point_axis_held
-        if held is not None:
-            free = ~np.asarray(held, dtype=bool)[st.eliminated]                     # (Pe,3)
-            v_inv = v_inv * (free[:, :, None] & free[:, None, :])
-        point, column, w = system.w_rows()
-        order = np.lexsort((column, point))
-        point, column, w = point[order], column[order], w[order]
-        count = np.bincount(point, minlength=Pe)
-        y = np.einsum("ea,eab->eb", w, v_inv[point])
-        return _Coupling(point=point, column=column, y=y, start=np.cumsum(count) - count, count=count,
-                         v_inv=v_inv, ok=ok)
-
-    def y_matrix(self, n: int) -> sp.csr_matrix:
-        """Y (n × 3Pe): column 3p + a holds point p's Y_p[:, a] on its columns K_p."""
-        Pe = self.count.size
-        rows = np.repeat(self.column, 3)
-        cols = (3 * self.point[:, None] + np.arange(3)).ravel()
-        return sp.csr_matrix((self.y.ravel(), (rows, cols)), shape=(n, 3 * Pe))
+def _free_v_inverse(inverse: SchurInverse) -> np.ndarray:
+    """V_p⁻¹ (Pe,3,3) with the rows and columns of held point axes 0 (their covariance)."""
+    v_inv = inverse.coupling.v_inv
+    held = inverse.solution.linearization.point_axis_held
+    if held is None:
+        return v_inv
+    free = ~np.asarray(held, dtype=bool)[inverse.solution.system.structure.eliminated]          # (Pe,3)
+    return v_inv * (free[:, :, None] & free[:, None, :])
 
 
-def _gauge_blocks(c: _Coupling, inverse: InverseEntries, n: int, which: np.ndarray) -> np.ndarray:
-    """V_p⁻¹ + Y_pᵀ S⁻¹[K_p, K_p] Y_p (Q,3,3) for eliminated points ``which (Q,)`` (unscaled)."""
-    out = np.empty((which.size, 3, 3))
-    K = c.count[which]
-    order = np.argsort(K, kind="stable")
-    start = 0
-    while start < order.size:              # a loop over chunks of points, not over points
-        window = order[start:start + CHUNK_FLOATS]
-        cost = np.arange(1, window.size + 1) * (np.maximum(K[window], 1) ** 2 + 6 * K[window] + 9)
-        size = max(1, int(np.searchsorted(cost, CHUNK_FLOATS, side="right")))
-        chunk = window[:size]
-        pts = which[chunk]
-        kmax = int(K[chunk].max(initial=0))
-        slot = np.arange(kmax)
-        valid = slot[None, :] < c.count[pts][:, None]                             # (Pc,kmax)
-        e = np.where(valid, c.start[pts][:, None] + slot[None, :], 0)
-        cols = np.where(valid, c.column[e], n)
-        Y = np.where(valid[:, :, None], c.y[e], 0.0)                               # (Pc,kmax,3)
-        Sig = inverse.square(cols)                                                # (Pc,kmax,kmax)
-        out[chunk] = c.v_inv[pts] + np.swapaxes(Y, 1, 2) @ Sig @ Y
-        start += size
-    return 0.5 * (out + np.swapaxes(out, 1, 2))
+def _y_matrix(inverse: SchurInverse, v_inv: np.ndarray) -> sp.csr_matrix:
+    """Y = W V⁻¹ (n × 3Pe): column 3p + a holds point p's (W_p V_p⁻¹)[:, a] on its columns K_p."""
+    c = inverse.coupling
+    y = np.einsum("ea,eab->eb", c.w, v_inv[c.point])
+    rows = np.repeat(c.column, 3)
+    cols = (3 * c.point[:, None] + np.arange(3)).ravel()
+    return sp.csr_matrix((y.ravel(), (rows, cols)), shape=(inverse.n, 3 * c.count.size))
 
 
 def _point_index(outcome: Adjusted, points) -> np.ndarray:
@@ -122,12 +77,12 @@ def _point_index(outcome: Adjusted, points) -> np.ndarray:
     return index
 
 
-def _usable(outcome: Adjusted, s0: float) -> bool:
+def _usable(outcome: Adjusted, s0: float, inverse: SchurInverse) -> bool:
     sol = outcome.solution
     if not np.isfinite(s0):
         logger.warning("sigma0 is not finite (redundancy ≤ 0?): point covariances are NaN")
         return False
-    if sol.factorization is None or sol.reduced.lam != 0.0:
+    if not inverse.usable:
         logger.warning("the reduced system at the solution is not an undamped factorised system (gauge freedom?): "
                        "point covariances are NaN")
         return False
@@ -138,19 +93,23 @@ def _usable(outcome: Adjusted, s0: float) -> bool:
 
 
 def point_covariances(outcome: Adjusted, *, sigma0: float | None = None, points=None,
-                      dense_inverse_max: int = DENSE_INVERSE_MAX) -> tuple[np.ndarray, np.ndarray]:
+                      dense_inverse_max: int = DENSE_INVERSE_MAX,
+                      inverse: SchurInverse | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Covariances of the adjusted points in the adjustment's datum: (index (K,), cov (K,3,3)).
 
     ``index``: problem (= scene) point indices, every eliminated point or ``points``. σ0 is the
     report's a-posteriori figure (``sigma0`` overrides it; 1.0 gives the a-priori covariance). S⁻¹ is
-    a dense inverse of S up to ``dense_inverse_max`` columns, else its entries on S's pattern.
+    a dense inverse of S up to ``dense_inverse_max`` columns, else its entries on S's pattern;
+    ``inverse``: the S⁻¹ products at the solution, shared with the outlier tests (default: computed here).
     """
     index = _point_index(outcome, points)
-    return index, _covariances(outcome, index, report_sigma0(outcome, sigma0), dense_inverse_max, inner=False)[0]
+    inverse = SchurInverse(outcome.solution, dense_inverse_max) if inverse is None else inverse
+    return index, _covariances(outcome, index, report_sigma0(outcome, sigma0), inverse, inner=False)[0]
 
 
 def points_inner_constraint(outcome: Adjusted, *, sigma0: float | None = None, points=None,
-                            dense_inverse_max: int = DENSE_INVERSE_MAX) -> tuple[np.ndarray, np.ndarray] | None:
+                            dense_inverse_max: int = DENSE_INVERSE_MAX,
+                            inverse: SchurInverse | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """Point covariances of a free network (d = 6, 7) in the inner-constraint (minimum-trace over the
     points) datum: (index (K,), cov (K,3,3)); None when the control defines the datum (d = 0).
 
@@ -165,10 +124,11 @@ def points_inner_constraint(outcome: Adjusted, *, sigma0: float | None = None, p
         logger.info("the control defines the datum (d = 0): no inner-constraint point covariance")
         return None
     index = _point_index(outcome, points)
-    return index, _covariances(outcome, index, report_sigma0(outcome, sigma0), dense_inverse_max, inner=True)[1]
+    inverse = SchurInverse(outcome.solution, dense_inverse_max) if inverse is None else inverse
+    return index, _covariances(outcome, index, report_sigma0(outcome, sigma0), inverse, inner=True)[1]
 
 
-def _covariances(outcome: Adjusted, index: np.ndarray, s0: float, dense_inverse_max: int,
+def _covariances(outcome: Adjusted, index: np.ndarray, s0: float, inverse: SchurInverse,
                  inner: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Point covariances (K,3,3) of ``index`` in the adjustment's datum and, with ``inner``, in the
     inner-constraint datum (else None); see :func:`point_covariances`, :func:`points_inner_constraint`."""
@@ -179,15 +139,16 @@ def _covariances(outcome: Adjusted, index: np.ndarray, s0: float, dense_inverse_
     held_all = np.asarray(outcome.problem.point_priors.held, dtype=bool)[index].all(axis=1)
     out[held_all] = 0.0
     out_ic = np.full_like(out, np.nan) if inner else None
-    if not _usable(outcome, s0):
+    if not _usable(outcome, s0, inverse):
         return out, out_ic
     pe_of = np.full(st.num_points, -1, dtype=np.int64)
     pe_of[st.eliminated] = np.arange(Pe)
     mine = np.flatnonzero(pe_of[index] >= 0)
     p = pe_of[index[mine]]
-    c = _Coupling.of(sol)
-    inverse = inverse_entries(sol.reduced.matrix, sol.factorization, dense_inverse_max)
-    Sigma = _gauge_blocks(c, inverse, n, p)                                          # unscaled
+    c = inverse.coupling
+    v_inv = _free_v_inverse(inverse)
+    Sigma = v_inv[p] + v_inv[p] @ inverse.q[p] @ v_inv[p]                           # unscaled
+    Sigma = 0.5 * (Sigma + np.swapaxes(Sigma, 1, 2))
     bad = ~c.ok[p]
     out[mine] = np.where(bad[:, None, None], np.nan, s0 ** 2 * Sigma)
     if inner:
@@ -196,9 +157,9 @@ def _covariances(outcome: Adjusted, index: np.ndarray, s0: float, dense_inverse_
         ok = np.flatnonzero(c.ok)
         G[ok] = inner_constraint_basis(sol.state.points[st.eliminated[ok]], d)
         G_flat = G.reshape(3 * Pe, d)
-        Y = c.y_matrix(n)
+        Y = _y_matrix(inverse, v_inv)
         Z = np.asarray(sol.factorization.solve(np.asarray(Y @ G_flat).reshape(n, d))).reshape(n, d)
-        SG = (c.v_inv @ G) + np.asarray(Y.T @ Z).reshape(Pe, 3, d)                    # (ΣG)_p
+        SG = (v_inv @ G) + np.asarray(Y.T @ Z).reshape(Pe, 3, d)                      # (ΣG)_p
         GSG = G_flat.T @ SG.reshape(3 * Pe, d)
         Hs = G[p] @ np.linalg.inv(G_flat.T @ G_flat)                                  # H_p (K',3,d)
         HSG = Hs @ np.swapaxes(SG[p], 1, 2)
@@ -229,17 +190,19 @@ def _summary(cov: np.ndarray) -> dict:
     return out
 
 
-def point_precision_report(outcome: Adjusted) -> tuple[dict, dict]:
+def point_precision_report(outcome: Adjusted, *, inverse: SchurInverse | None = None) -> tuple[dict, dict]:
     """Summary of the point precision for report.json, and the per-point arrays for figure data.
 
     Report: ``definition``, ``sigma0``, ``units``, ``adjustment`` (datum stated, :func:`_summary`
     statistics of σ_x, σ_y, σ_z, σ_3D) and ``inner_constraint`` (the same in the minimum-trace datum,
     None when the control defines the datum). Arrays: ``point_index`` (K,), ``point_id`` (K,),
     ``std`` (K,3), ``std_3d`` (K,) and, when available, ``inner_std`` (K,3), ``inner_std_3d`` (K,).
+    ``inverse``: the S⁻¹ products at the solution, shared with the outlier tests (default: computed here).
     """
     index = _point_index(outcome, None)
     inner = int(outcome.problem.counts["datum_defect"]) > 0
-    cov, cov_ic = _covariances(outcome, index, report_sigma0(outcome, None), DENSE_INVERSE_MAX, inner)
+    inverse = SchurInverse(outcome.solution) if inverse is None else inverse
+    cov, cov_ic = _covariances(outcome, index, report_sigma0(outcome, None), inverse, inner)
     report = {
         "definition": "sigma0^2 * (V^-1 + V^-1 W^T S^-1 W V^-1) per point (the point block of (J^T P J)^-1 through "
                       "the reduced camera system S); sigma = sqrt of the diagonal, sigma_3d = sqrt(trace)",

@@ -1,0 +1,195 @@
+"""S⁻¹ of the reduced camera system at the solution and its products with the points' couplings:
+what the outlier tests (``stats.outliers``) and the point covariances (``stats.points``) both take
+from the factorisation, computed once per solution.
+
+Whitened, weighted normal matrix at the solution N = [[U, W], [Wᵀ, V]] (camera-side columns,
+eliminated points; IRLS weights, priors and control rows as in the solve), S = U − W V⁻¹ Wᵀ the
+reduced system the solver left factorised. Per eliminated point p, with W_p (K_p × 3) its coupling
+to the K_p free columns its observations touch (the solver's W) and V_p its undamped 3×3 block,
+
+    Y_p = S⁻¹[K_p, K_p] W_p  (K_p × 3),    Q_p = W_pᵀ S⁻¹ W_p = W_pᵀ Y_p  (3 × 3):
+
+the point covariance is V_p⁻¹ + V_p⁻¹ Q_p V_p⁻¹, the redundancy of an observation of p takes Q_p
+and the rows of Y_p on the observation's own columns. S⁻¹ is a dense inverse up to
+``dense_inverse_max`` columns (Y and Q by one compiled loop over the points, S⁻¹[K_p, K_p] read in
+place); above, only its entries on S's sparsity pattern (which holds every K_p × K_p) are solved
+for, in batches of columns, with the solver's factorisation, and Y, Q formed in chunks of points.
+
+A :class:`SchurInverse` is made by whoever holds the solution (the pipeline makes one for both
+statistics) and computes each part when first asked for it.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from colmap_rig.compiled import LIBRARY, pointer, threads_for
+from colmap_rig.solve.lm import SolveResult
+from colmap_rig.solve.schur import symmetric_inverse_3x3
+
+logger = logging.getLogger(__name__)
+
+DENSE_INVERSE_MAX = 4000        # reduced systems up to this many columns: a dense S⁻¹
+CHUNK_FLOATS = 1_000_000       # floats per chunk of gathered S⁻¹ blocks (4M: +65 MB peak)
+_COLUMN_BATCH = 256             # right-hand sides per solve on the selected-inverse path
+
+
+class InverseEntries:
+    """Entries of S⁻¹ (n×n) at (rows, cols): a dense inverse, or solved on S's sparsity pattern."""
+
+    def __init__(self, S, factorization, dense_inverse_max: int):
+        n = self.n = S.shape[0]
+        if n <= dense_inverse_max:
+            inv = np.zeros((n + 1, n + 1))           # row/column n: the padding slot (0)
+            inv[:n, :n] = factorization.solve(np.eye(n))
+            self.dense = 0.5 * (inv + inv.T)
+            return
+        self.dense = None
+        pattern = sp.csc_matrix(S, copy=True)
+        pattern.data[:] = 1.0
+        pattern = (pattern + pattern.T + sp.identity(n, format="csc")).tocsc()
+        pattern.sort_indices()
+        values = np.empty(pattern.nnz)
+        for c0 in range(0, n, _COLUMN_BATCH):        # a loop over column batches, not observations
+            c1 = min(n, c0 + _COLUMN_BATCH)
+            unit = np.zeros((n, c1 - c0))
+            unit[np.arange(c0, c1), np.arange(c1 - c0)] = 1.0
+            X = np.asarray(factorization.solve(unit))
+            lo, hi = pattern.indptr[c0], pattern.indptr[c1]
+            col_of = np.repeat(np.arange(c0, c1), np.diff(pattern.indptr[c0:c1 + 1]))
+            values[lo:hi] = X[pattern.indices[lo:hi], col_of - c0]
+        col_of = np.repeat(np.arange(n), np.diff(pattern.indptr))
+        self.keys = col_of * n + pattern.indices     # sorted (column-major, sorted indices)
+        self.values = values
+        logger.debug("S^-1 solved on S's pattern: %d entries of %d columns", values.size, n)
+
+    def square(self, cols: np.ndarray) -> np.ndarray:
+        """S⁻¹[cols[i], cols[i]] (N,K,K) for index rows cols (N,K); index n (padding) gives 0."""
+        cols = np.ascontiguousarray(cols, dtype=np.int64)
+        if self.dense is None:
+            return self.gather(cols[:, :, None], cols[:, None, :])
+        N, K = cols.shape
+        out = np.empty((N, K, K))
+        if out.size:
+            LIBRARY.gather_square(pointer(self.dense), self.n + 1, pointer(cols, np.int64), N, K, pointer(out),
+                                  threads_for(out.size))
+        return out
+
+    def gather(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """S⁻¹[rows, cols] for broadcastable index arrays; index n (padding) gives 0."""
+        if self.dense is not None:
+            return self.dense[rows, cols]
+        rows, cols = np.broadcast_arrays(rows, cols)
+        pad = (rows >= self.n) | (cols >= self.n)
+        a, b = np.minimum(rows, self.n - 1), np.minimum(cols, self.n - 1)
+        key = np.minimum(a, b) * self.n + np.maximum(a, b)       # symmetric: the lower triangle's entry
+        pos = np.minimum(np.searchsorted(self.keys, key), self.keys.size - 1)
+        found = self.keys[pos] == key
+        if np.any(~found & ~pad):
+            raise ValueError("S^-1 entry outside S's sparsity pattern")
+        return np.where(pad, 0.0, self.values[pos])
+
+
+@dataclass(frozen=True)
+class PointCoupling:
+    """The rows of W on free columns, entries e sorted point-major (columns ascending within a point),
+    and the undamped point blocks' inverses."""
+
+    point: np.ndarray       # (Ne,) eliminated-point index
+    column: np.ndarray      # (Ne,) reduced-system column
+    w: np.ndarray           # (Ne,3) rows of W_p
+    start: np.ndarray       # (Pe,) first entry of each point
+    count: np.ndarray       # (Pe,) K_p
+    v_inv: np.ndarray       # (Pe,3,3) V_p⁻¹ (held axes: their unit pivot's 1); 0 where singular
+    ok: np.ndarray          # (Pe,) the point block was invertible
+
+    @staticmethod
+    def of(solution: SolveResult) -> "PointCoupling":
+        system = solution.system
+        point, column, w = system.w_rows()
+        order = np.lexsort((column, point))
+        count = np.bincount(point, minlength=system.structure.num_eliminated)
+        v_inv, ok = symmetric_inverse_3x3(system.V)
+        return PointCoupling(point=point[order], column=column[order], w=np.ascontiguousarray(w[order]),
+                             start=np.cumsum(count) - count, count=count, v_inv=v_inv, ok=ok)
+
+
+class SchurInverse:
+    """S⁻¹ at ``solution`` (:attr:`entries`), the points' couplings (:attr:`coupling`) and the products
+    Y_p, Q_p (:attr:`y`, :attr:`q`); each computed when first used, once.
+
+    :attr:`usable` is False when the reduced system at the solution was not factorised undamped (gauge
+    freedom): then S⁻¹ does not exist.
+    """
+
+    def __init__(self, solution: SolveResult, dense_inverse_max: int = DENSE_INVERSE_MAX):
+        self.solution = solution
+        self.dense_inverse_max = int(dense_inverse_max)
+        self.n = solution.system.structure.num_columns
+        self.usable = solution.factorization is not None and solution.reduced.lam == 0.0
+
+    @functools.cached_property
+    def entries(self) -> InverseEntries:
+        """S⁻¹'s entries (a dense inverse costs 2n³ flops: one solve with n right-hand sides)."""
+        return InverseEntries(self.solution.reduced.matrix, self.solution.factorization, self.dense_inverse_max)
+
+    @functools.cached_property
+    def coupling(self) -> PointCoupling:
+        return PointCoupling.of(self.solution)
+
+    def entry_of(self, point: np.ndarray, column: np.ndarray) -> np.ndarray:
+        """Entry index (any shape) of (eliminated point, free column) pairs, each of which must be an entry."""
+        c = self.coupling
+        return np.searchsorted(c.point * (self.n + 1) + c.column, np.asarray(point) * (self.n + 1) + column)
+
+    @property
+    def y(self) -> np.ndarray:
+        """(Ne,3): entry e's row of Y_p = S⁻¹[K_p, K_p] W_p."""
+        return self._products[0]
+
+    @property
+    def q(self) -> np.ndarray:
+        """(Pe,3,3): Q_p = W_pᵀ S⁻¹ W_p (symmetric)."""
+        return self._products[1]
+
+    @functools.cached_property
+    def _products(self) -> tuple[np.ndarray, np.ndarray]:
+        y, q = self._dense_products() if self.entries.dense is not None else self._chunked_products()
+        return y, 0.5 * (q + np.swapaxes(q, 1, 2))
+
+    def _dense_products(self) -> tuple[np.ndarray, np.ndarray]:
+        """Y and Q by the compiled loop over the points, S⁻¹[K_p, K_p] read in the dense inverse."""
+        c = self.coupling
+        Pe = c.count.size
+        y, q = np.empty_like(c.w), np.empty((Pe, 3, 3))
+        LIBRARY.coupling_inverse(pointer(self.entries.dense), self.n + 1, pointer(c.start, np.int64),
+                                 pointer(c.count, np.int64), Pe, pointer(c.column, np.int64), pointer(c.w),
+                                 pointer(y), pointer(q), threads_for(int(np.sum(c.count ** 2))))
+        return y, q
+
+    def _chunked_products(self) -> tuple[np.ndarray, np.ndarray]:
+        """Y and Q from S⁻¹[K_p, K_p] gathered on S's pattern, points in chunks padded to the chunk's largest K_p."""
+        c = self.coupling
+        y, q = np.empty_like(c.w), np.empty((c.count.size, 3, 3))
+        order = np.argsort(c.count, kind="stable")
+        at = 0
+        while at < order.size:                 # a loop over chunks of points, not over points
+            window = order[at:at + CHUNK_FLOATS]
+            K = c.count[window]
+            cost = np.arange(1, window.size + 1) * (np.maximum(K, 1) ** 2 + 6 * K + 9)
+            size = max(1, int(np.searchsorted(cost, CHUNK_FLOATS, side="right")))
+            pts = window[:size]
+            slot = np.arange(int(c.count[pts].max(initial=0)))
+            valid = slot[None, :] < c.count[pts][:, None]                             # (Pc,kmax)
+            e = np.where(valid, c.start[pts][:, None] + slot[None, :], 0)
+            W = np.where(valid[:, :, None], c.w[e], 0.0)                               # (Pc,kmax,3)
+            Y = self.entries.square(np.where(valid, c.column[e], self.n)) @ W          # (Pc,kmax,3)
+            y[e[valid]] = Y[valid]
+            q[pts] = np.swapaxes(W, 1, 2) @ Y
+            at += size
+        return y, q
