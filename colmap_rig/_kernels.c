@@ -518,27 +518,106 @@ void coupling_inverse(const double *inverse, i64 n1, const i64 *start, const i64
     #pragma omp parallel for schedule(dynamic, 16) num_threads(threads) if (threads > 1)
     for (i64 p = 0; p < num_points; ++p) {
         const i64 s = start[p], k = count[p];
-        double qp[9] = {0.0};
-        for (i64 e = s; e < s + k; ++e) {
+        for (i64 e = 3 * s; e < 3 * (s + k); ++e)
+            y[e] = 0.0;
+        for (i64 e = s; e < s + k; ++e) {        /* S⁻¹ is symmetric: each entry read once, for y[e] and y[f] */
             const double *row = inverse + column[e] * n1;
-            double y0 = 0.0, y1 = 0.0, y2 = 0.0;
-            for (i64 f = s; f < s + k; ++f) {
-                const double v = row[column[f]];
-                y0 += v * w[3 * f];
-                y1 += v * w[3 * f + 1];
-                y2 += v * w[3 * f + 2];
+            const double we0 = w[3 * e], we1 = w[3 * e + 1], we2 = w[3 * e + 2], v = row[column[e]];
+            double y0 = v * we0, y1 = v * we1, y2 = v * we2;
+            for (i64 f = e + 1; f < s + k; ++f) {
+                const double u = row[column[f]];
+                y0 += u * w[3 * f];
+                y1 += u * w[3 * f + 1];
+                y2 += u * w[3 * f + 2];
+                y[3 * f] += u * we0;
+                y[3 * f + 1] += u * we1;
+                y[3 * f + 2] += u * we2;
             }
-            y[3 * e] = y0;
-            y[3 * e + 1] = y1;
-            y[3 * e + 2] = y2;
-            for (int a = 0; a < 3; ++a) {
-                qp[3 * a] += w[3 * e + a] * y0;
-                qp[3 * a + 1] += w[3 * e + a] * y1;
-                qp[3 * a + 2] += w[3 * e + a] * y2;
-            }
+            y[3 * e] += y0;
+            y[3 * e + 1] += y1;
+            y[3 * e + 2] += y2;
         }
+        double qp[9] = {0.0};
+        for (i64 e = s; e < s + k; ++e)
+            for (int a = 0; a < 3; ++a)
+                for (int b = 0; b < 3; ++b)
+                    qp[3 * a + b] += w[3 * e + a] * y[3 * e + b];
         for (int a = 0; a < 9; ++a)
             q[9 * p + a] = qp[a];
+    }
+}
+
+/* Index of column c among the columns[lo, hi) (ascending) that hold it */
+static inline i64 find_column(const i64 *columns, i64 lo, i64 hi, i64 c)
+{
+    while (hi - lo > 1) {
+        const i64 mid = lo + (hi - lo) / 2;
+        if (columns[mid] <= c)
+            lo = mid;
+        else
+            hi = mid;
+    }
+    return lo;
+}
+
+/* Redundancy block R_m = I − H_m (2×2, symmetrised) per observation m (stats/outliers.py): C_m (2×kc) on
+   columns cols[m] (−1: none), smm[m] = S⁻¹ on them (kc×kc), E_m (2×3), p = point[m] (−1: no point columns):
+   H = C S⁻¹ Cᵀ + [p ≥ 0] (F Q_p Fᵀ − F Bᵀ − B Fᵀ + F Eᵀ), F = E V_p⁻¹, B = Σ_k C[:, k] y[e(p, cols[m][k])],
+   e(p, c) the entry of column c among point p's count[p] entries from start[p] (columns ascending). */
+void observation_redundancy(const i64 *cols, const double *C, const double *smm, const double *E, const i64 *point,
+                            i64 num, i64 kc, const i64 *start, const i64 *count, const i64 *column, const double *y,
+                            const double *q, const double *v_inv, double *out, int threads)
+{
+    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+    for (i64 m = 0; m < num; ++m) {
+        const i64 *cm = cols + m * kc;
+        const double *c0 = C + 2 * kc * m, *c1 = c0 + kc, *s = smm + kc * kc * m, *e = E + 6 * m;
+        double h[4] = {0.0, 0.0, 0.0, 0.0};
+        for (i64 k = 0; k < kc; ++k) {                   /* C S⁻¹ Cᵀ over the own columns */
+            if (cm[k] < 0)
+                continue;
+            double t0 = 0.0, t1 = 0.0;
+            for (i64 l = 0; l < kc; ++l) {
+                t0 += s[k * kc + l] * c0[l];
+                t1 += s[k * kc + l] * c1[l];
+            }
+            h[0] += c0[k] * t0;
+            h[1] += c0[k] * t1;
+            h[2] += c1[k] * t0;
+            h[3] += c1[k] * t1;
+        }
+        const i64 p = point[m];
+        if (p >= 0) {
+            const double *vi = v_inv + 9 * p, *qp = q + 9 * p;
+            double b[6] = {0.0}, f[6], fq[6];
+            for (i64 k = 0; k < kc; ++k) {
+                if (cm[k] < 0)
+                    continue;
+                const double *yk = y + 3 * find_column(column, start[p], start[p] + count[p], cm[k]);
+                for (int i = 0; i < 3; ++i) {
+                    b[i] += c0[k] * yk[i];
+                    b[3 + i] += c1[k] * yk[i];
+                }
+            }
+            for (int a = 0; a < 2; ++a)
+                for (int j = 0; j < 3; ++j)
+                    f[3 * a + j] = e[3 * a] * vi[j] + e[3 * a + 1] * vi[3 + j] + e[3 * a + 2] * vi[6 + j];
+            for (int a = 0; a < 2; ++a)
+                for (int j = 0; j < 3; ++j)
+                    fq[3 * a + j] = f[3 * a] * qp[j] + f[3 * a + 1] * qp[3 + j] + f[3 * a + 2] * qp[6 + j];
+            for (int a = 0; a < 2; ++a)
+                for (int c = 0; c < 2; ++c) {
+                    double v = 0.0;
+                    for (int i = 0; i < 3; ++i)
+                        v += fq[3 * a + i] * f[3 * c + i] - f[3 * a + i] * b[3 * c + i] - b[3 * a + i] * f[3 * c + i]
+                             + f[3 * a + i] * e[3 * c + i];
+                    h[2 * a + c] += v;
+                }
+        }
+        double *o = out + 4 * m;
+        o[0] = 1.0 - h[0];
+        o[1] = o[2] = -0.5 * (h[1] + h[2]);
+        o[3] = 1.0 - h[3];
     }
 }
 

@@ -231,3 +231,21 @@ def test_square_blocks_of_s_inverse_equal_numpy_indexing(outcome):
     np.testing.assert_array_equal(blocks, dense.dense[cols[:, :, None], cols[:, None, :]])
     assert np.all(blocks[:, -1, :] == 0.0) and np.all(blocks[:, :, -1] == 0.0)
     assert dense.square(np.zeros((0, 4), dtype=np.int64)).shape == (0, 4, 4)
+
+
+def test_coupling_rows_sorted_by_column_within_each_point(outcome):
+    """W's rows come point-major; where a point's columns are not ascending they are sorted (the compiled
+    loops look them up by bisection), with the same products."""
+    from types import SimpleNamespace
+
+    from colmap_rig.stats.schur_inverse import PointCoupling
+
+    sol = outcome.solution
+    point, column, w = sol.system.w_rows()
+    flip = np.lexsort((-column, point))                                   # columns descending within a point
+    system = SimpleNamespace(V=sol.system.V, structure=sol.system.structure,
+                             w_rows=lambda: (point[flip], column[flip], w[flip]))
+    shuffled = PointCoupling.of(SimpleNamespace(system=system))
+    plain = SchurInverse(sol).coupling
+    for name in ("point", "column", "w", "start", "count"):
+        np.testing.assert_array_equal(getattr(shuffled, name), getattr(plain, name))

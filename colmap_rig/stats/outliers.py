@@ -44,6 +44,7 @@ from typing import Protocol
 import numpy as np
 from scipy import special   # the normal cdf for χ²₁ p-values; scipy.stats took 1.4 s to import
 
+from colmap_rig.compiled import LIBRARY, pointer, threads_for
 from colmap_rig.problem.problem import Problem
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult
@@ -119,7 +120,7 @@ def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, f
     pe[st.eliminated] = np.arange(st.num_eliminated)
     obs_pe = pe[lin.obs_point]                                      # −1: a held point (no point columns)
     Kc = cols.shape[1]
-    step = max(1, CHUNK_FLOATS // (Kc * Kc + 6 * Kc + 32))
+    step = max(1, CHUNK_FLOATS // (Kc * Kc + 1))                   # S⁻¹ on the own columns per chunk
     for m0 in range(0, M, step):            # a loop over chunks of observations, not over observations
         m = slice(m0, m0 + step)
         out[m] = _observation_blocks(cols[m], C[m], E[m], obs_pe[m], inverse)
@@ -132,26 +133,18 @@ def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, f
 def _observation_blocks(cols, C, E, point, inverse: SchurInverse) -> np.ndarray:
     """R_m (Mc,2,2) of observations with camera columns ``cols`` (Mc,Kc) (−1 none), whitened Jacobians
     ``C`` (Mc,2,Kc), ``E`` (Mc,2,3) and eliminated point ``point`` (Mc,) (−1 held): the module docstring's
-    I − E V⁻¹ Eᵀ − G S⁻¹ Gᵀ, for a held point I − C S⁻¹ Cᵀ."""
-    own = cols >= 0
-    H = np.einsum("mak,mkl,mbl->mab", C, inverse.entries.square(np.where(own, cols, inverse.n)), C, optimize=True)
-    mine = point >= 0
-    singular = np.zeros(point.shape, dtype=bool)
-    if mine.any():
-        c = inverse.coupling
-        p = np.maximum(point, 0)
-        i, k = np.nonzero(own & mine[:, None])
-        Y = np.zeros(cols.shape + (3,))                                         # rows of Y_p on own columns
-        Y[i, k] = inverse.y[inverse.entry_of(p[i], cols[i, k])]
-        B = np.einsum("mak,mki->mai", C, Y)                                     # C_m S⁻¹ W_p (Mc,2,3)
-        EV = np.einsum("mai,mij->maj", E, c.v_inv[p]) * mine[:, None, None]     # E_m V_p⁻¹ (Mc,2,3)
-        EB = np.einsum("mai,mbi->mab", EV, B)
-        H += np.einsum("mai,mij,mbj->mab", EV, inverse.q[p], EV, optimize=True) - EB - np.swapaxes(EB, 1, 2)
-        H += np.einsum("mai,mbi->mab", EV, E)
-        singular = mine & ~c.ok[p]
-    R = np.eye(2) - H
-    R[singular] = np.nan
-    return 0.5 * (R + np.swapaxes(R, 1, 2))
+    I − E V⁻¹ Eᵀ − G S⁻¹ Gᵀ, for a held point I − C S⁻¹ Cᵀ, by one compiled loop over the observations."""
+    smm = inverse.entries.square(np.where(cols >= 0, cols, inverse.n))                # (Mc,Kc,Kc)
+    c = inverse.coupling
+    point = np.ascontiguousarray(point, dtype=np.int64)
+    out = np.empty((len(cols), 2, 2))
+    Mc, Kc = cols.shape
+    LIBRARY.observation_redundancy(pointer(cols, np.int64), pointer(C), pointer(smm), pointer(E), pointer(point, np.int64),
+                                   Mc, Kc, pointer(c.start, np.int64), pointer(c.count, np.int64),
+                                   pointer(c.column, np.int64), pointer(inverse.y), pointer(inverse.q), pointer(c.v_inv),
+                                   pointer(out), threads_for(Mc * (Kc * Kc + 20)))
+    out[(point >= 0) & ~c.ok[np.maximum(point, 0)]] = np.nan
+    return out
 
 
 def _prior_share(lin, inverse: InverseEntries) -> float:
@@ -202,18 +195,21 @@ def point_tests(outcome: Adjusted, *, alpha: float = 0.001, min_redundancy: floa
     v = lin.residual if robust else np.sqrt(observation_weights(outcome))[:, None] * lin.residual   # (M,2)
     finite = np.all(np.isfinite(R), axis=(1, 2))
     Rf = np.where(finite[:, None, None], R, np.eye(2))
-    eigenvalues, eigenvectors = np.linalg.eigh(Rf)
-    eig = eigenvalues[:, 0]
+    a, b, d = Rf[:, 0, 0], Rf[:, 0, 1], Rf[:, 1, 1]
+    half_gap = np.hypot(0.5 * (a - d), b)                  # R's eigenvalues: (a + d)/2 ∓ half_gap
+    eig, high = 0.5 * (a + d) - half_gap, 0.5 * (a + d) + half_gap
     min_eig = np.where(finite, eig, np.nan)
     testable = finite & (eig >= min_redundancy)
-    a, b, d = Rf[:, 0, 0], Rf[:, 0, 1], Rf[:, 1, 1]
     det = np.where(testable, a * d - b * b, 1.0)
     quad = (d * v[:, 0] ** 2 - 2.0 * b * v[:, 0] * v[:, 1] + a * v[:, 1] ** 2) / det   # vᵀR⁻¹v
     quad = np.where(testable, quad, np.nan)
     # rank 1 (a point seen twice: only the component across the epipolar line is redundant): that
     # component's χ²₁ statistic, given as the χ²₂ value of the same p-value so that one threshold holds
-    one_d = finite & ~testable & (eigenvalues[:, 1] >= min_redundancy)
-    across = np.einsum("mi,mi->m", eigenvectors[one_d, :, 1], v[one_d]) ** 2 / eigenvalues[one_d, 1]
+    one_d = finite & ~testable & (high >= min_redundancy)
+    a1, b1, d1, h1 = a[one_d], b[one_d], d[one_d], high[one_d]
+    first = a1 >= d1                 # the eigenvector of ``high``: (h − d, b) or (b, h − a), the longer of the two
+    u0, u1 = np.where(first, h1 - d1, b1), np.where(first, b1, h1 - a1)
+    across = (u0 * v[one_d, 0] + u1 * v[one_d, 1]) ** 2 / ((u0 * u0 + u1 * u1) * h1)
 
     def as_chi2_2(t1: np.ndarray) -> np.ndarray:      # χ²₁ sf = 2Φ(−√t), χ²₂ isf(p) = −2 ln p
         return -2.0 * (np.log(2.0) + special.log_ndtr(-np.sqrt(t1)))

@@ -58,13 +58,16 @@ def _free_v_inverse(inverse: SchurInverse) -> np.ndarray:
     return v_inv * (free[:, :, None] & free[:, None, :])
 
 
-def _y_matrix(inverse: SchurInverse, v_inv: np.ndarray) -> sp.csr_matrix:
-    """Y = W V⁻¹ (n × 3Pe): column 3p + a holds point p's (W_p V_p⁻¹)[:, a] on its columns K_p."""
+def _w_matrix(inverse: SchurInverse) -> sp.csc_matrix:
+    """W (n × 3Pe): column 3p + a holds W_p[:, a] on point p's columns K_p (built in CSC order, not converted)."""
     c = inverse.coupling
-    y = np.einsum("ea,eab->eb", c.w, v_inv[c.point])
-    rows = np.repeat(c.column, 3)
-    cols = (3 * c.point[:, None] + np.arange(3)).ravel()
-    return sp.csr_matrix((y.ravel(), (rows, cols)), shape=(inverse.n, 3 * c.count.size))
+    Ne, Pe = c.point.size, c.count.size
+    first = c.start[c.point]                                                     # (Ne,)
+    position = 3 * first[:, None] + np.arange(3) * c.count[c.point][:, None] + (np.arange(Ne) - first)[:, None]
+    data, rows = np.empty(3 * Ne), np.empty(3 * Ne, dtype=np.int64)
+    data[position], rows[position] = c.w, c.column[:, None]
+    indptr = np.append((3 * c.start[:, None] + np.arange(3) * c.count[:, None]).ravel(), 3 * Ne)
+    return sp.csc_matrix((data, rows, indptr), shape=(inverse.n, 3 * Pe))
 
 
 def _point_index(outcome: Adjusted, points) -> np.ndarray:
@@ -157,9 +160,10 @@ def _covariances(outcome: Adjusted, index: np.ndarray, s0: float, inverse: Schur
         ok = np.flatnonzero(c.ok)
         G[ok] = inner_constraint_basis(sol.state.points[st.eliminated[ok]], d)
         G_flat = G.reshape(3 * Pe, d)
-        Y = _y_matrix(inverse, v_inv)
-        Z = np.asarray(sol.factorization.solve(np.asarray(Y @ G_flat).reshape(n, d))).reshape(n, d)
-        SG = (v_inv @ G) + np.asarray(Y.T @ Z).reshape(Pe, 3, d)                      # (ΣG)_p
+        W = _w_matrix(inverse)                                                        # Y = W V⁻¹
+        VG = v_inv @ G
+        Z = np.asarray(sol.factorization.solve(np.asarray(W @ VG.reshape(3 * Pe, d)).reshape(n, d))).reshape(n, d)
+        SG = VG + v_inv @ np.asarray(W.T @ Z).reshape(Pe, 3, d)                        # (ΣG)_p
         GSG = G_flat.T @ SG.reshape(3 * Pe, d)
         Hs = G[p] @ np.linalg.inv(G_flat.T @ G_flat)                                  # H_p (K',3,d)
         HSG = Hs @ np.swapaxes(SG[p], 1, 2)

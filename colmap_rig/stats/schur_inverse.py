@@ -40,17 +40,20 @@ _COLUMN_BATCH = 256             # right-hand sides per solve on the selected-inv
 
 
 class InverseEntries:
-    """Entries of S⁻¹ (n×n) at (rows, cols): a dense inverse, or solved on S's sparsity pattern."""
+    """Entries of S⁻¹ (n×n) at (rows, cols): a dense inverse, or solved on S's sparsity pattern.
 
-    def __init__(self, S, factorization, dense_inverse_max: int):
-        n = self.n = S.shape[0]
+    ``reduced``: the :class:`~colmap_rig.solve.schur.Reduced` system S (read for its pattern only:
+    the dense S the solver keeps at the solution is rebuilt from its factor when read)."""
+
+    def __init__(self, reduced, factorization, dense_inverse_max: int):
+        n = self.n = factorization.size
         if n <= dense_inverse_max:
             inv = np.zeros((n + 1, n + 1))           # row/column n: the padding slot (0)
             inv[:n, :n] = factorization.solve(np.eye(n))
             self.dense = 0.5 * (inv + inv.T)
             return
         self.dense = None
-        pattern = sp.csc_matrix(S, copy=True)
+        pattern = sp.csc_matrix(reduced.matrix, copy=True)
         pattern.data[:] = 1.0
         pattern = (pattern + pattern.T + sp.identity(n, format="csc")).tocsc()
         pattern.sort_indices()
@@ -111,12 +114,15 @@ class PointCoupling:
     @staticmethod
     def of(solution: SolveResult) -> "PointCoupling":
         system = solution.system
-        point, column, w = system.w_rows()
-        order = np.lexsort((column, point))
+        point, column, w = system.w_rows()                          # point-major
+        key = point * (system.structure.num_columns + 1) + column
+        if np.any(key[1:] <= key[:-1]):                             # columns not ascending within a point
+            order = np.argsort(key, kind="stable")
+            point, column, w = point[order], column[order], w[order]
         count = np.bincount(point, minlength=system.structure.num_eliminated)
         v_inv, ok = symmetric_inverse_3x3(system.V)
-        return PointCoupling(point=point[order], column=column[order], w=np.ascontiguousarray(w[order]),
-                             start=np.cumsum(count) - count, count=count, v_inv=v_inv, ok=ok)
+        return PointCoupling(point=point, column=np.ascontiguousarray(column, dtype=np.int64),
+                             w=np.ascontiguousarray(w), start=np.cumsum(count) - count, count=count, v_inv=v_inv, ok=ok)
 
 
 class SchurInverse:
@@ -136,16 +142,11 @@ class SchurInverse:
     @functools.cached_property
     def entries(self) -> InverseEntries:
         """S⁻¹'s entries (a dense inverse costs 2n³ flops: one solve with n right-hand sides)."""
-        return InverseEntries(self.solution.reduced.matrix, self.solution.factorization, self.dense_inverse_max)
+        return InverseEntries(self.solution.reduced, self.solution.factorization, self.dense_inverse_max)
 
     @functools.cached_property
     def coupling(self) -> PointCoupling:
         return PointCoupling.of(self.solution)
-
-    def entry_of(self, point: np.ndarray, column: np.ndarray) -> np.ndarray:
-        """Entry index (any shape) of (eliminated point, free column) pairs, each of which must be an entry."""
-        c = self.coupling
-        return np.searchsorted(c.point * (self.n + 1) + c.column, np.asarray(point) * (self.n + 1) + column)
 
     @property
     def y(self) -> np.ndarray:
