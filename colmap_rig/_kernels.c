@@ -561,25 +561,37 @@ static inline i64 find_column(const i64 *columns, i64 lo, i64 hi, i64 c)
 }
 
 /* Redundancy block R_m = I − H_m (2×2, symmetrised) per observation m (stats/outliers.py): C_m (2×kc) on
-   columns cols[m] (−1: none), smm[m] = S⁻¹ on them (kc×kc), E_m (2×3), p = point[m] (−1: no point columns):
+   columns cols[m] (−1: none), S⁻¹ on them read in the dense inverse (n1×n1) or, when smm is not NULL, in
+   smm[m] (kc×kc), E_m (2×3), p = point[m] (−1: no point columns):
    H = C S⁻¹ Cᵀ + [p ≥ 0] (F Q_p Fᵀ − F Bᵀ − B Fᵀ + F Eᵀ), F = E V_p⁻¹, B = Σ_k C[:, k] y[e(p, cols[m][k])],
    e(p, c) the entry of column c among point p's count[p] entries from start[p] (columns ascending). */
-void observation_redundancy(const i64 *cols, const double *C, const double *smm, const double *E, const i64 *point,
-                            i64 num, i64 kc, const i64 *start, const i64 *count, const i64 *column, const double *y,
-                            const double *q, const double *v_inv, double *out, int threads)
+void observation_redundancy(const i64 *cols, const double *C, const double *inverse, i64 n1, const double *smm,
+                            const double *E, const i64 *point, i64 num, i64 kc, const i64 *start, const i64 *count,
+                            const i64 *column, const double *y, const double *q, const double *v_inv, double *out,
+                            int threads)
 {
     #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
     for (i64 m = 0; m < num; ++m) {
         const i64 *cm = cols + m * kc;
-        const double *c0 = C + 2 * kc * m, *c1 = c0 + kc, *s = smm + kc * kc * m, *e = E + 6 * m;
+        const double *c0 = C + 2 * kc * m, *c1 = c0 + kc, *e = E + 6 * m;
         double h[4] = {0.0, 0.0, 0.0, 0.0};
         for (i64 k = 0; k < kc; ++k) {                   /* C S⁻¹ Cᵀ over the own columns */
             if (cm[k] < 0)
                 continue;
             double t0 = 0.0, t1 = 0.0;
-            for (i64 l = 0; l < kc; ++l) {
-                t0 += s[k * kc + l] * c0[l];
-                t1 += s[k * kc + l] * c1[l];
+            if (smm) {
+                const double *row = smm + kc * (kc * m + k);
+                for (i64 l = 0; l < kc; ++l) {
+                    t0 += row[l] * c0[l];
+                    t1 += row[l] * c1[l];
+                }
+            } else {
+                const double *row = inverse + cm[k] * n1;
+                for (i64 l = 0; l < kc; ++l)
+                    if (cm[l] >= 0) {
+                        t0 += row[cm[l]] * c0[l];
+                        t1 += row[cm[l]] * c1[l];
+                    }
             }
             h[0] += c0[k] * t0;
             h[1] += c0[k] * t1;

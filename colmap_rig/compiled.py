@@ -54,7 +54,7 @@ _SIGNATURES = {
     "min_cosine": "pppqpi",
     "gather_square": "pqpqqpi",
     "coupling_inverse": "pqppqppppi",
-    "observation_redundancy": "pppppqqpppppppi",
+    "observation_redundancy": "pppqpppqqpppppppi",
     "trace_scene": "pppqqpqqpippppqppppi",
     "shade_pixels": "pppq" + "p" * 19 + "i",
     "minimum_degree": "pppqpp",

@@ -81,6 +81,19 @@ def test_factor_equals_dense_cholesky_and_solves(seed, grid):
     np.testing.assert_allclose(f.inverse_form(B), B.T @ lu.solve(B), rtol=1e-10, atol=1e-12)
 
 
+def test_inverse_of_dense_and_sparse_factors():
+    """Factorization.inverse: potri on a dense factor (also one sharing S's memory), a solve on a sparse one;
+    each exactly symmetric and equal to numpy's inverse."""
+    S = random_block_spd(3, num_blocks=12)
+    reference = np.linalg.inv(S.toarray())
+    shared = np.ascontiguousarray(S.toarray())
+    for f in (linear.factorize(S.toarray()), linear.factorize(shared, share=True), linear.factorize(S)):
+        inverse = f.inverse()
+        np.testing.assert_array_equal(inverse, inverse.T)
+        np.testing.assert_allclose(inverse, reference, rtol=0, atol=1e-10 * np.abs(reference).max())
+    assert linear.factorize(np.zeros((0, 0))).inverse().shape == (0, 0)
+
+
 def test_analysis_is_reused_while_the_pattern_stays():
     S = random_block_spd(2)
     analysis = linear.SparseAnalysis()

@@ -88,6 +88,19 @@ class Factorization:
         Z = self.half_solve(A)
         return Z.T @ Z
 
+    def inverse(self) -> np.ndarray:
+        """S⁻¹ (n × n), exactly symmetric: from a dense factor by LAPACK's potri (⅔n³ flops against 2n³
+        for a solve with the identity; 8 against 16 ms at n = 497), else solved for with the identity."""
+        if self.kind is LinearSolver.DENSE and self.size:
+            U, lower = self.factor
+            X, info = scipy.linalg.lapack.dpotri(U, lower=lower)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"potri failed ({info=})")
+            mirror_upper(X.T if lower else X)          # potri fills one triangle; the other is U's memory's
+            return X
+        X = self.solve(np.eye(self.size))
+        return 0.5 * (X + X.T)
+
 
 def choose_solver(num_columns: int, dense_max_unknowns: int) -> LinearSolver:
     """Dense Cholesky up to ``dense_max_unknowns`` reduced unknowns, sparse above."""

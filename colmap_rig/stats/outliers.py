@@ -133,16 +133,19 @@ def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, f
 def _observation_blocks(cols, C, E, point, inverse: SchurInverse) -> np.ndarray:
     """R_m (Mc,2,2) of observations with camera columns ``cols`` (Mc,Kc) (−1 none), whitened Jacobians
     ``C`` (Mc,2,Kc), ``E`` (Mc,2,3) and eliminated point ``point`` (Mc,) (−1 held): the module docstring's
-    I − E V⁻¹ Eᵀ − G S⁻¹ Gᵀ, for a held point I − C S⁻¹ Cᵀ, by one compiled loop over the observations."""
-    smm = inverse.entries.square(np.where(cols >= 0, cols, inverse.n))                # (Mc,Kc,Kc)
-    c = inverse.coupling
+    I − E V⁻¹ Eᵀ − G S⁻¹ Gᵀ, for a held point I − C S⁻¹ Cᵀ, by one compiled loop over the observations
+    (S⁻¹ on their own columns read in the dense inverse, or gathered on S's pattern first)."""
+    entries, c = inverse.entries, inverse.coupling
+    dense = entries.dense
+    smm = None if dense is not None else entries.square(np.where(cols >= 0, cols, inverse.n))   # (Mc,Kc,Kc)
     point = np.ascontiguousarray(point, dtype=np.int64)
     out = np.empty((len(cols), 2, 2))
     Mc, Kc = cols.shape
-    LIBRARY.observation_redundancy(pointer(cols, np.int64), pointer(C), pointer(smm), pointer(E), pointer(point, np.int64),
-                                   Mc, Kc, pointer(c.start, np.int64), pointer(c.count, np.int64),
-                                   pointer(c.column, np.int64), pointer(inverse.y), pointer(inverse.q), pointer(c.v_inv),
-                                   pointer(out), threads_for(Mc * (Kc * Kc + 20)))
+    LIBRARY.observation_redundancy(
+        pointer(cols, np.int64), pointer(C), None if dense is None else pointer(dense), inverse.n + 1,
+        None if smm is None else pointer(smm), pointer(E), pointer(point, np.int64), Mc, Kc,
+        pointer(c.start, np.int64), pointer(c.count, np.int64), pointer(c.column, np.int64), pointer(inverse.y),
+        pointer(inverse.q), pointer(c.v_inv), pointer(out), threads_for(Mc * (Kc * Kc + 20)))
     out[(point >= 0) & ~c.ok[np.maximum(point, 0)]] = np.nan
     return out
 

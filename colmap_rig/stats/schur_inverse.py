@@ -48,9 +48,8 @@ class InverseEntries:
     def __init__(self, reduced, factorization, dense_inverse_max: int):
         n = self.n = factorization.size
         if n <= dense_inverse_max:
-            inv = np.zeros((n + 1, n + 1))           # row/column n: the padding slot (0)
-            inv[:n, :n] = factorization.solve(np.eye(n))
-            self.dense = 0.5 * (inv + inv.T)
+            self.dense = np.zeros((n + 1, n + 1))    # row/column n: the padding slot (0)
+            self.dense[:n, :n] = factorization.inverse()
             return
         self.dense = None
         pattern = sp.csc_matrix(reduced.matrix, copy=True)
@@ -141,7 +140,7 @@ class SchurInverse:
 
     @functools.cached_property
     def entries(self) -> InverseEntries:
-        """S⁻¹'s entries (a dense inverse costs 2n³ flops: one solve with n right-hand sides)."""
+        """S⁻¹'s entries (a dense inverse costs ⅔n³ flops from a dense factor, 2n³ solved for)."""
         return InverseEntries(self.solution.reduced, self.solution.factorization, self.dense_inverse_max)
 
     @functools.cached_property
