@@ -222,7 +222,8 @@ def test_degenerate_point_and_singular_system_are_nan(outcome):
     sol = outcome.solution
     V = sol.system.V.copy()
     V[5] = np.diag([1.0, 1.0, 0.0])
-    system = SimpleNamespace(V=V, structure=sol.system.structure, w_rows=sol.system.w_rows)
+    system = SimpleNamespace(V=V, structure=sol.system.structure, w_rows=sol.system.w_rows,
+                             w_point_major=sol.system.w_point_major)
     fake = SimpleNamespace(problem=outcome.problem, report=outcome.report, scene=outcome.scene,
                            solution=SimpleNamespace(system=system, linearization=sol.linearization, state=sol.state,
                                                     reduced=sol.reduced, factorization=sol.factorization))

@@ -17,8 +17,9 @@ where G_m is non-zero on the columns K_p touched by point p's observations. Expa
 G_m S⁻¹ G_mᵀ = C_m S⁻¹ C_mᵀ − B_m F_mᵀ − F_m B_mᵀ + F_m Q_p F_mᵀ with F_m = E_m V_p⁻¹, B_m = C_m Y_p,
 Y_p = S⁻¹[K_p, K_p] W_p and Q_p = W_pᵀ S⁻¹ W_p: Y_p and Q_p once per point (3|K_p|² flops, shared
 with the point covariances: ``stats.schur_inverse``), per observation only its own columns — not
-2|K_p|² per observation (a point seen 35 times has |K_p| ≈ 230). Observations are processed in
-chunks, each with its gathered S⁻¹ on its own columns.
+2|K_p|² per observation (a point seen 35 times has |K_p| ≈ 230): one compiled loop over the
+observations, S⁻¹ on an observation's own columns read in the dense inverse (on S's pattern: gathered
+first, in chunks of observations).
 
 Σ tr R_m + (prior rows' share Q − tr(S⁻¹ J_qᵀJ_q)) = ℓ − rank N = the redundancy r = ℓ − p + d
 with the gauge held (DESIGN.md "Counting").

@@ -28,10 +28,10 @@ import logging
 from typing import Protocol
 
 import numpy as np
-import scipy.sparse as sp
 
 from colmap_rig.problem.problem import Problem
 from colmap_rig.scene.types import Scene
+from colmap_rig.solve.kernels import w_times, w_transpose_times
 from colmap_rig.solve.lm import SolveResult
 from colmap_rig.stats.covariance import inner_constraint_basis, report_sigma0
 from colmap_rig.stats.schur_inverse import DENSE_INVERSE_MAX, SchurInverse
@@ -56,18 +56,6 @@ def _free_v_inverse(inverse: SchurInverse) -> np.ndarray:
         return v_inv
     free = ~np.asarray(held, dtype=bool)[inverse.solution.system.structure.eliminated]          # (Pe,3)
     return v_inv * (free[:, :, None] & free[:, None, :])
-
-
-def _w_matrix(inverse: SchurInverse) -> sp.csc_matrix:
-    """W (n × 3Pe): column 3p + a holds W_p[:, a] on point p's columns K_p (built in CSC order, not converted)."""
-    c = inverse.coupling
-    Ne, Pe = c.point.size, c.count.size
-    first = c.start[c.point]                                                     # (Ne,)
-    position = 3 * first[:, None] + np.arange(3) * c.count[c.point][:, None] + (np.arange(Ne) - first)[:, None]
-    data, rows = np.empty(3 * Ne), np.empty(3 * Ne, dtype=np.int64)
-    data[position], rows[position] = c.w, c.column[:, None]
-    indptr = np.append((3 * c.start[:, None] + np.arange(3) * c.count[:, None]).ravel(), 3 * Ne)
-    return sp.csc_matrix((data, rows, indptr), shape=(inverse.n, 3 * Pe))
 
 
 def _point_index(outcome: Adjusted, points) -> np.ndarray:
@@ -160,10 +148,12 @@ def _covariances(outcome: Adjusted, index: np.ndarray, s0: float, inverse: Schur
         ok = np.flatnonzero(c.ok)
         G[ok] = inner_constraint_basis(sol.state.points[st.eliminated[ok]], d)
         G_flat = G.reshape(3 * Pe, d)
-        W = _w_matrix(inverse)                                                        # Y = W V⁻¹
+        system = sol.system                                                           # Y = W V⁻¹
         VG = v_inv @ G
-        Z = np.asarray(sol.factorization.solve(np.asarray(W @ VG.reshape(3 * Pe, d)).reshape(n, d))).reshape(n, d)
-        SG = VG + v_inv @ np.asarray(W.T @ Z).reshape(Pe, 3, d)                        # (ΣG)_p
+        YG = np.stack([w_times(system.w_point_major, st.entries, VG[:, :, j], n) for j in range(d)], axis=1)
+        Z = np.asarray(sol.factorization.solve(YG)).reshape(n, d)
+        WZ = np.stack([w_transpose_times(system.w_point_major, st.entries, Z[:, j]) for j in range(d)], axis=2)
+        SG = VG + v_inv @ WZ                                                          # (ΣG)_p (Pe,3,d)
         GSG = G_flat.T @ SG.reshape(3 * Pe, d)
         Hs = G[p] @ np.linalg.inv(G_flat.T @ G_flat)                                  # H_p (K',3,d)
         HSG = Hs @ np.swapaxes(SG[p], 1, 2)
