@@ -74,18 +74,20 @@ def observation_weights(outcome: Adjusted) -> np.ndarray:
     return loss.cost_and_weights(outcome.solution.linearization.residual)[1]
 
 
-def _camera_stack(lin) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-side columns (M, Kc) (−1 none) and Jacobians (M, 2, Kc) of every observation, all block types."""
-    cols, jacs = [], []
-    for block in lin.camera_blocks:
-        ob = np.asarray(block.obs_block, dtype=np.int64)
-        c = np.where((ob >= 0)[:, None], np.asarray(block.column, dtype=np.int64)[np.maximum(ob, 0)], -1)
-        cols.append(c)
-        jacs.append(np.where((c >= 0)[:, None, :], block.jacobian, 0.0))
+def _camera_stack(lin, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-side columns (M, Kc) (−1 none) and Jacobians (M, 2, Kc) times ``scale`` (M,) of every
+    observation, all block types (the Jacobians of held columns are left as they are: unused)."""
     M = lin.residual.shape[0]
-    if not cols:
-        return np.zeros((M, 0), np.int64), np.zeros((M, 2, 0))
-    return np.concatenate(cols, axis=1), np.concatenate(jacs, axis=2)
+    widths = [np.asarray(block.column).shape[1] for block in lin.camera_blocks]
+    cols, jacs = np.empty((M, sum(widths)), np.int64), np.empty((M, 2, sum(widths)))
+    k0 = 0
+    for block, k in zip(lin.camera_blocks, widths):
+        ob = np.asarray(block.obs_block, dtype=np.int64)
+        column = np.asarray(block.column, dtype=np.int64)
+        cols[:, k0:k0 + k] = np.where((ob >= 0)[:, None], column[np.maximum(ob, 0)], -1)
+        np.multiply(scale[:, None, None], block.jacobian, out=jacs[:, :, k0:k0 + k])
+        k0 += k
+    return cols, jacs
 
 
 def redundancy_blocks(outcome: Adjusted, *, dense_inverse_max: int = DENSE_INVERSE_MAX,
@@ -114,8 +116,7 @@ def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, f
         return out, float("nan")
     st = sol.system.structure
     sw = np.sqrt(observation_weights(outcome))
-    cols, C = _camera_stack(lin)                                    # (M,Kc), (M,2,Kc)
-    C = sw[:, None, None] * C
+    cols, C = _camera_stack(lin, sw)                                # (M,Kc), (M,2,Kc)
     E = sw[:, None, None] * np.asarray(lin.point_jacobian, dtype=np.float64)    # (M,2,3)
     pe = np.full(st.num_points, -1, dtype=np.int64)
     pe[st.eliminated] = np.arange(st.num_eliminated)
