@@ -170,7 +170,6 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
     given = scene
     kept = np.arange(len(scene.obs_image))     # rows of ``given`` still in the adjustment
     tested_out = np.zeros(0, dtype=np.int64)   # rows of ``given`` removed by the tests
-    inverse = None                             # S⁻¹ products of the solution tested last
 
     def adjust_kept(start):
         return converge(
@@ -181,8 +180,9 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
             start=start)
 
     def rejection_rounds(outcome, first: int):
-        """χ² rounds, then the rays inconsistent with their re-triangulated points, until neither removes any."""
-        nonlocal kept, tested_out, touched, removed, dropped, inverse
+        """χ² rounds, then the rays inconsistent with their re-triangulated points, until neither removes any;
+        the outcome, the next round and, when the last round removed nothing, the S⁻¹ products it was tested with."""
+        nonlocal kept, tested_out, touched, removed, dropped
         for round_ in range(first, first + stats.max_rejection_rounds):
             scene = outcome.input_scene
             inverse = SchurInverse(outcome.solution)
@@ -200,7 +200,7 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
                 rows, reasons = inconsistent_rays(outcome, np.unique(touched), stats.alpha)
                 touched = np.zeros(0, dtype=np.int64)
                 if rows.size == 0:
-                    break
+                    return outcome, round_ + 1, inverse
                 dropped += [{"round": round_ + 1, "image_name": scene.image_name[int(scene.obs_image[r])],
                              "point_id": int(scene.point_id[int(scene.obs_point[r])]), "reason": why}
                             for r, why in zip(rows, reasons)]
@@ -209,13 +209,15 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
             rows = input_rows(outcome, len(kept))[rows]       # rows of the scene converge was given
             tested_out = np.concatenate([tested_out, kept[rows]])
             kept = np.delete(kept, rows)
+            inverse = None                   # not held through the adjustment
             outcome = adjust_kept(outcome.solution.state)
-        return outcome, round_ + 1
+        return outcome, round_ + 1, None
 
     outcome = adjust_kept(None)
     _log_warnings(outcome.grouped.report)
+    inverse = None                       # S⁻¹ and W_pᵀS⁻¹W_p at the solution, for the tests and covariances
     if stats.reject_outliers is not None:
-        outcome, rounds = rejection_rounds(outcome, 0)
+        outcome, rounds, inverse = rejection_rounds(outcome, 0)
         if tested_out.size:    # false alarms: removed by a test, plausible at the solution without them
             back, start = false_alarms(outcome, build_scene_problem(given, options, source=source,
                                                                     parsed_rig_config=parsed_rig_config).problem,
@@ -225,13 +227,14 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
                 kept = np.union1d(kept, back)
                 readmitted = [{"input_row": int(r), "image_name": given.image_name[int(given.obs_image[r])],
                                "point_id": int(given.point_id[int(given.obs_point[r])])} for r in back]
-                outcome, _ = rejection_rounds(adjust_kept(start), rounds)
+                inverse = None
+                outcome, _, inverse = rejection_rounds(adjust_kept(start), rounds)
                 outcome.report["outliers_readmitted"] = readmitted
     if stats.variance_components:
+        inverse = None
         outcome = _with_variance_components(outcome, options, source=source, parsed_rig_config=parsed_rig_config,
                                             progress=progress)
-    if inverse is None or inverse.solution is not outcome.solution:
-        inverse = SchurInverse(outcome.solution)   # S⁻¹ and W_pᵀS⁻¹W_p, computed once for the tests and covariances
+    inverse = SchurInverse(outcome.solution) if inverse is None else inverse
     if stats.outlier_tests or stats.reject_outliers is not None:
         with stage("outlier tests (redundancy numbers)"):
             outcome.report["outliers"], tests = outlier_report_and_tests(outcome, alpha=stats.alpha,

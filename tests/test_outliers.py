@@ -249,3 +249,24 @@ def test_coupling_rows_sorted_by_column_within_each_point(outcome):
     plain = SchurInverse(sol).coupling
     for name in ("point", "column", "w", "start", "count"):
         np.testing.assert_array_equal(getattr(shuffled, name), getattr(plain, name))
+
+
+def test_rejection_rounds_report_the_tests_of_the_final_solution(maltese):
+    """With --reject-outliers the report's tests reuse the S⁻¹ products of the last round when it removed
+    nothing: they equal the tests computed afresh at the final solution, and the blunder is gone."""
+    import dataclasses
+
+    from colmap_rig.config import StatisticsOptions
+
+    scene = maltese.observed
+    xy = scene.obs_xy.copy()
+    m0 = int(np.flatnonzero(np.bincount(scene.obs_point)[scene.obs_point] >= 5)[0])
+    xy[m0] += np.array([12.0, -16.0])
+    options = dataclasses.replace(OPTIONS, statistics=StatisticsOptions(outlier_tests=True, reject_outliers=13.8))
+    out = refine_scene(scene.with_changes(obs_xy=xy), options)
+    removed = out.report["outliers"]["removed"]
+    blunder = (scene.image_name[scene.obs_image[m0]], int(scene.point_id[scene.obs_point[m0]]))
+    assert blunder in [(r["image_name"], r["point_id"]) for r in removed]
+    fresh = ol.point_tests(out)
+    for key in ("redundancy", "statistic", "p_value"):
+        np.testing.assert_array_equal(out.observation_tests[key], fresh[key])
