@@ -53,6 +53,8 @@ _SIGNATURES = {
     "gram_blocks": "pqpqppqppi",
     "min_cosine": "pppqpi",
     "gather_square": "pqpqqpi",
+    "coupling_inverse": "pqppqppppi",
+    "observation_redundancy": "pppqpppqqpppppppi",
     "trace_scene": "pppqqpqqpippppqppppi",
     "shade_pixels": "pppq" + "p" * 19 + "i",
     "minimum_degree": "pppqpp",

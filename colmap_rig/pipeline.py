@@ -42,6 +42,7 @@ from colmap_rig.stats.intrinsics import intrinsics_report
 from colmap_rig.stats.network import network_report
 from colmap_rig.stats.outliers import outlier_report_and_tests, outlier_table, point_tests, rejected_observations
 from colmap_rig.stats.points import point_precision_report
+from colmap_rig.stats.schur_inverse import SchurInverse
 
 log = logging.getLogger(__name__)
 
@@ -180,11 +181,13 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
             start=start)
 
     def rejection_rounds(outcome, first: int):
-        """χ² rounds, then the rays inconsistent with their re-triangulated points, until neither removes any."""
+        """χ² rounds, then the rays inconsistent with their re-triangulated points, until neither removes any;
+        the outcome, the next round and, when the last round removed nothing, the S⁻¹ products it was tested with."""
         nonlocal kept, tested_out, touched, removed, dropped
         for round_ in range(first, first + stats.max_rejection_rounds):
             scene = outcome.input_scene
-            tests = point_tests(outcome, alpha=stats.alpha)
+            inverse = SchurInverse(outcome.solution)
+            tests = point_tests(outcome, alpha=stats.alpha, inverse=inverse)
             rows = rejected_observations(outcome, tests, stats.reject_outliers)
             rows = rows[rows < len(scene.obs_image)]   # the input's image points; marks (added after them) stay
             if rows.size:
@@ -198,7 +201,7 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
                 rows, reasons = inconsistent_rays(outcome, distinct(touched), stats.alpha)
                 touched = np.zeros(0, dtype=np.int64)
                 if rows.size == 0:
-                    break
+                    return outcome, round_ + 1, inverse
                 dropped += [{"round": round_ + 1, "image_name": scene.image_name[int(scene.obs_image[r])],
                              "point_id": int(scene.point_id[int(scene.obs_point[r])]), "reason": why}
                             for r, why in zip(rows, reasons)]
@@ -207,13 +210,15 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
             rows = input_rows(outcome, len(kept))[rows]       # rows of the scene converge was given
             tested_out = np.concatenate([tested_out, kept[rows]])
             kept = np.delete(kept, rows)
+            inverse = None                   # not held through the adjustment
             outcome = adjust_kept(outcome.solution.state)
-        return outcome, round_ + 1
+        return outcome, round_ + 1, None
 
     outcome = adjust_kept(None)
     _log_warnings(outcome.grouped.report)
+    inverse = None                       # S⁻¹ and W_pᵀS⁻¹W_p at the solution, for the tests and covariances
     if stats.reject_outliers is not None:
-        outcome, rounds = rejection_rounds(outcome, 0)
+        outcome, rounds, inverse = rejection_rounds(outcome, 0)
         if tested_out.size:    # false alarms: removed by a test, plausible at the solution without them
             back, start = false_alarms(outcome, build_scene_problem(given, options, source=source,
                                                                     parsed_rig_config=parsed_rig_config).problem,
@@ -223,22 +228,26 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
                 kept = distinct(np.concatenate([kept, back]))
                 readmitted = [{"input_row": int(r), "image_name": given.image_name[int(given.obs_image[r])],
                                "point_id": int(given.point_id[int(given.obs_point[r])])} for r in back]
-                outcome, _ = rejection_rounds(adjust_kept(start), rounds)
+                inverse = None
+                outcome, _, inverse = rejection_rounds(adjust_kept(start), rounds)
                 outcome.report["outliers_readmitted"] = readmitted
     if stats.variance_components:
+        inverse = None
         outcome = _with_variance_components(outcome, options, source=source, parsed_rig_config=parsed_rig_config,
                                             progress=progress)
+    inverse = SchurInverse(outcome.solution) if inverse is None else inverse
     if stats.outlier_tests or stats.reject_outliers is not None:
         with stage("outlier tests (redundancy numbers)"):
             outcome.report["outliers"], tests = outlier_report_and_tests(outcome, alpha=stats.alpha,
-                                                                         threshold=stats.reject_outliers)
+                                                                         threshold=stats.reject_outliers,
+                                                                         inverse=inverse)
         outcome.report["outliers"]["removed"] = removed
         outcome.report["outliers"]["removed_after_tests"] = dropped
         outcome.report["outliers"]["readmitted"] = outcome.report.pop("outliers_readmitted", [])
         outcome = dataclasses.replace(outcome, observation_tests=tests)
     if stats.point_covariances:
         with stage("point covariances"):
-            outcome.report["points"], _ = point_precision_report(outcome)
+            outcome.report["points"], _ = point_precision_report(outcome, inverse=inverse)
     return outcome
 
 

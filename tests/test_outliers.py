@@ -18,6 +18,7 @@ from colmap_rig.simulate.generic import generic_block
 from colmap_rig.simulate.maltese import maltese_block
 from colmap_rig.solve.loss import RobustLoss
 from colmap_rig.stats import outliers as ol
+from colmap_rig.stats.schur_inverse import SchurInverse
 
 TIGHT = SolverOptions(function_tolerance=1e-15, gradient_tolerance=1e-13, parameter_tolerance=1e-13)
 NOISE_PX = 0.5
@@ -184,34 +185,45 @@ def test_bad_alpha(outcome):
         ol.point_tests(outcome, alpha=1.5)
 
 
-def test_s_inverse_is_computed_once_per_factorisation(outcome):
-    """The outlier tests and the point covariances share one S⁻¹; it goes with its factorisation."""
-    import gc
+def test_one_schur_inverse_serves_the_tests_and_the_point_covariances(outcome):
+    """S⁻¹ and W_pᵀS⁻¹W_p are computed once for both statistics and give what each computes alone."""
+    from colmap_rig.stats import points as pc
 
-    from colmap_rig.solve.linear import Factorization
+    shared = SchurInverse(outcome.solution)
+    R = ol.redundancy_blocks(outcome, inverse=shared)
+    entries, q = shared.entries, shared.q
+    _, cov = pc.point_covariances(outcome, inverse=shared)
+    assert shared.entries is entries and shared.q is q                    # not computed again
+    np.testing.assert_array_equal(R, ol.redundancy_blocks(outcome))
+    np.testing.assert_array_equal(cov, pc.point_covariances(outcome)[1])
+    tests = ol.outlier_report_and_tests(outcome, inverse=shared)[1]
+    np.testing.assert_array_equal(tests["redundancy"], R)
 
+
+def test_coupling_products_equal_numpy(outcome):
+    """Y_p = S⁻¹[K_p, K_p] W_p and Q_p = W_pᵀ Y_p of the compiled loop (dense S⁻¹) equal numpy's per point,
+    and the chunked products on S's pattern equal them."""
     sol = outcome.solution
-    first = ol.inverse_entries(sol.reduced.matrix, sol.factorization, ol.DENSE_INVERSE_MAX)
-    assert ol.inverse_entries(sol.reduced.matrix, sol.factorization, ol.DENSE_INVERSE_MAX) is first
-    sparse = ol.inverse_entries(sol.reduced.matrix, sol.factorization, 0)       # the pattern path
-    assert sparse is not first
+    dense, sparse = SchurInverse(sol), SchurInverse(sol, dense_inverse_max=0)
+    assert dense.entries.dense is not None and sparse.entries.dense is None
+    inv = np.linalg.inv(np.asarray(sol.reduced.matrix))
+    c = dense.coupling
+    for p in range(c.count.size):           # the reference, point by point
+        e = slice(c.start[p], c.start[p] + c.count[p])
+        Y = inv[np.ix_(c.column[e], c.column[e])] @ c.w[e]
+        np.testing.assert_allclose(dense.y[e], Y, rtol=1e-9, atol=1e-9 * np.abs(Y).max())
+        np.testing.assert_allclose(dense.q[p], c.w[e].T @ Y, rtol=1e-9, atol=1e-9 * np.abs(dense.q[p]).max())
+    np.testing.assert_allclose(sparse.y, dense.y, rtol=1e-9, atol=1e-9 * np.abs(dense.y).max())
+    np.testing.assert_allclose(sparse.q, dense.q, rtol=1e-9, atol=1e-9 * np.abs(dense.q).max())
     rows, cols = np.triu_indices(sol.reduced.matrix.shape[0])
     keep = np.asarray(sol.reduced.matrix)[rows, cols] != 0
-    np.testing.assert_allclose(sparse.gather(rows[keep], cols[keep]), first.gather(rows[keep], cols[keep]),
-                               rtol=1e-9, atol=1e-12)
-    copy = Factorization(sol.factorization.kind, sol.factorization.size, sol.factorization.factor)
-    ol.inverse_entries(sol.reduced.matrix, copy, ol.DENSE_INVERSE_MAX)
-    key = (id(copy), ol.DENSE_INVERSE_MAX)
-    assert key in ol._INVERSES
-    del copy
-    gc.collect()
-    assert key not in ol._INVERSES
+    np.testing.assert_allclose(sparse.entries.gather(rows[keep], cols[keep]),
+                               dense.entries.gather(rows[keep], cols[keep]), rtol=1e-9, atol=1e-12)
 
 
 def test_square_blocks_of_s_inverse_equal_numpy_indexing(outcome):
     """The compiled gather of S⁻¹[K, K] blocks (dense inverse) equals numpy's indexing, padding index n → 0."""
-    sol = outcome.solution
-    dense = ol.inverse_entries(sol.reduced.matrix, sol.factorization, ol.DENSE_INVERSE_MAX)
+    dense = SchurInverse(outcome.solution).entries
     n = dense.n
     cols = np.random.default_rng(3).integers(0, n + 1, (40, 9))
     cols[:, -1] = n
@@ -219,3 +231,42 @@ def test_square_blocks_of_s_inverse_equal_numpy_indexing(outcome):
     np.testing.assert_array_equal(blocks, dense.dense[cols[:, :, None], cols[:, None, :]])
     assert np.all(blocks[:, -1, :] == 0.0) and np.all(blocks[:, :, -1] == 0.0)
     assert dense.square(np.zeros((0, 4), dtype=np.int64)).shape == (0, 4, 4)
+
+
+def test_coupling_rows_sorted_by_column_within_each_point(outcome):
+    """W's rows come point-major; where a point's columns are not ascending they are sorted (the compiled
+    loops look them up by bisection), with the same products."""
+    from types import SimpleNamespace
+
+    from colmap_rig.stats.schur_inverse import PointCoupling
+
+    sol = outcome.solution
+    point, column, w = sol.system.w_rows()
+    flip = np.lexsort((-column, point))                                   # columns descending within a point
+    system = SimpleNamespace(V=sol.system.V, structure=sol.system.structure,
+                             w_rows=lambda: (point[flip], column[flip], w[flip]))
+    shuffled = PointCoupling.of(SimpleNamespace(system=system))
+    plain = SchurInverse(sol).coupling
+    for name in ("point", "column", "w", "start", "count"):
+        np.testing.assert_array_equal(getattr(shuffled, name), getattr(plain, name))
+
+
+def test_rejection_rounds_report_the_tests_of_the_final_solution(maltese):
+    """With --reject-outliers the report's tests reuse the S⁻¹ products of the last round when it removed
+    nothing: they equal the tests computed afresh at the final solution, and the blunder is gone."""
+    import dataclasses
+
+    from colmap_rig.config import StatisticsOptions
+
+    scene = maltese.observed
+    xy = scene.obs_xy.copy()
+    m0 = int(np.flatnonzero(np.bincount(scene.obs_point)[scene.obs_point] >= 5)[0])
+    xy[m0] += np.array([12.0, -16.0])
+    options = dataclasses.replace(OPTIONS, statistics=StatisticsOptions(outlier_tests=True, reject_outliers=13.8))
+    out = refine_scene(scene.with_changes(obs_xy=xy), options)
+    removed = out.report["outliers"]["removed"]
+    blunder = (scene.image_name[scene.obs_image[m0]], int(scene.point_id[scene.obs_point[m0]]))
+    assert blunder in [(r["image_name"], r["point_id"]) for r in removed]
+    fresh = ol.point_tests(out)
+    for key in ("redundancy", "statistic", "p_value"):
+        np.testing.assert_array_equal(out.observation_tests[key], fresh[key])
