@@ -11,6 +11,7 @@
 #include <stdint.h>
 #include <math.h>
 #include <stdlib.h>
+#include <omp.h>
 
 typedef int64_t i64;
 
@@ -148,25 +149,29 @@ void fill_targets(const i64 *point_major_instance, const i64 *point_ptr, const i
 }
 
 void coupling_blocks(const double *v_inv, const double *w_point_major, const i64 *point_major_offset,
-                     const i64 *point_major_instance, const i64 *entry_point, const i64 *entry_position,
-                     const i64 *instance_entry_ptr, const i64 *point_ptr, const i64 *instance_k, i64 num_instances,
+                     const i64 *point_major_instance, const i64 *point_ptr, i64 num_points, const i64 *instance_k,
                      const i64 *target_ptr, const i64 *target_col, const i64 *target_offset, i64 max_k,
                      double *out, int threads)
 {
-    /* instances dealt round-robin; a target block is written by its row instance's thread only.
+    /* Instances (rows) dealt round-robin: a target block is written by its row's thread only, and
+       each thread walks the points in order, taking the entries of its own rows, so that every
+       point's W blocks are read once per thread (not once per entry) and every target block sums
+       its points in ascending order, whatever the number of threads.
        Blocks are stored column by column (o[j·ka + i]) and y = W_e V_p⁻¹ transposed (y[b·ka + i]), so
        that the innermost loop runs along contiguous memory in both: it vectorises, and each entry
        is summed in the same order as element by element. */
     #pragma omp parallel num_threads(threads) if (threads > 1)
     {
+        const i64 thread = omp_get_thread_num(), team = omp_get_num_threads();
         double *restrict y = malloc(sizeof(double) * 3 * (size_t)(max_k > 0 ? max_k : 1));
-        #pragma omp for schedule(static, 1)
-        for (i64 g = 0; g < num_instances; ++g) {
-            const i64 ka = instance_k[g];
-            for (i64 e = instance_entry_ptr[g]; e < instance_entry_ptr[g + 1]; ++e) {
-                const i64 p = entry_point[e], qa = entry_position[e];
+        for (i64 p = 0; p < num_points; ++p) {
+            const double *vi = v_inv + 9 * p;
+            for (i64 qa = point_ptr[p]; qa < point_ptr[p + 1]; ++qa) {
+                const i64 g = point_major_instance[qa];
+                if (g % team != thread)
+                    continue;
+                const i64 ka = instance_k[g];
                 const double *wa = w_point_major + point_major_offset[qa];
-                const double *vi = v_inv + 9 * p;
                 for (i64 i = 0; i < ka; ++i)
                     for (int b = 0; b < 3; ++b)
                         y[b * ka + i] = wa[3 * i] * vi[b] + wa[3 * i + 1] * vi[3 + b] + wa[3 * i + 2] * vi[6 + b];

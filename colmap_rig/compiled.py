@@ -45,7 +45,7 @@ _SIGNATURES = {
     "pinhole_family": "ppppqppppii",
     "count_targets": "pppppqpp",
     "fill_targets": "pppppqppp",
-    "coupling_blocks": "pppppppppqpppqpi",
+    "coupling_blocks": "pppppqppppqpi",
     "point_blocks": "pppqpppqppqppppi",
     "column_gradient": "pqqpppppp",
     "w_product": "ppppqppipp",

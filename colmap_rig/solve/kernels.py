@@ -50,13 +50,13 @@ def coupling_blocks(v_inv: np.ndarray, w_point_major: np.ndarray, entries, targe
     ``targets`` the index arrays of :class:`colmap_rig.solve.schur.SchurStructure`.
     """
     out = np.zeros(int(targets.offset[-1]))
-    index = [_i64(a) for a in (entries.point_major_offset, entries.point_major_instance, entries.point,
-                               entries.position, entries.instance_ptr, entries.point_ptr, entries.instance_k)]
+    index = [_i64(a) for a in (entries.point_major_offset, entries.point_major_instance, entries.point_ptr)]
+    instance_k = _i64(entries.instance_k)
     target = [_i64(a) for a in (targets.ptr, targets.col, targets.offset)]
     v_inv, w_point_major = _f64(v_inv), _f64(w_point_major)
     LIBRARY.coupling_blocks(pointer(v_inv), pointer(w_point_major), *(pointer(a, np.int64) for a in index),
-                            index[-1].size, *(pointer(a, np.int64) for a in target), int(entries.max_k),
-                            pointer(out), threads_for(targets.num_pairs))
+                            index[-1].size - 1, pointer(instance_k, np.int64), *(pointer(a, np.int64) for a in target),
+                            int(entries.max_k), pointer(out), threads_for(targets.num_pairs))
     return out
 
 
