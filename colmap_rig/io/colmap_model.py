@@ -293,13 +293,13 @@ def _points(points_map, file: Path | None) -> tuple[np.ndarray, np.ndarray, np.n
 
     pycolmap has no array accessor: one attribute read per point and value, no Python loop body.
     """
-    items = list(points_map.items())
-    ids = _int64([pid for pid, _ in items], file, "3D point id")
+    ids = _int64(list(points_map.keys()), file, "3D point id")
+    values = list(points_map.values())       # the keys' order; items() took 2.6× as long (sfm: 0.38 s)
     order = np.argsort(ids, kind="stable")
-    points = [items[k][1] for k in order.tolist()]
-    xyz = np.array(list(map(_XYZ, points)), dtype=np.float64).reshape(-1, 3)
-    color = np.array(list(map(_COLOR, points)), dtype=np.uint8).reshape(-1, 3)
-    return ids[order], xyz, color
+    points = [values[k] for k in order.tolist()]
+    xyz = np.fromiter(map(_XYZ, points), dtype=np.dtype((np.float64, 3)), count=len(points))
+    color = np.fromiter(map(_COLOR, points), dtype=np.dtype((np.uint8, 3)), count=len(points))
+    return ids[order], xyz.reshape(-1, 3), color.reshape(-1, 3)
 
 
 def _observations(images: Sequence[pycolmap.Image], file: Path | None):
