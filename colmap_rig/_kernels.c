@@ -238,9 +238,9 @@ void point_blocks(const double *w, const double *r, const double *Jp, i64 num_ty
     }
 }
 
-void column_gradient(const double *wr, i64 M, i64 num_types, const double *const *jacobians, const i64 *jacobian_k,
-                     const i64 *obs_instance, const i64 *instance_columns, const i64 *instance_column_ptr,
-                     double *out)
+void column_gradient(const double *w, const double *r, i64 M, i64 num_types, const double *const *jacobians,
+                     const i64 *jacobian_k, const i64 *obs_instance, const i64 *instance_columns,
+                     const i64 *instance_column_ptr, double *out)
 {
     for (i64 t = 0; t < num_types; ++t) {
         const i64 k = jacobian_k[t];
@@ -250,9 +250,10 @@ void column_gradient(const double *wr, i64 M, i64 num_types, const double *const
                 continue;
             const i64 *columns = instance_columns + instance_column_ptr[g];
             const double *J = jacobians[t] + 2 * k * m;
+            const double wr0 = w[m] * r[2 * m], wr1 = w[m] * r[2 * m + 1];
             for (i64 i = 0; i < k; ++i)
                 if (columns[i] >= 0)
-                    out[columns[i]] += J[i] * wr[2 * m] + J[k + i] * wr[2 * m + 1];
+                    out[columns[i]] += J[i] * wr0 + J[k + i] * wr1;
         }
     }
 }

@@ -47,7 +47,7 @@ _SIGNATURES = {
     "fill_targets": "pppppqppp",
     "coupling_blocks": "pppppqppppqpi",
     "point_blocks": "pppqpppqppqppppi",
-    "column_gradient": "pqqpppppp",
+    "column_gradient": "ppqqpppppp",
     "w_product": "ppppqppipp",
     "place_blocks": "ppppppqppipqpppi",
     "gram_blocks": "pqpqppqppi",

@@ -82,15 +82,16 @@ def point_blocks(w: np.ndarray, r: np.ndarray, Jp: np.ndarray, jacobians: tuple,
     return V, g, W
 
 
-def column_gradient(wr: np.ndarray, jacobians: tuple, entries, num_columns: int) -> np.ndarray:
-    """g_c = Σ Jᵀ(w r) over the camera-side columns (n,); wr (M,2) weighted residuals."""
+def column_gradient(w: np.ndarray, r: np.ndarray, jacobians: tuple, entries, num_columns: int) -> np.ndarray:
+    """g_c = Σ Jᵀ(w r) over the camera-side columns (n,); w (M,) weights, r (M,2) residuals (w r is
+    formed per observation, not as an (M,2) array)."""
     out = np.zeros(num_columns)
-    wr = _f64(wr)
+    w, r = _f64(w), _f64(r)
     jacobians = tuple(_f64(J) for J in jacobians)
     k = np.array([J.shape[2] for J in jacobians], dtype=np.int64)
     index = [_i64(a) for a in (entries.obs_instance, entries.instance_columns, entries.instance_column_ptr)]
-    LIBRARY.column_gradient(pointer(wr), wr.shape[0], len(jacobians), pointers(jacobians), pointer(k, np.int64),
-                            *(pointer(a, np.int64) for a in index), pointer(out))
+    LIBRARY.column_gradient(pointer(w), pointer(r), r.shape[0], len(jacobians), pointers(jacobians),
+                            pointer(k, np.int64), *(pointer(a, np.int64) for a in index), pointer(out))
     return out
 
 

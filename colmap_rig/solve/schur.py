@@ -333,7 +333,6 @@ class ReducedSystem:
             raise ValueError(f"{w.shape=} but expected ({M},)")
         r = np.ascontiguousarray(lin.residual, dtype=np.float64)
         Jp = np.ascontiguousarray(lin.point_jacobian, dtype=np.float64)
-        wr = w[:, None] * r
         jac = tuple(np.ascontiguousarray(b.jacobian, dtype=np.float64) for b in lin.camera_blocks)
         self.V, self.g_points, self.w_point_major = point_blocks(w, r, Jp, jac, st.entries, st.point_obs_ptr,
                                                                  st.point_obs)
@@ -342,7 +341,7 @@ class ReducedSystem:
             blocks = gram_blocks(jac[u.b1], jac[u.b2], w, u.ptr, u.obs)
             U_vals.append(blocks.reshape(-1)[u.placement.sel])
         self.U_vals = np.concatenate(U_vals) if U_vals else np.zeros(0)
-        self.g_columns = column_gradient(wr, jac, st.entries, n)
+        self.g_columns = column_gradient(w, r, jac, st.entries, n)
 
         self.prior_jacobian = sp.csr_matrix(lin.prior_jacobian, dtype=np.float64)
         self.prior_residual = np.asarray(lin.prior_residual, dtype=np.float64)
@@ -359,7 +358,7 @@ class ReducedSystem:
         self.point_norm = np.sqrt(v_diag)                              # (Pe,3)
         self.D_columns = np.clip(jtj_diag, min_diagonal, max_diagonal)
         self.D_points = np.clip(v_diag, min_diagonal, max_diagonal)
-        self.residual_norm = float(np.sqrt(np.einsum("mi,mi->", wr, r) + self.prior_residual @ self.prior_residual
+        self.residual_norm = float(np.sqrt(np.einsum("m,mi,mi->", w, r, r) + self.prior_residual @ self.prior_residual
                                            + point_prior_norm))
 
     def _add_point_priors(self, lin: Linearization) -> float:
