@@ -578,8 +578,14 @@ def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig
     point_free &= ~point_priors.held.all(axis=1)
     if keep.size == 0:
         raise InputError(None, "no observations of points seen in at least 2 posed images: nothing to adjust")
-    obs_image = scene.obs_image[keep].astype(np.int64)
-    obs_point = scene.obs_point[keep].astype(np.int64)
+    def kept(values: np.ndarray, dtype) -> np.ndarray:
+        """The kept rows of a scene observation array: the array itself when every row is kept (the
+        problem never writes into them)."""
+        values = np.asarray(values, dtype=dtype)
+        return values if keep.size == len(scene.obs_image) else values[keep]
+
+    obs_image = kept(scene.obs_image, np.int64)
+    obs_point = kept(scene.obs_point, np.int64)
     image_used = np.bincount(obs_image, minlength=scene.num_images) > 0
     frame_used = np.bincount(image_frame[obs_image], minlength=F) > 0
     sensor_used = np.bincount(image_sensor[obs_image], minlength=S) > 0
@@ -650,7 +656,7 @@ def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig
     intrinsics = build_intrinsics(scene, options.cameras, obs_image, n_pose)
     obs_sigma = sigma_scene_sensor[lay.image_sensor[obs_image]]
     if observation_sigma_px is not None:
-        given = np.asarray(observation_sigma_px, dtype=np.float64)[keep]
+        given = kept(observation_sigma_px, np.float64)
         obs_sigma = np.where(np.isfinite(given), given, obs_sigma)
     state = State(sensor_from_rig=state.sensor_from_rig, rig_from_world=state.rig_from_world, points=state.points,
                   intrinsics=intrinsics.values, intrinsics_delta=intrinsics.deltas)
@@ -671,7 +677,7 @@ def build_problem(scene: Scene, options: RefineOptions, *, given_sensor_from_rig
     return Problem(
         mode=mode, scene_shape=(scene.num_images, lay.num_frames, S_scene), initial_state=state,
         sensor_is_ref=sensor_is_ref, image_sensor=image_sensor, image_frame=image_frame, obs_index=keep,
-        obs_image=obs_image, obs_point=obs_point, obs_xy=np.asarray(scene.obs_xy, dtype=np.float64)[keep],
+        obs_image=obs_image, obs_point=obs_point, obs_xy=kept(scene.obs_xy, np.float64),
         obs_sigma_px=obs_sigma, intrinsics=intrinsics, frame_columns=frame_columns,
         sensor_columns=sensor_columns, point_free=point_free, priors=priors, exposure_priors=exposure_priors,
         point_priors=point_priors, counts=counts,
