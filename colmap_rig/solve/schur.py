@@ -219,7 +219,7 @@ class SchurStructure:
         used = np.concatenate([t.columns[t.columns >= 0] for t in types]) if types else np.zeros(0, np.int64)
         if distinct(used).size != used.size:
             raise ValueError("camera blocks share reduced-system columns")
-        self.types = tuple(types)
+        self.num_types = len(types)    # the types' per-observation arrays are not kept: entries has them
         self.entries = self._entries(types, entry_obs, Pe, M)
         self.targets = _Targets.of(self.entries)
 
@@ -294,7 +294,7 @@ class SchurStructure:
     def check(self, lin: Linearization) -> None:
         """Raise ValueError when ``lin`` does not have the structure this was built from."""
         if (lin.num_columns != self.num_columns or lin.point_free.shape[0] != self.num_points
-                or lin.obs_point.shape[0] != self.num_observations or len(lin.camera_blocks) != len(self.types)):
+                or lin.obs_point.shape[0] != self.num_observations or len(lin.camera_blocks) != self.num_types):
             raise ValueError("linearization structure changed between iterations")
 
 
