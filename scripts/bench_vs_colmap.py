@@ -80,6 +80,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -354,43 +355,53 @@ def bench_ttc(name: str, seed: int, repeats: int, workdir: Path) -> dict:
     return row
 
 
-def _print_head(head: str) -> None:
+def _print_rows(columns: list[tuple[str, int, Callable[[dict], str]]], rows: list[dict]) -> None:
+    """A table: per column (title, width, cell text of a row), the first column left-aligned, the others right."""
+    def line(texts) -> str:
+        return " ".join(f"{t:<{w}s}" if i == 0 else f"{t:>{w}s}"
+                        for i, (t, (_, w, _)) in enumerate(zip(texts, columns)))
+
+    head = line(title for title, _, _ in columns)
     print(head)
     print("-" * len(head))
+    for r in rows:
+        print(line(cell(r) for _, _, cell in columns))
+
+
+def _cell(key: str, spec: str) -> Callable[[dict], str]:
+    return lambda r: format(r[key], spec)
+
+
+def _ratio(a: str, b: str, spec: str = ".2f") -> Callable[[dict], str]:
+    return lambda r: format(r[a] / r[b], spec)
 
 
 def print_ttc_table(rows: list[dict]) -> None:
-    head = (f"{'problem':8s} {'#obs':>7s} {'ours s':>7s} {'(to 1e-6)':>9s} {'Ceres to 1e-6 s':>15s} {'(iter)':>6s} "
-            f"{'Ceres total s':>13s} {'(iters)':>7s} {'ours/Ceres-ttc':>14s} {'our cost':>13s} {'Ceres cost':>13s}")
-    _print_head(head)
-    for r in rows:
-        print(f"{r['problem']:8s} {r['observations']:7d} {r['ours_s']:7.3f} {r['ours_ttc_s']:9.3f} "
-              f"{r['ceres_ttc_s']:15.3f} {r['ceres_ttc_iteration']:6.0f} {r['ceres_total_s']:13.3f} "
-              f"{r['ceres_iterations']:7.0f} {r['ours_s'] / r['ceres_ttc_s']:14.2f} {r['ours_cost']:13.6f} "
-              f"{r['ceres_final_cost']:13.6f}")
+    _print_rows([("problem", 8, _cell("problem", "s")), ("#obs", 7, _cell("observations", "d")),
+                 ("ours s", 7, _cell("ours_s", ".3f")), ("(to 1e-6)", 9, _cell("ours_ttc_s", ".3f")),
+                 ("Ceres to 1e-6 s", 15, _cell("ceres_ttc_s", ".3f")),
+                 ("(iter)", 6, _cell("ceres_ttc_iteration", ".0f")),
+                 ("Ceres total s", 13, _cell("ceres_total_s", ".3f")), ("(iters)", 7, _cell("ceres_iterations", ".0f")),
+                 ("ours/Ceres-ttc", 14, _ratio("ours_s", "ceres_ttc_s")), ("our cost", 13, _cell("ours_cost", ".6f")),
+                 ("Ceres cost", 13, _cell("ceres_final_cost", ".6f"))], rows)
 
 
 def print_cli_table(rows: list[dict]) -> None:
-    head = (f"{'problem':8s} {'refine s':>9s} {'(solve s)':>9s} {'pycolmap s':>10s} {'ratio':>6s} "
-            f"{'refine MiB':>10s} {'pycolmap MiB':>12s} {'ratio':>6s}")
-    _print_head(head)
-    for r in rows:
-        print(f"{r['problem']:8s} {r['ours_s']:9.2f} {r['ours_solve_s']:9.2f} {r['colmap_s']:10.2f} "
-              f"{r['ours_s'] / r['colmap_s']:6.2f} {r['ours_peak_mib']:10.0f} {r['colmap_peak_mib']:12.0f} "
-              f"{r['ours_peak_mib'] / r['colmap_peak_mib']:6.2f}")
+    _print_rows([("problem", 8, _cell("problem", "s")), ("refine s", 9, _cell("ours_s", ".2f")),
+                 ("(solve s)", 9, _cell("ours_solve_s", ".2f")), ("pycolmap s", 10, _cell("colmap_s", ".2f")),
+                 ("ratio", 6, _ratio("ours_s", "colmap_s")), ("refine MiB", 10, _cell("ours_peak_mib", ".0f")),
+                 ("pycolmap MiB", 12, _cell("colmap_peak_mib", ".0f")),
+                 ("ratio", 6, _ratio("ours_peak_mib", "colmap_peak_mib"))], rows)
 
 
 def print_table(rows: list[dict]) -> None:
-    head = (f"{'problem':8s} {'#obs':>8s} {'ours s':>8s} {'colmap s':>9s} {'ratio':>6s} {'our cost':>13s} "
-            f"{'colmap cost':>13s} {'rel diff':>10s} {'our MiB':>8s} {'colmap MiB':>10s} {'ratio':>6s} "
-            f"{'base MiB o/c':>13s}")
-    _print_head(head)
-    for r in rows:
-        print(f"{r['problem']:8s} {r['observations']:8d} {r['ours_s']:8.3f} {r['colmap_s']:9.3f} "
-              f"{r['ours_s'] / r['colmap_s']:6.2f} {r['ours_cost']:13.6f} {r['colmap_cost']:13.6f} "
-              f"{r['rel_cost_diff']:10.2e} {r['ours_peak_mib']:8.1f} {r['colmap_peak_mib']:10.1f} "
-              f"{r['ours_peak_mib'] / r['colmap_peak_mib']:6.2f} "
-              f"{r['ours_base_mib']:6.0f}/{r['colmap_base_mib']:<6.0f}")
+    _print_rows([("problem", 8, _cell("problem", "s")), ("#obs", 8, _cell("observations", "d")),
+                 ("ours s", 8, _cell("ours_s", ".3f")), ("colmap s", 9, _cell("colmap_s", ".3f")),
+                 ("ratio", 6, _ratio("ours_s", "colmap_s")), ("our cost", 13, _cell("ours_cost", ".6f")),
+                 ("colmap cost", 13, _cell("colmap_cost", ".6f")), ("rel diff", 10, _cell("rel_cost_diff", ".2e")),
+                 ("our MiB", 8, _cell("ours_peak_mib", ".1f")), ("colmap MiB", 10, _cell("colmap_peak_mib", ".1f")),
+                 ("ratio", 6, _ratio("ours_peak_mib", "colmap_peak_mib")),
+                 ("base MiB o/c", 13, lambda r: f"{r['ours_base_mib']:6.0f}/{r['colmap_base_mib']:<6.0f}")], rows)
     for r in rows:
         if r["colmap_dropped_obs"]:
             print(f"{r['problem']}: COLMAP deleted {r['colmap_dropped_obs']} observations of "
