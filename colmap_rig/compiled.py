@@ -19,10 +19,12 @@ is removed from the environment once the runtime has read it, so other OpenMP ru
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import os
 import subprocess
+import sys
 import sysconfig
 import tempfile
 from pathlib import Path
@@ -146,17 +148,45 @@ def _num_threads() -> int:
 LIBRARY = _load()
 NUM_THREADS = _num_threads()
 _BLAS_CONTROLLER = None
+_BLAS_CONTEXTS: list[tuple[int | None, list]] = []    # the active blas_threads contexts: (limit, their limiters)
 
 
-def blas_threads(limit: int):
-    """A context in which BLAS runs on ``limit`` threads (threadpoolctl). The loaded BLAS libraries are
-    found once, at the first call (2.5 ms each time through ``threadpool_limits``): the solver's modules
-    have loaded numpy's and scipy's by then."""
+@contextlib.contextmanager
+def blas_threads(limit: int | None):
+    """A context in which BLAS runs on ``limit`` threads (threadpoolctl; None: as it is). The loaded
+    BLAS libraries are found once (2.5 ms each time through ``threadpool_limits``) and again after
+    :func:`blas_function` has loaded scipy's, which it limits in the active contexts too: the dense path
+    uses numpy's library only (:mod:`colmap_rig.solve.lapack`), the sparse one loads scipy's mid-solve."""
+    limiters = [blas_libraries().limit(limits=limit, user_api="blas")]
+    _BLAS_CONTEXTS.append((limit, limiters))
+    try:
+        yield
+    finally:
+        _BLAS_CONTEXTS.pop()
+        for limiter in reversed(limiters):
+            limiter.restore_original_limits()
+
+
+def blas_libraries():
+    """The threadpoolctl controller of the BLAS libraries loaded (found once, again after scipy's loads)."""
     global _BLAS_CONTROLLER
     if _BLAS_CONTROLLER is None:
         from threadpoolctl import ThreadpoolController
         _BLAS_CONTROLLER = ThreadpoolController()
-    return _BLAS_CONTROLLER.limit(limits=limit, user_api="blas")
+    return _BLAS_CONTROLLER
+
+
+def _limit_new_blas() -> None:
+    """After a BLAS library was loaded: find the libraries again and limit the new ones as each active
+    :func:`blas_threads` context limits the others, outermost first (each restores them at its end)."""
+    global _BLAS_CONTROLLER
+    known = {lib.filepath for lib in _BLAS_CONTROLLER.lib_controllers} if _BLAS_CONTROLLER else set()
+    _BLAS_CONTROLLER = None
+    new = [lib.filepath for lib in blas_libraries().lib_controllers if lib.filepath not in known]
+    if new and _BLAS_CONTEXTS:
+        selected = blas_libraries().select(filepath=new)
+        for limit, limiters in _BLAS_CONTEXTS:
+            limiters.append(selected.limit(limits=limit, user_api="blas"))
 
 
 def threads_for(work: int) -> int:
@@ -179,9 +209,12 @@ def pointers(arrays: tuple[np.ndarray, ...]) -> ctypes.Array:
 def blas_function(name: str) -> int:
     """The address of scipy's BLAS or LAPACK routine ``name`` (``scipy.linalg.cython_blas`` /
     ``cython_lapack``: Fortran calling convention, 32-bit integers), for the loops that call it."""
+    loaded = "scipy.linalg.cython_lapack" in sys.modules
     import scipy.linalg.cython_blas as blas
     import scipy.linalg.cython_lapack as lapack
 
+    if not loaded:
+        _limit_new_blas()
     module = blas if name in blas.__pyx_capi__ else lapack
     capsule = module.__pyx_capi__[name]
     get_name = ctypes.pythonapi.PyCapsule_GetName

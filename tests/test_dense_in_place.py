@@ -30,8 +30,8 @@ def test_in_place_and_shared_factors_equal_the_copying_one():
     for kwargs in (dict(overwrite=True), dict(share=True)):
         work = S.copy()
         factor = linear.factorize(work, **kwargs)
-        assert factor is not None and np.shares_memory(factor.factor[0], work)
-        assert np.array_equal(factor.factor[0][upper], reference[upper])
+        assert factor is not None and np.shares_memory(factor.factor, work)
+        assert np.array_equal(factor.factor[upper], reference[upper])
     rebuilt = factor.matrix()
     assert np.array_equal(rebuilt, S)
     b = np.random.default_rng(0).normal(size=S.shape[0])

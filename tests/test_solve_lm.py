@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -255,6 +256,43 @@ def test_blas_runs_on_the_configured_threads_during_the_solve(monkeypatch):
         solve(toy, toy.initial_state(), dataclasses.replace(TIGHT, blas_threads=1))
     assert before and seen == [[1] * len(before)] * 2
     assert blas_counts() == before
+
+
+def test_a_blas_library_loaded_inside_the_context_is_limited_there_and_restored_after():
+    """The dense path uses numpy's BLAS only; the sparse path loads scipy's mid-solve (compiled.blas_function),
+    which then runs on the active contexts' limit and on its own count after them. In a fresh process:
+    scipy is already loaded in this one."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = """
+import json
+import numpy
+from threadpoolctl import threadpool_info
+import colmap_rig.compiled as compiled
+def counts():
+    return sorted((lib["filepath"], lib["num_threads"]) for lib in threadpool_info() if lib["user_api"] == "blas")
+seen = {"before": counts()}
+with compiled.blas_threads(1):
+    with compiled.blas_threads(1):
+        compiled.blas_function("dgemm")
+        seen["inside"] = counts()
+    seen["outer"] = counts()
+seen["after"] = counts()
+with compiled.blas_threads(1):
+    seen["again"] = counts()
+print(json.dumps(seen))
+"""
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    out = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True)
+    seen = json.loads(out.stdout)
+    assert len(seen["before"]) == 1 and len(seen["inside"]) == 2          # numpy's, then scipy's too
+    assert [n for _, n in seen["inside"]] == [1, 1] == [n for _, n in seen["outer"]] == [n for _, n in seen["again"]]
+    scipy_library = next(path for path, _ in seen["inside"] if path != seen["before"][0][0])
+    assert dict(seen["after"])[seen["before"][0][0]] == seen["before"][0][1]
+    assert dict(seen["after"])[scipy_library] >= 1
 
 
 @pytest.mark.parametrize("loss", [Loss.HUBER, Loss.CAUCHY, Loss.SOFT_L1])

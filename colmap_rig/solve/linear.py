@@ -13,11 +13,16 @@ import enum
 import logging
 from dataclasses import dataclass
 
-import numpy as np
-import scipy.linalg
-import scipy.sparse as sp
+from typing import TYPE_CHECKING
 
-from colmap_rig.solve.cholesky import SymbolicCholesky
+import numpy as np
+
+from colmap_rig.solve import lapack
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
+
+    from colmap_rig.solve.cholesky import SymbolicCholesky
 
 log = logging.getLogger(__name__)
 
@@ -29,7 +34,10 @@ class LinearSolver(enum.StrEnum):
 
 @dataclass(frozen=True)
 class Factorization:
-    """A positive-definite reduced system S (n × n) factorised; ``solve(b (n,)) -> (n,)``."""
+    """A positive-definite reduced system S (n × n) factorised; ``solve(b (n,)) -> (n,)``.
+
+    ``factor``: dense, the Fortran-ordered n × n U of S = UᵀU (LAPACK's potrf; its strict lower
+    triangle holds what was there before); sparse, a :class:`colmap_rig.solve.cholesky.NumericCholesky`."""
 
     kind: LinearSolver
     size: int
@@ -42,7 +50,7 @@ class Factorization:
         apart; S as it was when its triangles were equal (as :meth:`ReducedSystem.reduce` makes them)."""
         if self.diagonal is None:
             raise ValueError("the factorisation does not hold S")
-        S = np.array(self.factor[0].T)
+        S = np.array(self.factor.T)
         mirror_upper(S)
         np.fill_diagonal(S, self.diagonal)
         return S
@@ -50,7 +58,7 @@ class Factorization:
     def scaled_norm1(self, scale: np.ndarray, rows: int = 256) -> float:
         """‖D S D‖₁ (D = diag(scale)) of the S this factorisation shares its memory with, from its strict
         upper triangle and diagonal, ``rows`` rows at a time (S is not rebuilt)."""
-        B = self.factor[0].T                      # C-ordered: S's strict upper triangle above the diagonal
+        B = self.factor.T                         # C-ordered: S's strict upper triangle above the diagonal
         n = B.shape[0]
         column_part, row_part = np.zeros(n), np.zeros(n)
         for r in range(0, n, rows):
@@ -66,7 +74,9 @@ class Factorization:
         if self.size == 0:
             return b.copy()
         if self.kind is LinearSolver.DENSE:
-            return scipy.linalg.cho_solve(self.factor, b, check_finite=False)
+            x = np.array(b, order="F")
+            lapack.potrs(self.factor, x)
+            return x
         return self.factor.solve(b)
 
     def half_solve(self, A: np.ndarray, *, overwrite: bool = False) -> np.ndarray:
@@ -76,9 +86,10 @@ class Factorization:
         if A.ndim != 2 or A.shape[0] != self.size:
             raise ValueError(f"{A.shape=} but expected ({self.size}, m)")
         if self.kind is LinearSolver.DENSE and self.size:
-            U, lower = self.factor
-            return scipy.linalg.solve_triangular(U, A, trans="N" if lower else "T", lower=lower, overwrite_b=overwrite,
-                                                 check_finite=False)
+            Z = A if overwrite and A.flags.f_contiguous else np.array(A, order="F")
+            if lapack.trtrs(self.factor, Z, trans="T"):
+                raise np.linalg.LinAlgError("the Cholesky factor is singular")
+            return Z
         if self.size == 0:
             return np.zeros((0, A.shape[1]))
         return self.factor.half_solve(A)
@@ -92,11 +103,11 @@ class Factorization:
         """S⁻¹ (n × n), exactly symmetric: from a dense factor by LAPACK's potri (⅔n³ flops against 2n³
         for a solve with the identity; 8 against 16 ms at n = 497), else solved for with the identity."""
         if self.kind is LinearSolver.DENSE and self.size:
-            U, lower = self.factor
-            X, info = scipy.linalg.lapack.dpotri(U, lower=lower)
+            X = np.array(self.factor, order="F")
+            info = lapack.potri(X)
             if info != 0:
                 raise np.linalg.LinAlgError(f"potri failed ({info=})")
-            mirror_upper(X.T if lower else X)          # potri fills one triangle; the other is U's memory's
+            mirror_upper(X)            # potri fills the upper triangle; the lower holds what S had
             return X
         X = self.solve(np.eye(self.size))
         return 0.5 * (X + X.T)
@@ -116,6 +127,8 @@ class SparseAnalysis:
 
     def of(self, S: sp.csr_matrix) -> SymbolicCholesky:
         if self.symbolic is None or not self.symbolic.matches(S):
+            from colmap_rig.solve.cholesky import SymbolicCholesky
+
             self.symbolic = SymbolicCholesky.analyse(S)
             self.num_analyses += 1
             log.debug("sparse Cholesky: %d unknowns, %d column groups, %d supernodes, %d factor entries",
@@ -134,7 +147,9 @@ def factorize(S: np.ndarray | sp.spmatrix, *, overwrite: bool = False, share: bo
     n = S.shape[0]
     if S.shape != (n, n):
         raise ValueError(f"{S.shape=} but expected (n,n)")
-    if sp.issparse(S):
+    if not isinstance(S, np.ndarray):          # scipy sparse (scipy is imported by whoever built S)
+        import scipy.sparse as sp
+
         if n == 0:
             return Factorization(LinearSolver.SPARSE, 0, None)
         S = sp.csr_matrix(S)
@@ -143,17 +158,14 @@ def factorize(S: np.ndarray | sp.spmatrix, *, overwrite: bool = False, share: bo
         factor = (analysis or SparseAnalysis()).of(S).factorize(S)
         return None if factor is None else Factorization(LinearSolver.SPARSE, n, factor)
     if n == 0:
-        return Factorization(LinearSolver.DENSE, 0, (np.zeros((0, 0)), False))
+        return Factorization(LinearSolver.DENSE, 0, np.zeros((0, 0), order="F"))
     share = share and S.flags.c_contiguous
     diagonal = np.diagonal(S).copy() if share else None
     if (overwrite or share) and S.flags.c_contiguous:
         mirror_upper(S)                  # factorised in place, Fortran-ordered: no n × n copy
         S, overwrite = S.T, True
-    try:
-        factor = scipy.linalg.cho_factor(S, lower=False, overwrite_a=overwrite, check_finite=False)
-    except np.linalg.LinAlgError:
-        return None
-    if not np.all(np.isfinite(np.diagonal(factor[0]))):
+    factor = S if overwrite and S.flags.f_contiguous and S.dtype == np.float64 else np.array(S, dtype=np.float64, order="F")
+    if lapack.potrf(factor) != 0 or not np.all(np.isfinite(np.diagonal(factor))):
         return None
     return Factorization(LinearSolver.DENSE, n, factor, diagonal)
 
@@ -246,15 +258,11 @@ def rank_deficiency(S, rtol: float, factorization: Factorization | None = None) 
             S = S()
     else:
         scaled = _scaled(S, scale)
-        try:
-            norm1 = _max_column_abs_sum(scaled)
-            mirror_upper(scaled)
-            factor = scipy.linalg.cholesky(scaled.T, lower=False, overwrite_a=True, check_finite=False)
-            rcond, info = scipy.linalg.lapack.dpocon(factor, norm1)
-            if info == 0 and rcond >= 100.0 * rtol:
-                return 0, np.zeros(0)
-        except np.linalg.LinAlgError:
-            pass
+        norm1 = _max_column_abs_sum(scaled)
+        mirror_upper(scaled)
+        factor = scaled.T
+        if lapack.potrf(factor) == 0 and lapack.pocon(factor, norm1) >= 100.0 * rtol:
+            return 0, np.zeros(0)
         scaled = factor = None
-    eig = scipy.linalg.eigvalsh(_scaled(S, scale), overwrite_a=True, check_finite=False)
+    eig = np.linalg.eigvalsh(_scaled(S, scale))
     return int(np.count_nonzero(eig <= rtol * eig[-1])), eig[:10]

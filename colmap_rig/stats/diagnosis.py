@@ -8,7 +8,6 @@ move together without changing any residual (DBAT's numerical rank diagnosis).
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 
 def null_space_parameters(S: np.ndarray, column_names: tuple[str, ...], *, rtol: float = 1e-10,
@@ -31,7 +30,7 @@ def null_space_parameters(S: np.ndarray, column_names: tuple[str, ...], *, rtol:
     out = [{"relative_eigenvalue": 0.0, "parameters": [column_names[i]], "reason": "no observation constrains it"}
            for i in empty]
     scale = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
-    eig, vec = scipy.linalg.eigh(S * scale[:, None] * scale[None, :], check_finite=False)
+    eig, vec = np.linalg.eigh(S * scale[:, None] * scale[None, :])
     top = eig[-1] if eig[-1] > 0 else 1.0
     for k in np.flatnonzero(eig <= rtol * top)[:max_vectors]:
         v = vec[:, k] * vec[:, k]
