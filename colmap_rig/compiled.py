@@ -5,7 +5,7 @@ command runs. numba, which these loops were written in before, compiled them at 
 after every install: 18 s of a 34 s first ``colmap-rig demo``, 18 s of a 27 s first ``refine``.
 In a source checkout without a built library (tests and scripts run with ``PYTHONPATH``) the
 loops are compiled once with the C compiler into the per-user cache folder
-(:func:`cache_folder`), never beside the sources, keyed by the source's hash.
+(:func:`cache_folder`), never beside the sources, keyed by the source's checksum.
 
 A loop of fewer than ``PARALLEL_MIN_WORK`` inner iterations runs on one thread
 (:func:`threads_for`): waking the sleeping workers costs more than it saves (the S benchmark's
@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import hashlib
 import os
 import subprocess
 import sys
 import sysconfig
 import tempfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -101,8 +101,9 @@ def _installed_library() -> Path | None:
 
 def _compile_library() -> Path:
     """Compile ``_kernels.c`` into the cache folder (once per source and flags); the library's path."""
-    source = SOURCE.read_bytes()
-    key = hashlib.sha256(source + " ".join(CFLAGS).encode()).hexdigest()[:16]
+    data = SOURCE.read_bytes() + " ".join(CFLAGS).encode()
+    # a checksum, not a cryptographic hash: zlib is in memory anyway, hashlib loads OpenSSL (3.7 MiB)
+    key = f"{zlib.crc32(data):08x}{zlib.adler32(data):08x}"
     folder = cache_folder() or Path(tempfile.gettempdir())
     library = folder / f"kernels-{key}{sysconfig.get_config_var('SHLIB_SUFFIX') or '.so'}"
     if library.exists():
