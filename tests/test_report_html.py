@@ -145,8 +145,26 @@ def test_covisibility_against_dense_incidence():
     obs_image, obs_point = rng.integers(0, I, M), rng.integers(0, P, M)
     A = np.zeros((I, P))
     A[obs_image, obs_point] = 1.0
-    C = figures.covisibility(obs_image, obs_point, I, P)
-    np.testing.assert_array_equal(C.toarray(), A @ A.T)
+    C = figures.covisibility(obs_image, obs_point, I)
+    np.testing.assert_array_equal(C, A @ A.T)
+
+
+@pytest.mark.parametrize("bins", [7, 30, 97])
+def test_pooled_covisibility_against_the_sparse_product(bins, monkeypatch):
+    """The dense pooled counts equal the sparse incidence product A·Aᵀ summed into the bins, with
+    repeated (image, point) observations, points of one observation and the points in several chunks."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(5)
+    I, P, M = 97, 400, 4000
+    obs_image, obs_point = rng.integers(0, I, M), rng.integers(0, P, M)
+    A = sp.csr_matrix((np.ones(M), (obs_image, obs_point)), shape=(I, P))
+    A.data[:] = 1.0
+    C = (A @ A.T).tocoo()
+    expected = np.zeros((bins, bins))
+    np.add.at(expected, (C.row * bins // I, C.col * bins // I), C.data)
+    monkeypatch.setattr(figures, "_COVISIBILITY_PAIRS", 1000)     # several chunks
+    np.testing.assert_array_equal(figures.covisibility(obs_image, obs_point, I, bins), expected)
 
 
 def test_figures_with_an_empty_sensor():
@@ -167,9 +185,9 @@ def test_figures_with_an_empty_sensor():
         figures.orientation_offsets(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3)), names,
                                     np.array([True, False, False])),
         figures.matches_matrix(rng.integers(0, 6, M), rng.integers(0, 50, M), np.array([0, 0, 0, 1, 1, 1]),
-                               np.array([0, 1, 2, 0, 1, 2]), names, 50),
+                               np.array([0, 1, 2, 0, 1, 2]), names),
         figures.matches_matrix(rng.integers(0, 6, M), rng.integers(0, 50, M), np.array([0, 0, 0, 1, 1, 1]),
-                               np.array([0, 1, 2, 0, 1, 2]), names, 50, max_cells=4),            # pooled
+                               np.array([0, 1, 2, 0, 1, 2]), names, max_cells=4),            # pooled
         figures.residual_histograms(np.zeros((0, 2)), np.zeros(0, dtype=np.int64), names, 0.5),
         figures.cost_history([]),
         figures.cost_history([10.0, 1.0, 0.5]),

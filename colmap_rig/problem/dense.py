@@ -29,7 +29,8 @@ def dense_system(lin: Linearization) -> tuple[np.ndarray, np.ndarray]:
     free = lin.point_free[lin.obs_point]
     m, i, k = np.nonzero(np.broadcast_to(free[:, None, None], lin.point_jacobian.shape))
     J[rows[m, i], point_col[lin.obs_point[m]] + k] = lin.point_jacobian[m, i, k]
-    J[2 * M:2 * M + Q, :n] = lin.prior_jacobian.toarray()
+    if lin.prior_jacobian is not None:
+        J[2 * M:2 * M + Q, :n] = lin.prior_jacobian.toarray()
     for axis in range(3):
         rows_k = 2 * M + Q + 3 * np.arange(K) + axis
         ok = lin.point_free[lin.point_prior_point]

@@ -8,9 +8,12 @@ minimises ½‖r‖² (with IRLS weights for a robust loss) and never sees the p
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -42,7 +45,7 @@ class Linearization:
     point_free: np.ndarray                # (P,) bool, False for points held constant
     camera_blocks: tuple[CameraBlock, ...]
     prior_residual: np.ndarray            # (Q,) whitened prior residuals
-    prior_jacobian: sp.csr_matrix         # (Q, num_columns) sparse ∂r_prior/∂x
+    prior_jacobian: sp.csr_matrix | None  # (Q, num_columns) sparse ∂r_prior/∂x; None when Q = 0
     num_columns: int
     point_prior_point: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))   # (K,)
     point_prior_residual: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))     # (K,3) whitened
@@ -58,10 +61,18 @@ class Linearization:
         for block in self.camera_blocks:
             if block.jacobian.shape[:2] != (M, 2) or block.obs_block.shape != (M,):
                 raise ValueError(f"camera block {block.name}: {block.jacobian.shape=} but expected ({M},2,k)")
-        if not sp.issparse(self.prior_jacobian):
-            object.__setattr__(self, "prior_jacobian", sp.csr_matrix(np.asarray(self.prior_jacobian, dtype=np.float64)))
-        if self.prior_jacobian.shape != (self.prior_residual.shape[0], self.num_columns):
-            raise ValueError(f"{self.prior_jacobian.shape=} but expected (Q,{self.num_columns})")
+        Q = self.prior_residual.shape[0]
+        if self.prior_jacobian is not None or Q:   # no prior rows need no scipy.sparse (its import: 20–30 MiB)
+            if self.prior_jacobian is None or np.shape(self.prior_jacobian) != (Q, self.num_columns):
+                raise ValueError(f"prior_jacobian of shape {np.shape(self.prior_jacobian)} but expected "
+                                 f"({Q},{self.num_columns})")
+            if Q == 0:
+                object.__setattr__(self, "prior_jacobian", None)
+            else:
+                import scipy.sparse as sp
+                if not sp.issparse(self.prior_jacobian):
+                    object.__setattr__(self, "prior_jacobian",
+                                       sp.csr_matrix(np.asarray(self.prior_jacobian, dtype=np.float64)))
         K = self.point_prior_point.shape[0]
         if self.point_prior_residual.shape != (K, 3) or self.point_prior_inv_sigma.shape != (K, 3):
             raise ValueError("point prior arrays must be (K,), (K,3), (K,3)")

@@ -10,12 +10,15 @@ Translation rows: r = (t_s − t_prior) / σ (3,) in model units; ∂r/∂δt_s 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 
 def left_jacobian_inverse(phi: np.ndarray) -> np.ndarray:
@@ -119,6 +122,8 @@ class ExposurePriors:
 
     def jacobian(self, rig_from_world: Rigid, frame_columns: np.ndarray, num_columns: int) -> sp.csr_matrix:
         """Sparse (num_rows, num_columns) ∂r/∂x over the frames' free columns."""
+        import scipy.sparse as sp
+
         N, A = len(self.frame), len(self.rot_frame)
         pose = rig_from_world[self.frame]
         Rt = np.swapaxes(pose.rotation, 1, 2)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,8 +18,6 @@ from colmap_rig.config import Gauge, Mode, Refine, RefineOptions, SensorOptions
 from colmap_rig.errors import InputError
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
-import scipy.sparse as sp
-
 from colmap_rig.indexsets import distinct, member
 from colmap_rig.problem.chain import chain_jacobians, points_in_cam
 from colmap_rig.problem.intrinsics import Intrinsics, build_intrinsics, write_back_cameras
@@ -27,6 +26,9 @@ from colmap_rig.problem.priors import ExposurePriors, PointPriors, SensorPriors
 from colmap_rig.problem.projection import fused_residuals, project_fused
 from colmap_rig.problem.state import State, gather_increments, perturb_rigid
 from colmap_rig.scene.types import CameraTable, RigLayout, Scene
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 logger = logging.getLogger(__name__)
 
@@ -208,12 +210,15 @@ class Problem:
             parts.append(self.exposure_priors.residual(state.rig_from_world))
         return np.concatenate(parts)
 
-    def _prior_jacobian(self, state: State) -> sp.csr_matrix:
+    def _prior_jacobian(self, state: State) -> sp.csr_matrix | None:
+        """Sparse (Q, n) ∂r/∂x of :meth:`_prior_residual`'s rows; None when there are none (no scipy.sparse)."""
         n = self.num_columns
         ip = self.intrinsics.priors
         if not (self.priors.num_rows or ip.num_rows or (self.exposure_priors is not None
                                                         and self.exposure_priors.num_rows)):
-            return sp.csr_matrix((0, n))        # no prior rows: 0.05 ms, not the 0.6 ms of three and a stack
+            return None
+        import scipy.sparse as sp
+
         parts = [sp.csr_matrix(self.priors.jacobian(state.sensor_from_rig, self.sensor_columns, n)),
                  sp.csr_matrix((ip.inv_sigma, (np.arange(ip.num_rows), ip.column)), shape=(ip.num_rows, n))]
         if self.exposure_priors is not None:

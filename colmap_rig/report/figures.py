@@ -16,6 +16,7 @@ import numpy as np
 from colmap_rig.camera.calibration import Calibration, ColmapCalibration, PhotogrammetricCalibration
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.indexsets import distinct
 from colmap_rig.report.svg import BLUE, GREEN, GREY, ORANGE, RED, Figure, colormap, hex_colours
 from colmap_rig.scene.types import RigLayout
 
@@ -23,6 +24,7 @@ RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
 _PANEL_W, _PANEL_H = 390, 300     # px per per-sensor panel
 _PANEL_BOX = (64, 30, 16, 48)     # left, top, right, bottom margins of an axes in its panel (px)
 _MAX_POINT_LABELS = 60            # control / check points labelled by name in the plan view
+_COVISIBILITY_PAIRS = 1 << 18     # pairs of (point, bin) entries per chunk of the matches figure (≈ 8 MB)
 
 
 def _panels(num: int, max_cols: int = 3, *, top: float = 0.0) -> tuple[Figure, list[tuple[float, float, float, float]]]:
@@ -267,21 +269,41 @@ def orientation_offsets(sensor: np.ndarray, rotation_arcsec: np.ndarray, centre_
 # ---------------------------------------------------------------- matches distribution
 
 
-def covisibility(obs_image: np.ndarray, obs_point: np.ndarray, num_images: int, num_points: int):
-    """(I, I) scipy.sparse CSR matrix: cell (i, j) = number of points observed in both images i and j
-    (diagonal: points of image i); from observations obs_image (M,), obs_point (M,)."""
-    import scipy.sparse as sp
+def covisibility(obs_image: np.ndarray, obs_point: np.ndarray, num_images: int, bins: int | None = None) -> np.ndarray:
+    """(bins, bins) int64 points shared, from observations obs_image (M,), obs_point (M,): cell (a, b) =
+    Σ over the images i of bin a and j of bin b of the points observed in both i and j (i = j: the points
+    of image i); image i falls in bin i·bins // num_images (``bins`` None: num_images, one image per bin).
 
-    obs_image = np.asarray(obs_image, dtype=np.int64)
-    obs_point = np.asarray(obs_point, dtype=np.int64)
-    A = sp.csr_matrix((np.ones(len(obs_image)), (obs_image, obs_point)), shape=(num_images, num_points))
-    A.data[:] = 1.0                                   # a point seen twice in one image counts once
-    return (A @ A.T).tocsr()
+    Exact counts, accumulated densely over each point's pairs of bins, the points taken in chunks of
+    one number of bins (no sparse I × I product: the figure needs only the pooled matrix)."""
+    bins = num_images if bins is None else int(bins)
+    out = np.zeros(bins * bins, dtype=np.int64)
+    if len(obs_image) == 0:
+        return out.reshape(bins, bins)
+    seen = distinct(np.asarray(obs_point, dtype=np.int64) * num_images + np.asarray(obs_image, dtype=np.int64))
+    key = seen // num_images * bins + seen % num_images * bins // num_images    # (point, bin), ascending
+    first = _run_starts(key)
+    weight = np.diff(np.append(first, key.size))    # the point's images in the bin (one per image seeing it)
+    entry_bin, entry_point = key[first] % bins, key[first] // bins
+    point_start = _run_starts(entry_point)
+    size = np.diff(np.append(point_start, entry_point.size))      # (P,) bins of each point
+    for k in distinct(size):                         # a loop over the points' numbers of bins (a few dozen)
+        starts = point_start[size == k]
+        step = max(_COVISIBILITY_PAIRS // (k * k), 1)
+        for c in range(0, starts.size, step):        # and over chunks of their points
+            entry = starts[c:c + step, None] + np.arange(k)                 # (n, k)
+            b, w = entry_bin[entry], weight[entry]
+            np.add.at(out, (b[:, :, None] * bins + b[:, None, :]).ravel(), (w[:, :, None] * w[:, None, :]).ravel())
+    return out.reshape(bins, bins)
+
+
+def _run_starts(sorted_values: np.ndarray) -> np.ndarray:
+    """Indices where a run of equal values starts in a sorted, non-empty array."""
+    return np.flatnonzero(np.concatenate([[True], sorted_values[1:] != sorted_values[:-1]]))
 
 
 def matches_matrix(obs_image: np.ndarray, obs_point: np.ndarray, image_sensor: np.ndarray,
-                   image_frame: np.ndarray, sensor_names: list[str], num_points: int, *,
-                   max_cells: int = 800) -> str:
+                   image_frame: np.ndarray, sensor_names: list[str], *, max_cells: int = 800) -> str:
     """Matches distribution (paper 000 Figs. 4, 11): images sorted by sensor then exposure, cell
     (i, j) = points shared by images i and j (log colour), sensor boundaries drawn. Above
     ``max_cells`` images, consecutive images are pooled (sums) into ``max_cells`` bins."""
@@ -296,10 +318,8 @@ def matches_matrix(obs_image: np.ndarray, obs_point: np.ndarray, image_sensor: n
     order = np.lexsort((image_frame, image_sensor))
     rank = np.empty(I, dtype=np.int64)
     rank[order] = np.arange(I)
-    C = covisibility(rank[np.asarray(obs_image, dtype=np.int64)], obs_point, I, num_points).tocoo()
     bins = min(I, max_cells)
-    dense = np.zeros((bins, bins))
-    np.add.at(dense, (C.row * bins // I, C.col * bins // I), C.data)
+    dense = covisibility(rank[np.asarray(obs_image, dtype=np.int64)], obs_point, I, bins)
     seen = dense > 0
     lo = max(float(dense[seen].min()) if seen.any() else 1.0, 1.0)
     hi = max(float(dense.max()), lo * 2.0, 2.0)

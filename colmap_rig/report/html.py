@@ -577,7 +577,7 @@ def _figure_data(report: dict, data: FigureData) -> list[tuple[str, str, str | N
     out.append(("fig-orientation-offsets", "Per-exposure relative-orientation offsets", svg, caption))
     out.append(("fig-matches-matrix", "Matches distribution",
                 figures.matches_matrix(data.scene_obs_image, data.scene_obs_point, data.image_sensor,
-                                       data.image_frame, names, data.num_points),
+                                       data.image_frame, names),
                 "Cell (i, j): number of points observed in both images i and j (log colour, white = none); "
                 "images sorted by sensor then exposure, sensor boundaries in red (paper 000 Figs. 4 and 11)."))
     out.append(("fig-network", "Network geometry",

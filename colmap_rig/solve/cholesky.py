@@ -15,11 +15,14 @@ from __future__ import annotations
 
 import ctypes
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from colmap_rig.compiled import LIBRARY, blas_function, pointer
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 # a chain of groups becomes one supernode while the explicit zeros it adds stay below this share of
 # the supernode's panel (and always when the panel is small): wider dense blocks, fewer extend-adds
@@ -98,6 +101,8 @@ class SymbolicCholesky:
     @staticmethod
     def analyse(S: sp.spmatrix) -> "SymbolicCholesky":
         """Analyse the pattern of a symmetric sparse S (both triangles stored)."""
+        import scipy.sparse as sp
+
         S = sp.csr_matrix(S)
         S.sort_indices()
         n = S.shape[0]
@@ -199,6 +204,8 @@ class SymbolicCholesky:
 
     def matches(self, S: sp.spmatrix) -> bool:
         """Whether the CSR matrix S has exactly the analysed pattern (sorted indices)."""
+        import scipy.sparse as sp
+
         return (sp.isspmatrix_csr(S) and S.shape == (self.n, self.n) and S.nnz == self.indices.size
                 and np.array_equal(S.indptr, self.indptr) and np.array_equal(S.indices, self.indices))
 

@@ -22,15 +22,18 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from colmap_rig.indexsets import distinct
 from colmap_rig.problem.linearization import Linearization
 from colmap_rig.solve.linear import mirror_upper
 from colmap_rig.solve.kernels import (column_gradient, coupling_blocks, gram_blocks, negated_triplets, point_blocks,
                                       subtract_from_dense, target_blocks, w_times, w_transpose_times)
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 _DEGENERATE_POINT_RCOND = 1e-12   # det of the diagonally normalised 3×3 point block below this: not eliminated
 
@@ -343,10 +346,15 @@ class ReducedSystem:
         self.U_vals = np.concatenate(U_vals) if U_vals else np.zeros(0)
         self.g_columns = column_gradient(w, r, jac, st.entries, n)
 
-        self.prior_jacobian = sp.csr_matrix(lin.prior_jacobian, dtype=np.float64)
         self.prior_residual = np.asarray(lin.prior_residual, dtype=np.float64)
-        self.prior_columns = distinct(self.prior_jacobian.indices)
-        self._prior_block = self.prior_jacobian[:, self.prior_columns]                        # (Q, |prior cols|)
+        self.prior_jacobian = self._prior_block = None       # no prior rows: no scipy.sparse
+        self.prior_columns = np.zeros(0, np.int64)
+        if lin.prior_jacobian is not None:
+            import scipy.sparse as sp
+
+            self.prior_jacobian = sp.csr_matrix(lin.prior_jacobian, dtype=np.float64)
+            self.prior_columns = distinct(self.prior_jacobian.indices)
+            self._prior_block = self.prior_jacobian[:, self.prior_columns]                    # (Q, |prior cols|)
         on_diag = st.u_rows == st.u_cols
         jtj_diag = np.bincount(st.u_rows[on_diag], weights=self.U_vals[on_diag], minlength=n).astype(np.float64)
         if self.prior_columns.size:            # (scipy's sparse calls cost ~0.7 ms even for no rows)
@@ -412,6 +420,8 @@ class ReducedSystem:
         rhs = w_times(self.w_point_major, st.entries, np.einsum("pab,pb->pa", v_inv, self.g_points), n) - self.g_columns
         coupling = coupling_blocks(v_inv, self.w_point_major, st.entries, st.targets)
         if sparse:
+            import scipy.sparse as sp
+
             c_rows, c_cols, c_vals = negated_triplets(coupling, st.entries, st.targets)
             # the priors as triplets too (a sparse sum would drop exact zeros): the pattern, and so the
             # sparse Cholesky's analysis, stays the same at every λ and iteration

@@ -155,7 +155,7 @@ def _observation_blocks(cols, C, E, point, inverse: SchurInverse) -> np.ndarray:
 def _prior_share(lin, inverse: InverseEntries) -> float:
     """Redundancy share of the prior rows: Q − tr(S⁻¹ J_qᵀ J_q) (priors touch camera columns only)."""
     Jq = lin.prior_jacobian
-    if Jq.shape[0] == 0:
+    if Jq is None:                                    # no prior rows
         return 0.0
     JtJ = (Jq.T @ Jq).tocoo()                         # within S's pattern (S holds J_qᵀJ_q)
     rows_used = np.count_nonzero(np.diff(Jq.tocsr().indptr))

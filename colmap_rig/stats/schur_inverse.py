@@ -26,7 +26,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
 from colmap_rig.compiled import LIBRARY, pointer, threads_for
 from colmap_rig.solve.lm import SolveResult
@@ -51,6 +50,8 @@ class InverseEntries:
             self.dense = np.zeros((n + 1, n + 1))    # row/column n: the padding slot (0)
             self.dense[:n, :n] = factorization.inverse()
             return
+        import scipy.sparse as sp
+
         self.dense = None
         pattern = sp.csc_matrix(reduced.matrix, copy=True)
         pattern.data[:] = 1.0
