@@ -10,7 +10,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 NOT_IMPORTED = "scipy.sparse"      # the module that must stay out of sys.modules (and its submodules)
@@ -33,8 +32,6 @@ print(json.dumps({"linear_solver": report["solver"]["linear_solver"], "html": (t
 """
 
 
-@pytest.mark.xfail(strict=True, reason="colmap_rig/solve/linear.py still imports scipy.sparse at module level "
-                   "(made lazy with its LAPACK-through-ctypes change): remove this mark when that is merged")
 def test_a_dense_block_without_priors_does_not_import_scipy_sparse(tmp_path):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     run = subprocess.run([sys.executable, "-c", _REFINE, str(tmp_path), NOT_IMPORTED], env=env, capture_output=True,
