@@ -943,3 +943,30 @@ void shade_pixels(const double *origin, const double *rotation, const float *ray
         image[k] = (uint8_t)(value < 0.0 ? 0 : (value >= 254.5 ? 255 : (int)(value + 0.5)));   /* rounded, clipped */
     }
 }
+
+/* ---- the normal distribution's upper tail (distributions.py) ----------------------------------- */
+
+/* out[i] = ln P(Z > x[i]) = ln(erfc(x/√2)/2); for x > 30 (erfc(x/√2) < 1e-197, underflowing beyond
+ * 38.5) the asymptotic series ln φ(x)/x + ln(1 − 1/x² + 3/x⁴ − 15/x⁶ + …), 9 terms: the first omitted
+ * below 1e-19 there; for x < 0, ln(1 − Φ(x)) = log1p(−erfc(|x|/√2)/2). */
+void log_normal_sf(const double *x, i64 n, double *out, int threads)
+{
+    const double sqrt_half = 0.70710678118654752440, half_log_2pi = 0.91893853320467274178;
+    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+    for (i64 i = 0; i < n; ++i) {
+        const double v = x[i];
+        if (v > 30.0) {
+            const double w = 1.0 / (v * v);
+            double series = 0.0, term = 1.0;
+            for (int k = 1; k <= 9; ++k) {
+                term *= -(2 * k - 1) * w;
+                series += term;
+            }
+            out[i] = -0.5 * v * v - log(v) - half_log_2pi + log1p(series);
+        } else if (v >= 0.0 || v != v) {
+            out[i] = log(0.5 * erfc(v * sqrt_half));
+        } else {
+            out[i] = log1p(-0.5 * erfc(-v * sqrt_half));
+        }
+    }
+}

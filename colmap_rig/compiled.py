@@ -60,6 +60,7 @@ _SIGNATURES = {
     "minimum_degree": "pppqpp",
     "supernodal_cholesky": "qppppppppqppppppppp",
     "supernodal_solve": "qppppppqiippp",
+    "log_normal_sf": "pqpi",
 }
 _RESTYPES = {"count_targets": ctypes.c_int64, "minimum_degree": ctypes.c_int, "supernodal_cholesky": ctypes.c_int64}
 _CTYPES = {"p": ctypes.c_void_p, "q": ctypes.c_int64, "i": ctypes.c_int}

@@ -21,9 +21,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
-from scipy import special   # the distributions' functions; scipy.stats took 1.4 s to import
 
 from colmap_rig.config import AveragingOptions
+from colmap_rig.distributions import chi2_cdf, chi2_quantile, f_quantile
 from colmap_rig.errors import InputError
 from colmap_rig.geometry import so3
 from colmap_rig.geometry.se3 import Rigid
@@ -42,9 +42,9 @@ _WEISZFELD_ITERATIONS = 200
 _WEISZFELD_TOL = 1e-14
 _WEISZFELD_DECREASE = 1e-15   # relative decrease of the sum of distances below this (round-off): converged
 _FULL_SCATTER_MIN = 20          # fewer exposures: per-axis scales only (a 3×3 scatter needs more)
-_CHI2_3_MEDIAN = float(special.chdtri(3, 0.5))           # χ²₃ quantiles (chdtri: of the upper tail)
-_TRIM_Q = float(special.chdtri(3, 0.025))
-_TRIM_CORRECTION = float(special.chdtr(5, _TRIM_Q) / 0.975)   # E[vvᵀ | d² ≤ q] = Σ · this
+_CHI2_3_MEDIAN = chi2_quantile(3, 0.5)           # χ²₃ quantiles
+_TRIM_Q = chi2_quantile(3, 0.975)
+_TRIM_CORRECTION = chi2_cdf(5, _TRIM_Q) / 0.975   # E[vvᵀ | d² ≤ q] = Σ · this
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -130,7 +130,7 @@ def outlier_bound2(n: int, probability: float) -> float:
     anisotropic errors); tends to the χ²₃ quantile as n grows.
     """
     nu = max(_MAD_EFFICIENCY * n, 1.0)
-    return float(3.0 * special.fdtri(3, nu, 1.0 - probability))     # the F(3, ν) quantile
+    return 3.0 * f_quantile(3, nu, 1.0 - probability)
 
 
 def _classify(v: np.ndarray, floor: float, bound2: float) -> tuple[np.ndarray, np.ndarray]:

@@ -11,9 +11,9 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-from scipy import special   # Student's t; scipy.stats took 1.4 s to import
 
 from colmap_rig.camera.calibration import PhotogrammetricCalibration
+from colmap_rig.distributions import student_t_two_sided_p
 from colmap_rig.stats.covariance import Adjusted, report_sigma0, columns_covariance
 
 logger = logging.getLogger(__name__)
@@ -56,7 +56,7 @@ def intrinsics_report(outcome: Adjusted, *, correlation_threshold: float = 0.95,
                 if _groups_of(cal, j) in _NOT_TESTED or not std[j] > 0:
                     continue
                 t = float(values[row, j] / std[j])
-                p = float(2.0 * special.stdtr(max(r, 1), -abs(t)))      # two-sided, Student's t
+                p = student_t_two_sided_p(max(r, 1), t)
                 tests.append({"parameter": names[j], "estimate": float(values[row, j]), "std": float(std[j]),
                               "t": t, "p_value": p, "significant": bool(p < alpha)})
             entry = {

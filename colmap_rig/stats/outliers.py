@@ -43,9 +43,9 @@ import logging
 from typing import Protocol
 
 import numpy as np
-from scipy import special   # the normal cdf for χ²₁ p-values; scipy.stats took 1.4 s to import
 
 from colmap_rig.compiled import LIBRARY, pointer, threads_for
+from colmap_rig.distributions import log_normal_sf
 from colmap_rig.problem.problem import Problem
 from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult
@@ -217,7 +217,7 @@ def point_tests(outcome: Adjusted, *, alpha: float = 0.001, min_redundancy: floa
     across = (u0 * v[one_d, 0] + u1 * v[one_d, 1]) ** 2 / ((u0 * u0 + u1 * u1) * h1)
 
     def as_chi2_2(t1: np.ndarray) -> np.ndarray:      # χ²₁ sf = 2Φ(−√t), χ²₂ isf(p) = −2 ln p
-        return -2.0 * (np.log(2.0) + special.log_ndtr(-np.sqrt(t1)))
+        return -2.0 * (np.log(2.0) + log_normal_sf(np.sqrt(t1)))
 
     quad[one_d] = as_chi2_2(across)
     s0 = outcome.report.get("sigma0")
