@@ -1,4 +1,4 @@
-"""The probability distributions of the package's tests: χ² (integer degrees of freedom), Fisher's F,
+"""The probability distributions of the package's statistical tests: χ² (integer degrees of freedom), Fisher's F,
 Student's t and the normal upper tail, without scipy.
 
 scipy 1.17's ``import scipy.special`` (as any scipy submodule) clones numpy's namespace and costs
@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import decimal
 import math
+import sys
 
 import numpy as np
 
 _EPS = 2.220446049250313e-16
+_LOG_MAX = math.log(sys.float_info.max)
 _DECIMALS = decimal.Context(prec=40)
 _CF_TOLERANCE = decimal.Decimal("1e-20")
 _MAX_TERMS = 100_000           # the continued fraction needs O(√max(a, b)) terms at worst
@@ -64,9 +66,9 @@ def _beta_continued_fraction(a: float, b: float, x: float, y: float) -> float:
     where it converges fast: CF = 1/(1 + d₁/(1 + d₂/(1 + …))), d₂ₘ₊₁ = −(a + m)(a + b + m) x /
     ((a + 2m)(a + 2m + 1)), d₂ₘ = m(b − m) x / ((a + 2m − 1)(a + 2m)); by modified Lentz.
 
-    In 40-digit decimals: for a large and x near 1 (Student's t and F with many degrees of freedom
-    near their bulk) the levels 1 + dₖDₖ₋₁ cancel to about a·y, which in doubles left 10⁻¹¹ of the
-    value at a = 5·10⁵; x is taken as 1 − y there, exactly.
+    In 40-digit decimals: for a large and x near 1 (Student's t and F with many degrees of freedom,
+    near their bulk) the levels cancel (the first, 1 − (a + b)x/(a + 1), is ((a + 1)y + (1 − b)x)/(a + 1)),
+    and in doubles the rounding of x cost up to 10⁻¹¹ of the value at a = 5·10⁵; x is 1 − y there, exactly.
     """
     with decimal.localcontext(_DECIMALS):
         X = decimal.Decimal(x) if x <= 0.5 else 1 - decimal.Decimal(y)
@@ -145,14 +147,20 @@ def _chi2_tails(dof: int, x: float) -> tuple[float, float, float]:
     return lower, 1.0 - lower, density
 
 
+def _complements(w: float | None, inverse: float) -> tuple[float, float]:
+    """(w/(1 + w), 1/(1 + w)) from w ≤ 1 if given, else from 1/w (which does not overflow)."""
+    if w is not None:
+        return w / (1.0 + w), 1.0 / (1.0 + w)
+    return 1.0 / (1.0 + inverse), inverse / (1.0 + inverse)
+
+
 def _f_tails(dfn: float, dfd: float, x: float) -> tuple[float, float, float]:
     """(P(F ≤ x), P(F > x), x·density) of F(dfn, dfd): I_z(dfn/2, dfd/2) at z = dfn x/(dfn x + dfd)."""
     if math.isnan(x):
         return math.nan, math.nan, math.nan
     if x <= 0.0:
         return 0.0, 1.0, 0.0
-    w = dfn * x / dfd
-    z, y = (w / (1.0 + w), 1.0 / (1.0 + w)) if w <= 1.0 else (1.0 / (1.0 + 1.0 / w), (1.0 / w) / (1.0 + 1.0 / w))
+    z, y = _complements(dfn * x / dfd if dfn * x <= dfd else None, dfd / dfn / x)
     return _incomplete_beta(0.5 * dfn, 0.5 * dfd, z, y)      # x f(x) = zᵃ yᵇ / B(a, b)
 
 
@@ -174,7 +182,7 @@ def _quantile(tails, p: float, start: float) -> float:
     lo, hi = -math.inf, math.inf
     u, previous_step, expand = math.log(start), math.inf, 1.0
     for _ in range(400):
-        lower, upper, density = tails(math.exp(u))
+        lower, upper, density = tails(_exp(u))
         tail = lower if use_lower else upper
         # g(u) = ±(ln tail − ln target), increasing in u, g' = x f / tail
         g = (math.log(tail) - log_target if tail > 0.0 else -math.inf) * (1.0 if use_lower else -1.0)
@@ -197,7 +205,13 @@ def _quantile(tails, p: float, start: float) -> float:
         # a Newton step this small leaves an error of its square; a bisection says nothing
         if (newton and abs(previous_step) <= 1e-10 * max(1.0, abs(u))) or hi - lo <= 4.0 * _EPS * max(1.0, abs(u)):
             break
-    return math.exp(u)
+    if lo >= _LOG_MAX - 1e-9:       # the tail at the largest double is still above the target
+        return math.inf
+    return _exp(u)
+
+
+def _exp(u: float) -> float:
+    return math.exp(u) if u <= _LOG_MAX else math.inf
 
 
 def chi2_cdf(dof: int, x: float) -> float:
@@ -232,8 +246,9 @@ def student_t_two_sided_p(dof: float, t: float) -> float:
     dof, t = float(dof), float(t)
     if math.isnan(t):
         return math.nan
-    s = t * t / dof if abs(t) < 1e150 else math.inf
-    x, y = (1.0 / (1.0 + s), s / (1.0 + s)) if s <= 1.0 else ((1.0 / s) / (1.0 + 1.0 / s), 1.0 / (1.0 + 1.0 / s))
+    if t == 0.0:
+        return 1.0
+    y, x = _complements(t / dof * t if abs(t) <= math.sqrt(dof) else None, dof / abs(t) / abs(t))
     return _incomplete_beta(0.5 * dof, 0.5, x, y)[0]
 
 
@@ -243,7 +258,7 @@ def log_normal_sf(x: np.ndarray) -> np.ndarray:
     (scipy.special.log_ndtr(−x))."""
     from colmap_rig.compiled import LIBRARY, pointer, threads_for
 
-    values = np.ascontiguousarray(x, dtype=np.float64)
+    values = np.array(x, dtype=np.float64, copy=None, order="C")
     out = np.empty_like(values)
     LIBRARY.log_normal_sf(pointer(values), values.size, pointer(out), threads_for(values.size))
     return out

@@ -71,7 +71,7 @@ DOFS = [1, 1.5, 2, 3, 4.7, 10, 37, 100, 1e3, 1e4, 1e5, 1e6]
 
 @pytest.mark.parametrize("dof", DOFS)
 def test_student_t_two_sided_p_matches_scipy(dof):
-    t = np.concatenate([np.geomspace(1e-3, 1e6, 40), [1.5, 1.7, 2.0, 3.0]])
+    t = np.concatenate([np.geomspace(1e-3, 1e6, 40), [1.5, 1.7, 2.0, 3.0, 1e100, 1e200]])
     mine = [dist.student_t_two_sided_p(dof, v) for v in t]
     assert_close(mine, 2.0 * special.stdtr(dof, -t), rtol=1e-12)
     assert [dist.student_t_two_sided_p(dof, -v) for v in t] == mine
@@ -92,6 +92,7 @@ def test_f_cdf_and_quantile_match_scipy(dfn):
     for dfd in [0.37, 1.0, 1.85, 3.7, 37.0, 370.0, 3.7e3, 3.7e4, 3.7e5, 1e6]:
         assert_close([dist.f_quantile(dfn, dfd, p) for p in PROBABILITIES], special.fdtri(dfn, dfd, PROBABILITIES),
                      rtol=1e-12)
+    assert dist.f_quantile(dfn, 0.01, 1.0 - 1e-12) == np.inf        # about 10²⁴⁰⁰: beyond the doubles
 
 
 def test_averaging_bounds_equal_scipys():
