@@ -1,11 +1,12 @@
 """colmap_rig.distributions against scipy.special on grids that reach the extremes the package meets
 (degrees of freedom 1 to 10⁶, probabilities 10⁻¹² to 1 − 10⁻¹², far normal tails).
 
-Tolerance 10⁻¹² relative throughout (10⁻¹⁴ for the normal tail). Measured: at most 1.5·10⁻¹⁴ for the
-quantiles, 10⁻¹³ for χ² tails of 10⁻²⁸⁰ (scipy's chdtr/chdtrc themselves are 10⁻¹³ from 40-digit
-values there, ours 5·10⁻¹⁵), 10⁻¹³ for Student's p-values of 10⁻²⁰⁰, 1.5·10⁻¹⁵ for ln Φ(−x). Where
-scipy itself is further off, the reference is a closed form: Student's t with 1 dof and |t| < 10⁻³,
-where 2·stdtr(1, −t) is 3·10⁻¹¹ from 1 − 2 atan(t)/π (checked against 40-digit mpmath values).
+Tolerance 10⁻¹² relative (10⁻¹⁴ for ln Φ(−x), x ≥ 0). Largest differences measured on these grids:
+quantiles 1.9·10⁻¹⁴ (χ²), 1.1·10⁻¹⁴ (F(3, ν), the package's), 3.3·10⁻¹⁴ (F, dfn 1 and 5.5); F cdf
+2.3·10⁻¹⁴; Student's p 7·10⁻¹⁴ (at p-values near 10⁻³⁰⁰); χ² tails 1.1·10⁻¹³ at values near 10⁻²⁸⁰,
+where scipy's chdtr/chdtrc are themselves 10⁻¹³ from 40-digit values and ours 5·10⁻¹⁵; ln Φ(−x)
+6.4·10⁻¹⁶. Where scipy is further off the reference is a closed form: Student's t with 1 dof and
+|t| < 10⁻³, where 2·stdtr(1, −t) is 3·10⁻¹¹ from 1 − 2 atan(t)/π (checked against mpmath).
 """
 
 from __future__ import annotations
