@@ -3,7 +3,7 @@
 
 Tolerance 10⁻¹² relative (10⁻¹⁴ for ln Φ(−x), x ≥ 0). Largest differences measured on these grids:
 quantiles 1.9·10⁻¹⁴ (χ²), 1.1·10⁻¹⁴ (F(3, ν), the package's), 3.3·10⁻¹⁴ (F, dfn 1 and 5.5); F cdf
-2.3·10⁻¹⁴; Student's p 7·10⁻¹⁴ (at p-values near 10⁻³⁰⁰); χ² tails 1.1·10⁻¹³ at values near 10⁻²⁸⁰,
+2.3·10⁻¹⁴; Student's p 7·10⁻¹⁴ (a p-value of 10⁻¹⁵⁵); χ² tails 1.1·10⁻¹³ at values near 10⁻²⁸⁰,
 where scipy's chdtr/chdtrc are themselves 10⁻¹³ from 40-digit values and ours 5·10⁻¹⁵; ln Φ(−x)
 6.4·10⁻¹⁶. Where scipy is further off the reference is a closed form: Student's t with 1 dof and
 |t| < 10⁻³, where 2·stdtr(1, −t) is 3·10⁻¹¹ from 1 − 2 atan(t)/π (checked against mpmath).
