@@ -39,6 +39,7 @@ SOURCE = Path(__file__).with_name("_kernels.c")
 # flags of setup.py's build and of the source-checkout build; -O3 without -ffast-math (the loops
 # keep IEEE evaluation order, so the results do not depend on the build)
 CFLAGS = ("-O3", "-fopenmp", "-fPIC", "-std=c99")
+LIBS = ("-lm",)                  # erfc, exp, log: linked, not left to the process that loads the library
 
 # argument kinds of each loop: p pointer (an ndarray or a pointer array), q int64, i int
 _SIGNATURES = {
@@ -102,7 +103,7 @@ def _installed_library() -> Path | None:
 
 def _compile_library() -> Path:
     """Compile ``_kernels.c`` into the cache folder (once per source and flags); the library's path."""
-    data = SOURCE.read_bytes() + " ".join(CFLAGS).encode()
+    data = SOURCE.read_bytes() + " ".join(CFLAGS + LIBS).encode()
     # a checksum, not a cryptographic hash: zlib is in memory anyway, hashlib loads OpenSSL (3.7 MiB)
     key = f"{zlib.crc32(data):08x}{zlib.adler32(data):08x}"
     folder = cache_folder() or Path(tempfile.gettempdir())
@@ -112,7 +113,7 @@ def _compile_library() -> Path:
     compiler = os.environ.get("CC") or (sysconfig.get_config_var("CC") or "cc").split()[0]
     partial = Path(tempfile.mkstemp(dir=folder, suffix=".so")[1])
     try:
-        subprocess.run([compiler, *CFLAGS, "-shared", str(SOURCE), "-o", str(partial)], check=True,
+        subprocess.run([compiler, *CFLAGS, "-shared", str(SOURCE), "-o", str(partial), *LIBS], check=True,
                        capture_output=True, text=True)
         os.replace(partial, library)
     except (OSError, subprocess.CalledProcessError) as exc:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import decimal
 import math
 import sys
+from functools import lru_cache
 
 import numpy as np
 
@@ -224,6 +225,7 @@ def chi2_sf(dof: int, x: float) -> float:
     return _chi2_tails(dof, float(x))[1]
 
 
+@lru_cache(maxsize=1024)    # a few distinct arguments per run; each solve ~1 ms (decimals)
 def chi2_quantile(dof: int, p: float) -> float:
     """The x with P(χ²_dof ≤ x) = p, integer ``dof`` ≤ 100 (scipy.special.chdtri(dof, 1 − p))."""
     return _quantile(lambda x: _chi2_tails(dof, x), float(p), float(dof))
@@ -234,6 +236,7 @@ def f_cdf(dfn: float, dfd: float, x: float) -> float:
     return _f_tails(float(dfn), float(dfd), float(x))[0]
 
 
+@lru_cache(maxsize=1024)    # a few distinct arguments per run; each solve ~1 ms (decimals)
 def f_quantile(dfn: float, dfd: float, p: float) -> float:
     """The x with P(F(dfn, dfd) ≤ x) = p (scipy.special.fdtri)."""
     dfn, dfd = float(dfn), float(dfd)
