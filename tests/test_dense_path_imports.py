@@ -1,6 +1,8 @@
 """A block without priors whose reduced system is dense is refined, statistics and report.html
-included, without importing scipy.sparse (its import alone cost 20–30 MiB and 0.3–0.45 s: the whole gap
-between our peak memory and pycolmap's on small blocks)."""
+included, without importing scipy (any of its Python modules costs 20–30 MiB and 0.3–0.45 s: the whole
+gap between our peak memory and pycolmap's on small blocks). The dense Cholesky comes from numpy's BLAS
+(solve/lapack.py), the distributions from colmap_rig/distributions.py; priors and the sparse path use
+scipy.sparse."""
 
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ from pathlib import Path
 
 
 ROOT = Path(__file__).resolve().parents[1]
-NOT_IMPORTED = "scipy.sparse"      # the module that must stay out of sys.modules (and its submodules)
+NOT_IMPORTED = "scipy"             # the module that must stay out of sys.modules (and its submodules)
 
 _REFINE = """
 import json, sys
@@ -32,7 +34,7 @@ print(json.dumps({"linear_solver": report["solver"]["linear_solver"], "html": (t
 """
 
 
-def test_a_dense_block_without_priors_does_not_import_scipy_sparse(tmp_path):
+def test_a_dense_block_without_priors_does_not_import_scipy(tmp_path):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     run = subprocess.run([sys.executable, "-c", _REFINE, str(tmp_path), NOT_IMPORTED], env=env, capture_output=True,
                          text=True, timeout=300)
