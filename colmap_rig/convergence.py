@@ -89,10 +89,10 @@ def retriangulate(problem: Problem, state: State, point_index: np.ndarray, bound
     local = np.full(len(state.points), -1)
     local[point_index] = np.arange(len(point_index))
     rows = np.flatnonzero(local[problem.obs_point] >= 0)
-    rays, per_px = problem.observation_rays(state)
+    rays, per_px = problem.observation_rays(state, rows)
     cam = problem.cam_from_world(state)[problem.obs_image[rows]]
-    points, ok, _ = triangulate_robust(cam, rays[rows], local[problem.obs_point[rows]], len(point_index),
-                                       bound_px[rows] * per_px[rows])
+    points, ok, _ = triangulate_robust(cam, rays, local[problem.obs_point[rows]], len(point_index),
+                                       bound_px[rows] * per_px)
     return points, ok
 
 
@@ -164,23 +164,25 @@ def subset_observations(scene: Scene, rows: np.ndarray) -> Scene:
                               obs_keypoint=scene.obs_keypoint[rows], obs_xy=scene.obs_xy[rows])
 
 
-def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: Callable, start: State | None = None):
+def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: Callable, report: Callable,
+             start: State | None = None):
     """Adjust ``scene`` under the set-aside / re-admission policy (module docstring), from ``start`` (a
     state of this scene's problems, e.g. the solution of an earlier outlier-rejection round) or the
     scene's own values (robustly re-triangulated first with ``options.retriangulate``).
 
-    build(scene, options) -> BuiltProblem; adjust(scene, options, start, built) -> RefineOutcome (``built`` may
-    be None).
+    build(scene, options) -> BuiltProblem; adjust(scene, options, start, built) -> a solved adjustment
+    (``.solution``, ``.problem``, ``.sigma0``; ``built`` may be None); report(solved) -> its RefineOutcome,
+    drawn up for the last adjustment only (the rounds before it need their solution and σ0).
     Returns the last adjustment's RefineOutcome with ``report["convergence"]`` (docs/report.md).
     """
     full = build(scene, options)
     problem = full.problem
     state = problem.initial_state if start is None else start
-    report: dict = {"stages": [], "retriangulated_at_start": None}
-    stages = report["stages"]
+    convergence: dict = {"stages": [], "retriangulated_at_start": None}
+    stages = convergence["stages"]
     if options.retriangulate and start is None:
-        state, report["retriangulated_at_start"] = retriangulate_all(problem, state, READMIT_ALPHA)
-        stages.append({"stage": "retriangulate_all", **report["retriangulated_at_start"]})
+        state, convergence["retriangulated_at_start"] = retriangulate_all(problem, state, READMIT_ALPHA)
+        stages.append({"stage": "retriangulate_all", **convergence["retriangulated_at_start"]})
     M = problem.num_observations
     own = problem.obs_index < len(scene.obs_image)      # the input's image points (marks are never set aside)
     aside = np.zeros(M, dtype=bool)
@@ -188,7 +190,7 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
     ever_readmitted = np.zeros(len(state.points), dtype=bool)
     factor = plausibility_factor(READMIT_ALPHA)
     rounds = iterations = 0
-    outcome = None
+    solved = None
 
     def set_aside(rows: np.ndarray, why: str, round_: int) -> None:
         aside[rows] = True
@@ -199,18 +201,18 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
                  stages[-1]["points"], why)
 
     def run(round_: int):
-        nonlocal outcome, state, iterations, rounds
+        nonlocal solved, state, iterations, rounds
         rounds += 1
         keep = without(len(scene.obs_image), problem.obs_index[aside])
-        outcome = None       # the last adjustment's problem and normal blocks: freed before the next is built
-        outcome = adjust(scene, options, state, full) if not aside.any() else \
+        solved = None       # the last adjustment's problem and normal blocks: freed before the next is built
+        solved = adjust(scene, options, state, full) if not aside.any() else \
             adjust(subset_observations(scene, keep), options, state, None)
-        state = outcome.solution.state
-        summary = outcome.solution.summary
+        state = solved.solution.state
+        summary = solved.solution.summary
         iterations += summary.iterations
         stages.append({"stage": "adjust", "round": round_, "observations_in_cost": int(M - aside.sum()),
                        "iterations": int(summary.iterations), "status": summary.status.value,
-                       "final_cost": float(summary.final_cost), "sigma0": float(outcome.report["sigma0"])})
+                       "final_cost": float(summary.final_cost), "sigma0": float(solved.sigma0)})
 
     round_ = 1
     while True:
@@ -231,7 +233,7 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
             run(round_)
         if not aside.any() or rounds >= _MAX_ROUNDS:
             break
-        readmit = _readmission(problem, outcome, aside, reason, factor, ever_readmitted, round_, stages)
+        readmit = _readmission(problem, state, solved.sigma0, aside, reason, factor, ever_readmitted, round_, stages)
         state = _state_with_points(state, readmit.points)
         if readmit.rows.size == 0:
             break
@@ -239,9 +241,11 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
         reason[readmit.rows] = ""
         ever_readmitted[problem.obs_point[readmit.rows]] = True
         round_ += 1
-    _final_reasons(problem, state, outcome, aside, reason, factor)
-    report.update(_summary(problem, scene, full, outcome, aside, reason, stages, iterations, factor))
-    outcome.report["convergence"] = report
+    outcome = report(solved)
+    solved = None
+    _final_reasons(problem, state, outcome.report["sigma0"], aside, reason, factor)
+    convergence.update(_summary(problem, scene, full, outcome, aside, reason, stages, iterations, factor))
+    outcome.report["convergence"] = convergence
     outcome.report.setdefault("behind_camera", {})["initial"] = int(problem.initial_behind_camera)   # the input's
     return outcome
 
@@ -287,11 +291,11 @@ def best_positions(problem: Problem, state: State, points: np.ndarray, factor: f
     return out, np.where(member(problem.obs_point, moved), then, now), ok, moved
 
 
-def _readmission(problem: Problem, outcome, aside: np.ndarray, reason: np.ndarray, factor: float,
-                 ever_readmitted: np.ndarray, round_: int, stages: list) -> _Readmission:
-    """Re-triangulate the points with set-aside observations; the rows that may come back and the points."""
-    state = outcome.solution.state
-    sigma0 = float(outcome.report["sigma0"])
+def _readmission(problem: Problem, state: State, sigma0: float, aside: np.ndarray, reason: np.ndarray,
+                 factor: float, ever_readmitted: np.ndarray, round_: int, stages: list) -> _Readmission:
+    """Re-triangulate the points with set-aside observations at the solution ``state`` (σ0 ``sigma0``); the
+    rows that may come back and the points."""
+    sigma0 = float(sigma0)
     candidates = aside & (reason != RAN_AWAY_AGAIN)
     points_aside = distinct(problem.obs_point[candidates])
     bound_px = factor * max(sigma0, 1.0) * problem.obs_sigma_px
@@ -308,16 +312,16 @@ def _readmission(problem: Problem, outcome, aside: np.ndarray, reason: np.ndarra
     return _Readmission(rows, points)
 
 
-def _final_reasons(problem: Problem, state: State, outcome, aside: np.ndarray, reason: np.ndarray,
+def _final_reasons(problem: Problem, state: State, sigma0: float, aside: np.ndarray, reason: np.ndarray,
                    factor: float) -> None:
-    """Why each observation still set aside is excluded, at the final state."""
+    """Why each observation still set aside is excluded, at the final state (σ0 of the last adjustment)."""
     if not aside.any():
         return
     image, _, front = problem.evaluate(state)
     norm = np.linalg.norm(image, axis=1)
     rows = np.flatnonzero(aside & (reason != RAN_AWAY_AGAIN))
     finite = np.all(np.isfinite(state.points), axis=1)[problem.obs_point[rows]]
-    bound = factor * max(float(outcome.report["sigma0"]), 1.0)
+    bound = factor * max(float(sigma0), 1.0)
     reason[rows] = np.where(~finite | ~np.isfinite(norm[rows]), NOT_TRIANGULABLE,
                             np.where(~front[rows], STILL_BEHIND,
                                      np.where(norm[rows] > bound, IMPLAUSIBLE, ROUNDS_EXHAUSTED)))
@@ -326,9 +330,10 @@ def _final_reasons(problem: Problem, state: State, outcome, aside: np.ndarray, r
 def _summary(problem: Problem, scene: Scene, full, outcome, aside: np.ndarray, reason: np.ndarray, stages: list,
              iterations: int, factor: float) -> dict:
     """The convergence section of report.json (docs/report.md)."""
-    image, _, _ = problem.evaluate(outcome.solution.state)
-    norm_px = np.linalg.norm(image, axis=1) * problem.obs_sigma_px
     rows = np.flatnonzero(aside)
+    if rows.size:
+        image, _, _ = problem.evaluate(outcome.solution.state)
+        norm_px = np.linalg.norm(image, axis=1) * problem.obs_sigma_px
     grouped = full.grouped.scene
     excluded = [{"observation": int(problem.obs_index[m]), "image": grouped.image_name[problem.obs_image[m]],
                  "point3D_id": int(grouped.point_id[problem.obs_point[m]]), "reason": str(reason[m]),

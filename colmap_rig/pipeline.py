@@ -7,6 +7,7 @@ Every CLI subcommand is one function here; the Python API (``colmap_rig.refine``
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import time
@@ -31,7 +32,7 @@ from colmap_rig.jsonio import write_json
 from colmap_rig.problem import Problem, build_problem
 from colmap_rig.report.figure_data import figure_data, load_figure_data, save_figure_data
 from colmap_rig.report.html import write_report_html
-from colmap_rig.report.refine_report import refine_report
+from colmap_rig.report.refine_report import refine_report, unit_weight_sigma0
 from colmap_rig.scene.grouping import Grouping, group_images
 from colmap_rig.scene.types import Scene
 from colmap_rig.stages import stage
@@ -176,9 +177,9 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
         return converge(
             given if len(kept) == len(given.obs_image) else subset_observations(given, kept), options,
             build=lambda s, o: build_scene_problem(s, o, source=source, parsed_rig_config=parsed_rig_config),
-            adjust=lambda s, o, start, built: _adjust(s, o, source=source, parsed_rig_config=parsed_rig_config,
-                                                      progress=progress, start=start, built=built),
-            start=start)
+            adjust=lambda s, o, start, built: _solve_adjustment(
+                s, o, source=source, parsed_rig_config=parsed_rig_config, progress=progress, start=start, built=built),
+            report=lambda solved: _adjustment_outcome(solved, source=source), start=start)
 
     def rejection_rounds(outcome, first: int):
         """χ² rounds, then the rays inconsistent with their re-triangulated points, until neither removes any;
@@ -308,7 +309,7 @@ def build_scene_problem(scene: Scene, options: RefineOptions, *, source: Path | 
         if exc.path is None and options.source is not None:
             raise InputError(options.source, exc.problem) from None
         raise
-    behind = int(np.count_nonzero(~problem.cheirality(problem.initial_state)))
+    behind = problem.initial_behind_camera
     if behind > MAX_BEHIND_FRACTION * len(problem.obs_image):
         raise InputError(source, f"{behind} of {len(problem.obs_image)} image points are behind their cameras at the "
                                  f"start: poses or points mirrored (world_from_cam given as cam_from_world, a "
@@ -321,9 +322,40 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
     """One adjustment of ``scene`` with its report (no outlier rejection), from ``start`` (a State of
     this scene's problems, e.g. an earlier solution) or the scene's own values; ``built``: the problem
     of ``scene`` when the caller has built it already."""
+    return _adjustment_outcome(_solve_adjustment(scene, options, source=source, parsed_rig_config=parsed_rig_config,
+                                                 progress=progress, start=start, built=built), source=source)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SolvedAdjustment:
+    """An adjustment solved, its report not drawn up yet (:func:`_adjustment_outcome`): what the convergence
+    rounds need of an adjustment that is not the last (its solution and σ0) costs no report.
+
+    ``initial_image_residual`` (M, 2) whitened at the start; ``seconds``: total and solve so far."""
+
+    scene: Scene
+    built: BuiltProblem
+    solution: SolveResult
+    options: RefineOptions
+    initial_image_residual: np.ndarray
+    seconds: dict
+
+    @property
+    def problem(self) -> Problem:
+        return self.built.problem
+
+    @functools.cached_property
+    def sigma0(self) -> float:
+        """σ0 at the solution, as the report has it."""
+        return unit_weight_sigma0(self.problem, *self.problem.residuals(self.solution.state), self.options)[0]
+
+
+def _solve_adjustment(scene: Scene, options: RefineOptions, *, source: Path | None, parsed_rig_config: list | None,
+                      progress, start=None, built: BuiltProblem | None = None) -> SolvedAdjustment:
+    """:func:`_adjust` up to the solution."""
     t0 = time.perf_counter()
     built = built or build_scene_problem(scene, options, source=source, parsed_rig_config=parsed_rig_config)
-    grouped, geo, problem = built.grouped, built.geo, built.problem
+    problem = built.problem
     start = problem.initial_state if start is None else start
     initial_image, initial_prior = problem.residuals(start)
     bad = ~np.isfinite(initial_image).all(axis=1)
@@ -334,6 +366,15 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
     t2 = time.perf_counter()
     solution = solve(problem, start, options.solver, progress=progress)
     t3 = time.perf_counter()
+    return SolvedAdjustment(scene=scene, built=built, solution=solution, options=options,
+                            initial_image_residual=initial_image, seconds={"total": t3 - t0, "solve": t3 - t2})
+
+
+def _adjustment_outcome(solved: SolvedAdjustment, *, source: Path | None) -> RefineOutcome:
+    """The refined scene and the report of a solved adjustment (:func:`_adjust` after the solution)."""
+    t3 = time.perf_counter()
+    scene, built, solution, options = solved.scene, solved.built, solved.solution, solved.options
+    grouped, geo, problem = built.grouped, built.geo, built.problem
     calibrated = problem.intrinsics.adjusted or problem.intrinsics.converted
     try:
         cameras, camera_fits = write_back_cameras(problem.intrinsics, solution.state, grouped.scene.cameras) \
@@ -352,7 +393,7 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
                                                points_in_world=refined.points_in_world)
     else:
         rig_scene = refined
-    report = refine_report(rig_scene, problem, solution, options, initial_image_residual=initial_image)
+    report = refine_report(rig_scene, problem, solution, options, initial_image_residual=solved.initial_image_residual)
     report.update({k: v for k, v in grouped.report.items() if k not in ("timing_s", "warnings")})
     if grouped.report.get("warnings"):
         report["warnings"] = grouped.report["warnings"] + (report.get("warnings") or [])
@@ -366,7 +407,8 @@ def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed
     t4 = time.perf_counter()
     timings = solution.summary.timings
     report["timing_s"] = {
-        "total": t4 - t0, **grouped.report["timing_s"], "build": built.build_s, "solve": t3 - t2, "statistics": t4 - t3,
+        "total": solved.seconds["total"] + t4 - t3, **grouped.report["timing_s"], "build": built.build_s,
+        "solve": solved.seconds["solve"], "statistics": t4 - t3,
         "solve_stages": {"linearize": timings.linearize, "schur": timings.schur, "factorize": timings.factorize,
                          "evaluate": timings.evaluate},
     }

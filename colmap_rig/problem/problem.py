@@ -301,17 +301,24 @@ class Problem:
         """(M,) bool: the observation's point is in front of its camera (z_cam > 0)."""
         return points_in_cam(state, self.obs_sensor, self.obs_frame, self.obs_point)[:, 2] > 0
 
-    def observation_rays(self, state: State) -> tuple[np.ndarray, np.ndarray]:
+    def observation_rays(self, state: State, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Per observation the unit ray (M, 3) through its measured pixel in its camera's frame, under the
-        intrinsics of ``state``, and the angle (M,) one pixel subtends there (radians per px)."""
+        intrinsics of ``state``, and the angle (M,) one pixel subtends there (radians per px); of the
+        observations ``rows`` only ((K,) distinct, in their order) when given."""
         state = self._complete(state)
-        M = self.num_observations
+        local = None
+        if rows is not None:
+            local = np.full(self.num_observations, -1, dtype=np.int64)
+            local[rows] = np.arange(len(rows))
+        M = self.num_observations if rows is None else len(rows)
         rays, ray_dx = np.empty((M, 3)), np.empty((M, 3))
         for g, group in enumerate(self.intrinsics.groups):
-            params = _observation_params(group, state.intrinsics[g], state.intrinsics_delta[g])
-            xy = self.obs_xy[group.obs]
-            rays[group.obs] = group.calibration.unproject(xy, params)
-            ray_dx[group.obs] = group.calibration.unproject(xy + [1.0, 0.0], params)
+            at = slice(None) if local is None else np.flatnonzero(local[group.obs] >= 0)    # of the group's
+            out = group.obs if local is None else local[group.obs[at]]
+            params = _observation_params(group, state.intrinsics[g], state.intrinsics_delta[g], at)
+            xy = self.obs_xy[group.obs[at]]
+            rays[out] = group.calibration.unproject(xy, params)
+            ray_dx[out] = group.calibration.unproject(xy + [1.0, 0.0], params)
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
         ray_dx /= np.linalg.norm(ray_dx, axis=1, keepdims=True)
         per_px = np.arctan2(np.linalg.norm(np.cross(rays, ray_dx), axis=1), np.einsum("mi,mi->m", rays, ray_dx))
@@ -365,14 +372,16 @@ class Problem:
                                   points_in_world=state.points)
 
 
-def _observation_params(group, values: np.ndarray, deltas: np.ndarray) -> np.ndarray:
-    """(M_g, P) the intrinsics of each observation of ``group``: its camera's ``values`` (C_g, P) plus its
-    image-variant delta (``deltas`` (G_g, P)) where it has one."""
-    params = values[group.obs_camera]
+def _observation_params(group, values: np.ndarray, deltas: np.ndarray, at: slice | np.ndarray = slice(None)
+                        ) -> np.ndarray:
+    """(M_g, P) the intrinsics of each observation of ``group`` (of those ``at`` only): its camera's ``values``
+    (C_g, P) plus its image-variant delta (``deltas`` (G_g, P)) where it has one."""
+    params = values[group.obs_camera[at]]
     if group.delta_columns.size:
-        has = group.obs_delta >= 0
+        obs_delta = group.obs_delta[at]
+        has = obs_delta >= 0
         params = params.copy()
-        params[has] += deltas[group.obs_delta[has]]
+        params[has] += deltas[obs_delta[has]]
     return params
 
 

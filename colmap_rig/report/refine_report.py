@@ -23,6 +23,21 @@ log = logging.getLogger(__name__)
 
 
 
+def unit_weight_sigma0(problem: Problem, image_r: np.ndarray, prior_r: np.ndarray, options: RefineOptions
+                       ) -> tuple[float, str]:
+    """σ0 = sqrt(vᵀPv / r) of ``problem`` from its whitened residuals at a solution (image (M, 2), prior
+    (Q,)), with the IRLS weights of a robust loss, and what it is (for the report)."""
+    if Loss(options.solver.loss) == Loss.TRIVIAL:
+        vtpv = float(np.sum(image_r ** 2) + np.sum(prior_r ** 2))
+        note = "vᵀPv / r with the a-priori weights"
+    else:
+        loss = RobustLoss.from_pixels(options.solver.loss, options.solver.loss_scale_px, problem.obs_sigma_px)
+        _, weights = loss.cost_and_weights(image_r)
+        vtpv = float(np.sum(weights[:, None] * image_r ** 2) + np.sum(prior_r ** 2))
+        note = f"vᵀPv / r with the final IRLS weights of the {options.solver.loss} loss"
+    return sigma0(vtpv, int(problem.counts["redundancy"])), note
+
+
 def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, options: RefineOptions, *,
                   initial_image_residual: np.ndarray) -> dict:
     """The report dict. ``rig_scene``: the result on the grouped rig layout (in unconstrained mode the
@@ -34,16 +49,7 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
     v0_px = -initial_image_residual * sigma_px[:, None]
     counts = dict(problem.counts)
     redundancy = int(counts["redundancy"])
-
-    if Loss(options.solver.loss) == Loss.TRIVIAL:
-        vtpv = float(np.sum(image_r ** 2) + np.sum(prior_r ** 2))
-        sigma0_note = "vᵀPv / r with the a-priori weights"
-    else:
-        loss = RobustLoss.from_pixels(options.solver.loss, options.solver.loss_scale_px, sigma_px)
-        _, weights = loss.cost_and_weights(image_r)
-        vtpv = float(np.sum(weights[:, None] * image_r ** 2) + np.sum(prior_r ** 2))
-        sigma0_note = f"vᵀPv / r with the final IRLS weights of the {options.solver.loss} loss"
-    s0 = sigma0(vtpv, redundancy)
+    s0, sigma0_note = unit_weight_sigma0(problem, image_r, prior_r, options)
     uniform = bool(np.all(sigma_px == sigma_px[0])) if sigma_px.size else False
 
     lay = rig_scene.layout
