@@ -166,3 +166,24 @@ def test_retriangulate_flag(command):
     parser = build_parser()
     assert _options(parser.parse_args([command, *args, "--retriangulate"])).retriangulate is True
     assert _options(parser.parse_args([command, *args])).retriangulate is False
+
+
+def test_rounds_before_the_last_draw_up_no_report(monkeypatch):
+    """converge draws up the report (refine_report, network, covariances) of its last adjustment only; the
+    σ0 a round records (and re-admits with) is the one its report would have had."""
+    from colmap_rig import pipeline
+
+    reports = []
+
+    def counted(solved, **kwargs):
+        reports.append(solved.sigma0)
+        return outcome_of(solved, **kwargs)
+
+    outcome_of = pipeline._adjustment_outcome
+    monkeypatch.setattr(pipeline, "_adjustment_outcome", counted)
+    _, scene, options = _behind_block(0.05, 0)
+    outcome = refine_scene(scene, options)
+    adjustments = [s for s in outcome.report["convergence"]["stages"] if s["stage"] == "adjust"]
+    assert len(adjustments) >= 2 and len(reports) == 1
+    assert adjustments[-1]["sigma0"] == reports[0] == outcome.report["sigma0"]
+

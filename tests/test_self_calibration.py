@@ -200,3 +200,23 @@ def test_sparse_and_dense_reduced_systems_agree_with_intrinsics_and_control():
     np.testing.assert_allclose(sparse.summary.final_cost, dense.summary.final_cost, rtol=1e-9)
     for a, b in zip(dense.state.intrinsics, sparse.state.intrinsics):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("photogrammetric", [False, True])
+def test_observation_rays_of_rows_are_those_of_all(photogrammetric):
+    """Problem.observation_rays(state, rows): the rays of all observations at ``rows`` (any order),
+    image-variant focal lengths included; to round-off, as the Newton inverse of a distortion stops when
+    every ray of its batch has converged (measured: 2e-14 relative, SIMPLE_RADIAL)."""
+    import dataclasses
+
+    scene = make_scene(1, n_frames=4, n_points=30)
+    problem = build_problem(scene, RefineOptions(cameras=_cameras(photogrammetric)))
+    state = problem.initial_state
+    state = dataclasses.replace(state, intrinsics_delta=tuple(d + 3.0 for d in state.intrinsics_delta))
+    assert any(d.size for d in state.intrinsics_delta)
+    rows = np.random.default_rng(0).permutation(problem.num_observations)[:40]
+    rays, per_px = problem.observation_rays(state)
+    sub_rays, sub_per_px = problem.observation_rays(state, rows)
+    np.testing.assert_allclose(sub_rays, rays[rows], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(sub_per_px, per_px[rows], rtol=1e-12, atol=0)
+    assert not np.array_equal(rays, problem.observation_rays(problem.initial_state)[0])    # the deltas count

@@ -304,7 +304,8 @@ class Problem:
     def observation_rays(self, state: State, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Per observation the unit ray (M, 3) through its measured pixel in its camera's frame, under the
         intrinsics of ``state``, and the angle (M,) one pixel subtends there (radians per px); of the
-        observations ``rows`` only ((K,) distinct, in their order) when given."""
+        observations ``rows`` only ((K,) distinct, in their order) when given (the same to round-off: a
+        distortion's Newton inverse stops when all rays of its batch have converged)."""
         state = self._complete(state)
         local = None
         if rows is not None:
