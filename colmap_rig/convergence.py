@@ -190,7 +190,7 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
     ever_readmitted = np.zeros(len(state.points), dtype=bool)
     factor = plausibility_factor(READMIT_ALPHA)
     rounds = iterations = 0
-    solved = None
+    solved = adjusted = None      # the last adjustment and its stage
 
     def set_aside(rows: np.ndarray, why: str, round_: int) -> None:
         aside[rows] = True
@@ -201,7 +201,9 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
                  stages[-1]["points"], why)
 
     def run(round_: int):
-        nonlocal solved, state, iterations, rounds
+        nonlocal solved, adjusted, state, iterations, rounds
+        if solved is not None:      # not the last adjustment: its σ0 from its residuals, without a report
+            adjusted["sigma0"] = float(solved.sigma0)
         rounds += 1
         keep = without(len(scene.obs_image), problem.obs_index[aside])
         solved = None       # the last adjustment's problem and normal blocks: freed before the next is built
@@ -210,9 +212,10 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
         state = solved.solution.state
         summary = solved.solution.summary
         iterations += summary.iterations
-        stages.append({"stage": "adjust", "round": round_, "observations_in_cost": int(M - aside.sum()),
-                       "iterations": int(summary.iterations), "status": summary.status.value,
-                       "final_cost": float(summary.final_cost), "sigma0": float(solved.sigma0)})
+        adjusted = {"stage": "adjust", "round": round_, "observations_in_cost": int(M - aside.sum()),
+                    "iterations": int(summary.iterations), "status": summary.status.value,
+                    "final_cost": float(summary.final_cost), "sigma0": None}     # σ0: below, or from the report
+        stages.append(adjusted)
 
     round_ = 1
     while True:
@@ -243,6 +246,7 @@ def converge(scene: Scene, options: RefineOptions, *, build: Callable, adjust: C
         round_ += 1
     outcome = report(solved)
     solved = None
+    adjusted["sigma0"] = float(outcome.report["sigma0"])
     _final_reasons(problem, state, outcome.report["sigma0"], aside, reason, factor)
     convergence.update(_summary(problem, scene, full, outcome, aside, reason, stages, iterations, factor))
     outcome.report["convergence"] = convergence

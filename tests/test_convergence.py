@@ -186,4 +186,5 @@ def test_rounds_before_the_last_draw_up_no_report(monkeypatch):
     adjustments = [s for s in outcome.report["convergence"]["stages"] if s["stage"] == "adjust"]
     assert len(adjustments) >= 2 and len(reports) == 1
     assert adjustments[-1]["sigma0"] == reports[0] == outcome.report["sigma0"]
+    assert all(isinstance(a["sigma0"], float) and a["sigma0"] > 0 for a in adjustments)
 
