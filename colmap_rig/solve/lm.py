@@ -221,6 +221,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
     analysis = SparseAnalysis() if sparse else None    # the sparse pattern's ordering, found once
     inliers_initial = int(np.count_nonzero(loss.inliers(residual)))
     initial_cost = cost
+    round_off_cost = problem.round_off_cost    # a sum over every observation: once, not per iteration
     history = [cost]
     lam, nu = float(options.initial_lambda), 2.0
     rejected = cheirality_rejected = iteration = 0
@@ -246,9 +247,9 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
             status, message = Status.CONVERGENCE_GRADIENT, \
                 f"scaled gradient {cosine:.3e} <= gradient_tolerance {options.gradient_tolerance:g}"
             break
-        if cost <= problem.round_off_cost:      # error-free data: nothing left that arithmetic can resolve
+        if cost <= round_off_cost:              # error-free data: nothing left that arithmetic can resolve
             status, message = Status.CONVERGENCE_FUNCTION, \
-                f"cost {cost:.3e} at the floating-point resolution of the observations ({problem.round_off_cost:.3e})"
+                f"cost {cost:.3e} at the floating-point resolution of the observations ({round_off_cost:.3e})"
             break
         if iteration >= options.max_iterations:
             status, message = Status.MAX_ITERATIONS, f"{options.max_iterations} iterations"
