@@ -440,3 +440,24 @@ def test_medians_stop_when_the_points_agree_to_round_off(monkeypatch):
     R = so3.exp((np.array([0.3, -0.2, 0.1]) * (1.0 + rng.normal(0.0, 1e-14, size=(20, 3))))[None])
     Rm = geodesic_median(R, np.ones((1, 20), bool))
     assert calls["n"] < 50 and so3.angle_between(Rm, R[:, 0]).max() < 1e-13
+
+
+def test_geometric_median_of_points_equal_to_round_off_is_their_mean(monkeypatch):
+    """The lever arms of an exact rig model agree to a few ulps: no Weiszfeld iteration (it would only cycle on
+    round-off), the mean is returned."""
+    from colmap_rig.geometry import averaging
+
+    calls = {"n": 0}
+    norm = np.linalg.norm
+
+    def counting_norm(*args, **kwargs):
+        calls["n"] += 1
+        return norm(*args, **kwargs)
+
+    rng = np.random.default_rng(5)
+    base = np.array([-0.0694931890005, 0.0573639766192, -0.0360751298664])
+    x = (base * (1.0 + np.finfo(float).eps * rng.integers(-2, 3, size=(20, 3))))[None]
+    monkeypatch.setattr(averaging.np.linalg, "norm", counting_norm)
+    m = geometric_median(x, np.ones((1, 20), bool))
+    assert calls["n"] == 0
+    np.testing.assert_array_equal(m, x.mean(axis=1))

@@ -41,6 +41,7 @@ _MAD_EFFICIENCY = 0.37          # degrees of freedom of a MAD variance per sampl
 _WEISZFELD_ITERATIONS = 200
 _WEISZFELD_TOL = 1e-14
 _WEISZFELD_DECREASE = 1e-15   # relative decrease of the sum of distances below this (round-off): converged
+_COINCIDENT_ULPS = 8            # points within this many ulps of their mean coincide
 _FULL_SCATTER_MIN = 20          # fewer exposures: per-axis scales only (a 3×3 scatter needs more)
 _CHI2_3_MEDIAN = chi2_quantile(3, 0.5)           # χ²₃ quantiles
 _TRIM_Q = chi2_quantile(3, 0.975)
@@ -106,6 +107,8 @@ def geometric_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
     w_mask = mask.astype(np.float64)
     m = np.einsum("bk,bki->bi", w_mask, x) / np.sum(w_mask, axis=1)[:, None]
     scale = max(float(np.max(np.abs(x - m[:, None]) * w_mask[..., None], initial=0.0)), 1e-300)
+    if scale <= _COINCIDENT_ULPS * np.finfo(float).eps * float(np.max(np.abs(m), initial=0.0)):
+        return m            # the points coincide to round-off (an exact rig's lever arms): so do mean and median
     previous = np.inf
     for _ in range(_WEISZFELD_ITERATIONS):
         d = np.linalg.norm(x - m[:, None], axis=-1)

@@ -66,34 +66,35 @@ def log(R: np.ndarray) -> np.ndarray:
     return xyz * scale[..., None]
 
 
+def _quaternion_outer_map() -> tuple[np.ndarray, np.ndarray]:
+    """(A (16, 9), b (16,)) with vec(4 q qᵀ) = A vec(R) + b for a rotation R and its unit quaternion q
+    [w, x, y, z]: 4w² = 1 + tr R, 4wx = R₂₁ − R₁₂, 4xy = R₀₁ + R₁₀, …"""
+    A, b = np.zeros((4, 4, 9)), np.zeros((4, 4))
+    b[:] = np.diag(np.ones(4))
+    for k, signs in enumerate(((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))):    # the diagonal
+        A[k, k, [0, 4, 8]] = signs
+    for (i, j), (a, c, sign) in {(0, 1): (7, 5, -1), (0, 2): (2, 6, -1), (0, 3): (3, 1, -1),
+                                 (1, 2): (1, 3, 1), (1, 3): (2, 6, 1), (2, 3): (5, 7, 1)}.items():
+        A[i, j, a] = A[j, i, a] = 1.0
+        A[i, j, c] = A[j, i, c] = sign
+    return A.reshape(16, 9), b.reshape(16)
+
+
+_QUAT_OUTER_A, _QUAT_OUTER_B = _quaternion_outer_map()
+
+
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:
     """Unit quaternions [w, x, y, z] (N, 4) with w >= 0 from rotation matrices (N, 3, 3).
 
-    Shepperd's method: pivots on the largest of w², x², y², z² for full precision everywhere.
+    Shepperd's method: of 4 q qᵀ (linear in R), the row of its largest diagonal entry (the largest of
+    w², x², y², z²), normalised, for full precision everywhere; one product for the whole batch.
     """
     R = _as_batch(R, (3, 3), "R")
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    tr = m00 + m11 + m22
-    cand = np.stack([tr, m00, m11, m22], axis=-1)
-    pivot = np.argmax(cand, axis=-1)
-    q = np.empty(R.shape[:-2] + (4,))
-    # pivot w
-    s = np.sqrt(np.maximum(1.0 + tr, 1e-300)) * 2.0
-    qw = np.stack([0.25 * s, (R[..., 2, 1] - R[..., 1, 2]) / s,
-                   (R[..., 0, 2] - R[..., 2, 0]) / s, (R[..., 1, 0] - R[..., 0, 1]) / s], -1)
-    s = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 1e-300)) * 2.0
-    qx = np.stack([(R[..., 2, 1] - R[..., 1, 2]) / s, 0.25 * s,
-                   (R[..., 0, 1] + R[..., 1, 0]) / s, (R[..., 0, 2] + R[..., 2, 0]) / s], -1)
-    s = np.sqrt(np.maximum(1.0 - m00 + m11 - m22, 1e-300)) * 2.0
-    qy = np.stack([(R[..., 0, 2] - R[..., 2, 0]) / s, (R[..., 0, 1] + R[..., 1, 0]) / s,
-                   0.25 * s, (R[..., 1, 2] + R[..., 2, 1]) / s], -1)
-    s = np.sqrt(np.maximum(1.0 - m00 - m11 + m22, 1e-300)) * 2.0
-    qz = np.stack([(R[..., 1, 0] - R[..., 0, 1]) / s, (R[..., 0, 2] + R[..., 2, 0]) / s,
-                   (R[..., 1, 2] + R[..., 2, 1]) / s, 0.25 * s], -1)
-    choices = np.stack([qw, qx, qy, qz], axis=-2)
-    q = np.take_along_axis(choices, pivot[..., None, None], axis=-2)[..., 0, :]
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+    K = (R.reshape(-1, 9) @ _QUAT_OUTER_A.T + _QUAT_OUTER_B).reshape(-1, 4, 4)
+    rows = K[np.arange(len(K)), np.argmax(K[:, [0, 1, 2, 3], [0, 1, 2, 3]], axis=1)]
+    q = rows / np.linalg.norm(rows, axis=1, keepdims=True)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q.reshape(R.shape[:-2] + (4,))
 
 
 def matrix_from_quat(q: np.ndarray) -> np.ndarray:
