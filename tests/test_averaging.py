@@ -417,47 +417,43 @@ def test_noise_free_rig_is_exact():
     assert rot.max() < 1e-6 and lev.max() < 1e-12
 
 
-def test_medians_stop_when_the_points_agree_to_round_off(monkeypatch):
+@pytest.fixture
+def norm_calls(monkeypatch) -> dict:
+    """{"n": the calls of np.linalg.norm in colmap_rig.geometry.averaging so far} (its iterations)."""
+    from colmap_rig.geometry import averaging
+
+    calls = {"n": 0}
+    norm = np.linalg.norm
+
+    def counting_norm(*args, **kwargs):
+        calls["n"] += 1
+        return norm(*args, **kwargs)
+
+    monkeypatch.setattr(averaging.np.linalg, "norm", counting_norm)
+    return calls
+
+
+def test_medians_stop_when_the_points_agree_to_round_off(norm_calls):
     """Lever arms composed from one exact rig differ by round-off only: the step tolerance (relative
     to that spread) is below the arithmetic's resolution and Weiszfeld cycles; the solver stops once
     the sum of distances stops decreasing."""
-    from colmap_rig.geometry import averaging
-
-    calls = {"n": 0}
-    norm = np.linalg.norm
-
-    def counting_norm(*args, **kwargs):
-        calls["n"] += 1
-        return norm(*args, **kwargs)
-
     rng = np.random.default_rng(4)
     base = np.array([-0.0694931890005, 0.0573639766192, -0.0360751298664])
     x = (base * (1.0 + rng.normal(0.0, 1e-14, size=(20, 3))))[None]
-    monkeypatch.setattr(averaging.np.linalg, "norm", counting_norm)
     m = geometric_median(x, np.ones((1, 20), bool))
-    assert calls["n"] < 50 and np.abs(m[0] - base).max() < 1e-15
-    calls["n"] = 0
+    assert norm_calls["n"] < 50 and np.abs(m[0] - base).max() < 1e-15
+    norm_calls["n"] = 0
     R = so3.exp((np.array([0.3, -0.2, 0.1]) * (1.0 + rng.normal(0.0, 1e-14, size=(20, 3))))[None])
     Rm = geodesic_median(R, np.ones((1, 20), bool))
-    assert calls["n"] < 50 and so3.angle_between(Rm, R[:, 0]).max() < 1e-13
+    assert norm_calls["n"] < 50 and so3.angle_between(Rm, R[:, 0]).max() < 1e-13
 
 
-def test_geometric_median_of_points_equal_to_round_off_is_their_mean(monkeypatch):
+def test_geometric_median_of_points_equal_to_round_off_is_their_mean(norm_calls):
     """The lever arms of an exact rig model agree to a few ulps: no Weiszfeld iteration (it would only cycle on
     round-off), the mean is returned."""
-    from colmap_rig.geometry import averaging
-
-    calls = {"n": 0}
-    norm = np.linalg.norm
-
-    def counting_norm(*args, **kwargs):
-        calls["n"] += 1
-        return norm(*args, **kwargs)
-
     rng = np.random.default_rng(5)
     base = np.array([-0.0694931890005, 0.0573639766192, -0.0360751298664])
     x = (base * (1.0 + np.finfo(float).eps * rng.integers(-2, 3, size=(20, 3))))[None]
-    monkeypatch.setattr(averaging.np.linalg, "norm", counting_norm)
     m = geometric_median(x, np.ones((1, 20), bool))
-    assert calls["n"] == 0
+    assert norm_calls["n"] == 0
     np.testing.assert_array_equal(m, x.mean(axis=1))
