@@ -225,7 +225,6 @@ def chi2_sf(dof: int, x: float) -> float:
     return _chi2_tails(dof, float(x))[1]
 
 
-@lru_cache(maxsize=1024)    # a few distinct arguments per run; each solve ~1 ms (decimals)
 def chi2_quantile(dof: int, p: float) -> float:
     """The x with P(χ²_dof ≤ x) = p, integer ``dof`` ≤ 100 (scipy.special.chdtri(dof, 1 − p))."""
     return _quantile(lambda x: _chi2_tails(dof, x), float(p), float(dof))
@@ -236,7 +235,7 @@ def f_cdf(dfn: float, dfd: float, x: float) -> float:
     return _f_tails(float(dfn), float(dfd), float(x))[0]
 
 
-@lru_cache(maxsize=1024)    # a few distinct arguments per run; each solve ~1 ms (decimals)
+@lru_cache(maxsize=1024)    # the averaging asks for the same few per run; each solve ~1 ms (decimals)
 def f_quantile(dfn: float, dfd: float, p: float) -> float:
     """The x with P(F(dfn, dfd) ≤ x) = p (scipy.special.fdtri)."""
     dfn, dfd = float(dfn), float(dfd)

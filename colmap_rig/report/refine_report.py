@@ -22,7 +22,6 @@ from colmap_rig.stats.residuals import grouped_rms, grouped_robust, rmsre, sigma
 log = logging.getLogger(__name__)
 
 
-
 def unit_weight_sigma0(problem: Problem, image_r: np.ndarray, prior_r: np.ndarray, options: RefineOptions
                        ) -> tuple[float, str]:
     """σ0 = sqrt(vᵀPv / r) of ``problem`` from its whitened residuals at a solution (image (M, 2), prior

@@ -12,7 +12,6 @@ from __future__ import annotations
 import enum
 import logging
 from dataclasses import dataclass
-
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -37,7 +36,7 @@ class Factorization:
     """A positive-definite reduced system S (n × n) factorised; ``solve(b (n,)) -> (n,)``.
 
     ``factor``: dense, the Fortran-ordered n × n U of S = UᵀU (LAPACK's potrf; its strict lower
-    triangle holds what was there before); sparse, a :class:`colmap_rig.solve.cholesky.NumericCholesky`."""
+    triangle holds what was there before); sparse, a :class:`colmap_rig.solve.cholesky.SupernodalFactor`."""
 
     kind: LinearSolver
     size: int
