@@ -203,16 +203,34 @@ void coupling_blocks(const double *v_inv, const double *w_point_major, const i64
     }
 }
 
+#define POINT_BLOCKS_PREFETCH 8
+
 void point_blocks(const double *w, const double *r, const double *Jp, i64 num_types, const double *const *jacobians,
                   const i64 *jacobian_k, const i64 *obs_entry, i64 M, const i64 *point_obs_ptr, const i64 *point_obs,
                   i64 num_points, const i64 *point_major_offset, double *V, double *g_points, double *w_point_major,
                   int threads)
 {
+    /* The observations of a point lie anywhere in the (image-major) arrays, which the coupling loop
+       has just pushed out of the cache: each one's rows are prefetched POINT_BLOCKS_PREFETCH
+       observations ahead (S benchmark, after coupling_blocks: median 3.5 -> 2.3 ms). */
+    const i64 num_listed = point_obs_ptr[num_points];
     #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
     for (i64 p = 0; p < num_points; ++p) {
         double *Vp = V + 9 * p, *gp = g_points + 3 * p;
         for (i64 s = point_obs_ptr[p]; s < point_obs_ptr[p + 1]; ++s) {
             const i64 m = point_obs[s];
+            if (s + POINT_BLOCKS_PREFETCH < num_listed) {
+                const i64 ahead = point_obs[s + POINT_BLOCKS_PREFETCH];
+                __builtin_prefetch(Jp + 6 * ahead);
+                __builtin_prefetch(r + 2 * ahead);
+                __builtin_prefetch(w + ahead);
+                for (i64 t = 0; t < num_types; ++t) {
+                    const double *J = jacobians[t] + 2 * jacobian_k[t] * ahead;
+                    __builtin_prefetch(J);
+                    __builtin_prefetch(J + 2 * jacobian_k[t] - 1);       /* the rows' last line */
+                    __builtin_prefetch(obs_entry + t * M + ahead);
+                }
+            }
             const double wm = w[m];
             const double *jp = Jp + 6 * m;
             for (int a = 0; a < 3; ++a) {
