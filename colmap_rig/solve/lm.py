@@ -43,6 +43,10 @@ from colmap_rig.solve.summary import IterationRecord, SolveSummary, Status, Timi
 logger = logging.getLogger(__name__)
 
 _GAUSS_NEWTON_LAMBDA = 1e-9   # damping at which a step counts as Gauss–Newton
+# from this damping on the undamped step is tried first (λ·diag(JᵀJ) a millionth of the diagonal: the damped step
+# would be Gauss–Newton's in all but round-off), so that at the solution the system the statistics need is the
+# one the last step was computed from, not a second reduction (S: 5 reductions instead of 6)
+_DIRECT_GAUSS_NEWTON_LAMBDA = 1e-6
 _MIN_LAMBDA = 1e-12
 _LAMBDA_DECREASE_FLOOR = 0.1   # λ shrinks at most 10× per accepted step
 _OUTER_SHARE = 0.5             # points with this share of observations beyond the loss scale: second-order model
@@ -257,16 +261,19 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         if lam > options.max_lambda:
             status, message = Status.FAILURE, f"no decrease found: lambda {lam:.1e} > max_lambda {options.max_lambda:g}"
             break
-        step = _step(system, lam, analysis, clock)
+        direct = lam <= _DIRECT_GAUSS_NEWTON_LAMBDA and not gauss_newton_rejected
+        step = _step(system, 0.0, analysis, clock) if direct else None
+        direct = step is not None
+        step = step or _step(system, lam, analysis, clock)
         if step is None:
             iteration += 1
             rejected += 1
             lam, nu = lam * nu, nu * 2.0
             record(False, float("nan"), float("nan"), "reduced system not positive definite")
             continue
-        note = ""
+        note = "Gauss-Newton step " if direct else ""
         if cost > 0 and step.predicted / cost <= options.function_tolerance:
-            gn = step if lam <= _GAUSS_NEWTON_LAMBDA else \
+            gn = step if step.lam <= _GAUSS_NEWTON_LAMBDA else \
                 None if gauss_newton_rejected else _gauss_newton_step(system, lam, analysis, clock)
             if gn is None or gn.predicted / cost <= options.function_tolerance:
                 final_step = gn
@@ -299,7 +306,8 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         rho = change / step.predicted if (np.isfinite(new_cost) and step.predicted > 0) else -np.inf
         if rho > 0:
             state, front, cost = new_state, new_front, new_cost
-            lam = max(step.lam * max(_LAMBDA_DECREASE_FLOOR, 1.0 - (2.0 * rho - 1.0) ** 3), _MIN_LAMBDA)
+            lam = max((lam if direct else step.lam) * max(_LAMBDA_DECREASE_FLOOR, 1.0 - (2.0 * rho - 1.0) ** 3),
+                      _MIN_LAMBDA)
             nu = 2.0
             gauss_newton_rejected = False
             history.append(cost)
