@@ -9,7 +9,8 @@ too slowly: the street and Maltese benchmarks took 8 iterations with 1/3, 5 with
 - function: the *Gauss–Newton* predicted relative decrease ≤ function_tolerance. When the damped
   step predicts little, the step at λ ≈ 0 is computed: if it also predicts little the solve has
   converged, otherwise it is tried (a large λ on an ill-conditioned block — a forward-moving rig —
-  makes damped steps, and actual decreases, small long before the minimum);
+  makes damped steps, and actual decreases, small long before the minimum). From λ ≤ 1e-6 on, the
+  step at λ = 0 is tried first (until one is rejected at that linearisation);
 - parameter: scaled step ‖D^½ δ‖ ≤ parameter_tolerance · ‖r‖ (D = diag JᵀJ: the step in residual units);
 - max_iterations (trial steps, accepted or not).
 
