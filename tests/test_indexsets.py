@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from colmap_rig.indexsets import distinct, member, without
+from colmap_rig.indexsets import distinct, member, stable_order, unique_inverse, without
 
 
 @pytest.mark.parametrize("size, high", [(0, 5), (1, 5), (1000, 10), (5000, 10**6), (300, 2**40)])
@@ -31,3 +31,23 @@ def test_without_equals_np_setdiff1d(size, count):
     excluded = np.random.default_rng(count).integers(0, max(size, 1), size=count)
     np.testing.assert_array_equal(without(size, excluded), np.setdiff1d(np.arange(size), excluded))
     np.testing.assert_array_equal(without(size, list(excluded)), np.setdiff1d(np.arange(size), excluded))
+
+
+# sizes on both sides of the uint8 / uint16 / int64 and table / sort switches, with many ties
+@pytest.mark.parametrize("count, size", [(0, 1), (1, 1), (1000, 200), (1000, 256), (1000, 257), (5000, 40_000),
+                                         (5000, 65_536), (5000, 65_537), (3000, 10**9)])
+def test_stable_order_equals_stable_argsort(count, size):
+    keys = np.random.default_rng(count + size).integers(0, size, size=count)
+    got = stable_order(keys, size)
+    np.testing.assert_array_equal(got, np.argsort(keys, kind="stable"))
+    assert got.dtype == np.intp
+
+
+@pytest.mark.parametrize("count, size", [(0, 1), (1, 3), (1000, 200), (1000, 6000), (1000, 10**6), (3000, 2**40)])
+def test_unique_inverse_equals_np_unique(count, size):
+    keys = np.random.default_rng(count).integers(0, size, size=count)
+    values, inverse = unique_inverse(keys, size)
+    expected_values, expected_inverse = np.unique(keys, return_inverse=True)
+    np.testing.assert_array_equal(values, expected_values)
+    np.testing.assert_array_equal(inverse, expected_inverse.ravel())
+    assert values.dtype == np.int64 and inverse.dtype == np.intp and inverse.shape == (count,)

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from colmap_rig.indexsets import distinct
+from colmap_rig.indexsets import distinct, stable_order, unique_inverse
 from colmap_rig.problem.linearization import Linearization
 from colmap_rig.solve.linear import mirror_upper
 from colmap_rig.solve.kernels import (column_gradient, coupling_blocks, gram_blocks, negated_triplets, point_blocks,
@@ -199,7 +199,7 @@ class SchurStructure:
         point_index[self.eliminated] = np.arange(Pe)
         obs_pe = point_index[obs_point]                               # (M,) -1 for held points
         with_point = np.flatnonzero(obs_pe >= 0)
-        self.point_obs = with_point[np.argsort(obs_pe[with_point], kind="stable")]    # observations by point
+        self.point_obs = with_point[stable_order(obs_pe[with_point], Pe)]    # observations by point
         self.point_obs_ptr = np.searchsorted(obs_pe[self.point_obs], np.arange(Pe + 1)).astype(np.int64)
 
         types, entry_obs = [], []
@@ -215,8 +215,8 @@ class SchurStructure:
             ob = np.where((ob >= 0) & has_free[np.maximum(ob, 0)], ob, -1)
             ent_obs = np.flatnonzero((ob >= 0) & (obs_pe >= 0))
             keys = ob[ent_obs] * max(Pe, 1) + obs_pe[ent_obs]
-            ent_keys, ent_of_obs = np.unique(keys, return_inverse=True)
-            entry_obs.append((ent_obs, ent_of_obs.ravel()))
+            ent_keys, ent_of_obs = unique_inverse(keys, B * max(Pe, 1))
+            entry_obs.append((ent_obs, ent_of_obs))
             types.append(_BlockType(name=block.name, k=k, num_instances=B, columns=columns, obs_block=ob,
                                     ent_inst=ent_keys // max(Pe, 1), ent_point=ent_keys % max(Pe, 1)))
         used = np.concatenate([t.columns[t.columns >= 0] for t in types]) if types else np.zeros(0, np.int64)
@@ -231,13 +231,12 @@ class SchurStructure:
             for b2 in range(b1, len(types)):
                 t2 = types[b2]
                 both = np.flatnonzero((t1.obs_block >= 0) & (t2.obs_block >= 0))
-                keys, target = np.unique(t1.obs_block[both] * t2.num_instances + t2.obs_block[both],
-                                         return_inverse=True)
+                keys, target = unique_inverse(t1.obs_block[both] * t2.num_instances + t2.obs_block[both],
+                                              t1.num_instances * t2.num_instances)
                 placement = _Placement.of_blocks(t1.columns, t2.columns, keys // t2.num_instances,
                                                  keys % t2.num_instances, mirror=b1 != b2)
-                target = target.ravel()
-                u_terms.append(_UTerm(b1, b2, np.searchsorted(np.sort(target), np.arange(keys.size + 1)),
-                                      both[np.argsort(target, kind="stable")], placement,
+                ptr = np.concatenate([[0], np.cumsum(np.bincount(target, minlength=keys.size))])
+                u_terms.append(_UTerm(b1, b2, ptr, both[stable_order(target, keys.size)], placement,
                                       placement.rows * n + placement.cols))
         self.u_terms = tuple(u_terms)
         self.u_pos = np.concatenate([u.pos for u in u_terms]) if u_terms else np.zeros(0, np.int64)
@@ -255,7 +254,8 @@ class SchurStructure:
         instance = np.concatenate([t.ent_inst + g0 for t, g0 in zip(types, first_instance)] or [np.zeros(0, np.int64)])
         point = np.concatenate([t.ent_point for t in types] or [np.zeros(0, np.int64)])
         instance_k = np.repeat([t.k for t in types], B).astype(np.int64)
-        point_order = np.lexsort((instance, point))
+        G = int(B.sum())
+        point_order = stable_order(point * G + instance, num_eliminated * G)        # by point, then instance
         position = np.empty_like(point_order)
         position[point_order] = np.arange(point_order.size)
         pm_size = 3 * instance_k[instance[point_order]]
@@ -264,7 +264,6 @@ class SchurStructure:
         for b, (t, (obs, ent)) in enumerate(zip(types, entry_obs)):      # a loop over block types (a handful)
             obs_instance[b] = np.where(t.obs_block >= 0, t.obs_block + first_instance[b], -1)
             obs_entry[b, obs] = position[first_entry[b] + ent]
-        G = int(B.sum())
         return _Entries(
             point=point, position=position,
             instance_ptr=np.searchsorted(instance, np.arange(G + 1)).astype(np.int64),
