@@ -270,3 +270,20 @@ def test_rejection_rounds_report_the_tests_of_the_final_solution(maltese):
     fresh = ol.point_tests(out)
     for key in ("redundancy", "statistic", "p_value"):
         np.testing.assert_array_equal(out.observation_tests[key], fresh[key])
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_rejection_of_tied_statistics_does_not_follow_round_off(flip):
+    """Two rays of a point seen twice test the same epipolar residual: statistics equal to round-off. The
+    ray with the larger residual goes, whichever statistic round-off made larger; elsewhere the largest."""
+    from types import SimpleNamespace
+
+    tie = [266.9781746673643, 266.9781748984685][::-1 if flip else 1]
+    stat = np.array([tie[0], 50.0, tie[1], 120.0, 90.0, 5.0, np.nan])
+    obs_point = np.array([0, 1, 0, 1, 1, 2, 2])
+    residual = np.array([[7.43, 0.1], [1.0, 1.0], [0.19, 7.35], [4.0, 0.0], [3.0, 0.0], [0.1, 0.1], [9.0, 9.0]])
+    outcome = SimpleNamespace(
+        problem=SimpleNamespace(obs_point=obs_point, obs_index=np.arange(7) + 100, obs_sigma_px=np.full(7, 0.5)),
+        solution=SimpleNamespace(linearization=SimpleNamespace(residual=residual)))
+    rows = ol.rejected_observations(outcome, {"statistic": stat, "threshold": 13.8})
+    np.testing.assert_array_equal(rows, [100, 103])      # point 0: the larger residual; 1: the largest statistic

@@ -56,6 +56,7 @@ from colmap_rig.stats.schur_inverse import CHUNK_FLOATS, DENSE_INVERSE_MAX, Inve
 logger = logging.getLogger(__name__)
 
 MIN_REDUNDANCY = 1e-6           # min eigenvalue of R_m below this: the observation is untestable
+_TIED_RTOL = 1e-6               # statistics of one point this close (relative) test the same residual
 
 
 class Adjusted(Protocol):
@@ -271,14 +272,20 @@ def rejected_observations(outcome: Adjusted, tests: dict, threshold: float | Non
     """Rows (K,) of the *scene's* observation arrays (``problem.obs_index``) to remove in one rejection
     round: of each point's observations above ``threshold`` (default ``tests["threshold"]``) only the
     one with the largest statistic — a blunder inflates the statistics of the other rays of its point
-    too, and removing them all at once discards good observations. Untestable observations are never
-    among them."""
+    too, and removing them all at once discards good observations. Statistics within ``_TIED_RTOL`` of
+    the largest tie with it (a point seen twice: both rays test the one residual across the epipolar
+    line, so the data cannot tell which ray is wrong, and round-off would choose): of those, the one
+    with the larger residual (px) goes, then the earlier row. Untestable observations are never among them."""
     thr = tests["threshold"] if threshold is None else float(threshold)
     stat = np.nan_to_num(np.asarray(tests["statistic"]), nan=-np.inf)
     above = np.flatnonzero(stat > thr)
-    point = outcome.problem.obs_point[above]
-    order = above[np.lexsort((-stat[above], point))]
-    _, first = np.unique(outcome.problem.obs_point[order], return_index=True)
+    obs_point = outcome.problem.obs_point
+    best = np.full(int(obs_point.max(initial=-1)) + 1, -np.inf)
+    np.maximum.at(best, obs_point[above], stat[above])
+    tied = above[stat[above] >= best[obs_point[above]] * (1.0 - _TIED_RTOL)]
+    residual_px = outcome.solution.linearization.residual[tied] * outcome.problem.obs_sigma_px[tied, None]
+    order = tied[np.lexsort((-np.hypot(residual_px[:, 0], residual_px[:, 1]), obs_point[tied]))]
+    _, first = np.unique(obs_point[order], return_index=True)
     return np.sort(outcome.problem.obs_index[order[first]])
 
 
