@@ -76,24 +76,30 @@ def chordal_mean(R: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def geodesic_median(R: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Geodesic L1 median on SO(3) by Weiszfeld / IRLS: R (B, K, 3, 3), mask (B, K) -> (B, 3, 3).
 
-    Starts from the chordal mean; steps in the tangent space at the current estimate. Stops on a
-    small step or when the sum of distances stops decreasing (rotations that agree to round-off,
-    as the relative rotations of an exact rig do: the iteration then cycles).
+    Starts from the chordal mean; steps in the tangent space at the current estimate. A row stops on
+    a small step or when its sum of distances stops decreasing (rotations that agree to round-off,
+    as the relative rotations of an exact rig do: the iteration then cycles); each row stops where
+    it would alone, the others go on.
     """
     Rm = chordal_mean(R, mask)
     w_mask = mask.astype(np.float64)
-    previous = np.inf
+    previous = np.full(len(R), np.inf)
+    rows = np.arange(len(R))                                       # the rows still iterating
     for _ in range(_WEISZFELD_ITERATIONS):
-        v = so3.log(np.swapaxes(Rm, -1, -2)[:, None] @ R)          # (B, K, 3)
+        v = so3.log(np.swapaxes(Rm[rows], -1, -2)[:, None] @ R[rows])   # (b, K, 3)
         d = np.linalg.norm(v, axis=-1)
-        total = np.sum(w_mask * d, axis=1)
-        if np.all(total >= previous * (1.0 - _WEISZFELD_DECREASE)):
-            break
-        previous = total
-        w = w_mask / np.maximum(d, 1e-12)
+        total = np.sum(w_mask[rows] * d, axis=1)
+        going = total < previous[rows] * (1.0 - _WEISZFELD_DECREASE)
+        if not going.all():
+            rows, v, d, total = rows[going], v[going], d[going], total[going]
+            if not rows.size:
+                break
+        previous[rows] = total
+        w = w_mask[rows] / np.maximum(d, 1e-12)
         step = np.einsum("bk,bki->bi", w, v) / np.sum(w, axis=1)[:, None]
-        Rm = Rm @ so3.exp(step)
-        if np.max(np.abs(step)) < _WEISZFELD_TOL:
+        Rm[rows] = Rm[rows] @ so3.exp(step)
+        rows = rows[np.max(np.abs(step), axis=1) >= _WEISZFELD_TOL]
+        if not rows.size:
             break
     return Rm
 
@@ -101,26 +107,33 @@ def geodesic_median(R: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def geometric_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Geometric (L1) median by Weiszfeld: x (B, K, 3), mask (B, K) -> (B, 3).
 
-    Stops on a small step or when the sum of distances stops decreasing (points that agree to
-    round-off, as the lever arms of an exact rig do: the iteration then cycles).
+    A row stops on a small step (relative to its spread) or when its sum of distances stops
+    decreasing (points that agree to round-off, as the lever arms of an exact rig do: the iteration
+    then cycles); each row stops where it would alone, the others go on.
     """
     w_mask = mask.astype(np.float64)
     m = np.einsum("bk,bki->bi", w_mask, x) / np.sum(w_mask, axis=1)[:, None]
-    scale = max(float(np.max(np.abs(x - m[:, None]) * w_mask[..., None], initial=0.0)), 1e-300)
-    if scale <= _COINCIDENT_ULPS * np.finfo(float).eps * float(np.max(np.abs(m), initial=0.0)):
-        return m            # the points coincide to round-off (an exact rig's lever arms): so do mean and median
-    previous = np.inf
+    scale = np.maximum(np.max(np.abs(x - m[:, None]) * w_mask[..., None], axis=(1, 2), initial=0.0), 1e-300)
+    # the points coincide to round-off (an exact rig's lever arms): so do mean and median
+    rows = np.flatnonzero(scale > _COINCIDENT_ULPS * np.finfo(float).eps * np.max(np.abs(m), axis=1, initial=0.0))
+    if not rows.size:
+        return m
+    previous = np.full(len(x), np.inf)
     for _ in range(_WEISZFELD_ITERATIONS):
-        d = np.linalg.norm(x - m[:, None], axis=-1)
-        total = np.sum(w_mask * d, axis=1)
-        if np.all(total >= previous * (1.0 - _WEISZFELD_DECREASE)):
-            break
-        previous = total
-        w = w_mask / np.maximum(d, 1e-12 * scale)
-        new = np.einsum("bk,bki->bi", w, x) / np.sum(w, axis=1)[:, None]
-        done = np.max(np.abs(new - m)) < _WEISZFELD_TOL * scale
-        m = new
-        if done:
+        d = np.linalg.norm(x[rows] - m[rows, None], axis=-1)
+        total = np.sum(w_mask[rows] * d, axis=1)
+        going = total < previous[rows] * (1.0 - _WEISZFELD_DECREASE)
+        if not going.all():
+            rows, d, total = rows[going], d[going], total[going]
+            if not rows.size:
+                break
+        previous[rows] = total
+        w = w_mask[rows] / np.maximum(d, 1e-12 * scale[rows, None])
+        new = np.einsum("bk,bki->bi", w, x[rows]) / np.sum(w, axis=1)[:, None]
+        moving = np.max(np.abs(new - m[rows]), axis=1) >= _WEISZFELD_TOL * scale[rows]
+        m[rows] = new
+        rows = rows[moving]
+        if not rows.size:
             break
     return m
 
