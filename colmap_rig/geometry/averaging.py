@@ -149,35 +149,126 @@ def outlier_bound2(n: int, probability: float) -> float:
     return 3.0 * f_quantile(3, nu, 1.0 - probability)
 
 
-def _classify(v: np.ndarray, floor: float, bound2: float) -> tuple[np.ndarray, np.ndarray]:
-    """Residuals about the robust centre (n, 3) -> (outlier (n,) bool, per-axis σ (3,)).
+def _masked_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median over axis 1 of the entries where ``mask``: x (B, K, ...), mask (B, K), a True in each row -> (B, ...).
+
+    Each row's ``np.median`` bit for bit: its middle entry, or the mean of its two middle ones.
+    """
+    ordered = np.sort(np.where(mask.reshape(mask.shape + (1,) * (x.ndim - 2)), x, np.inf), axis=1)
+    n, rows = mask.sum(axis=1), np.arange(len(x))
+    return (ordered[rows, (n - 1) // 2] + ordered[rows, n // 2]) / 2
+
+
+def _classify(v: np.ndarray, mask: np.ndarray, floor: np.ndarray, bound2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals about the robust centres v (B, K, 3) where mask (B, K), floors (B,), squared bounds (B,)
+    -> (outlier (B, K) bool, per-axis σ (B, 3)); each row as it would be alone.
 
     Scatter: per-axis MAD scales (floored); from ``_FULL_SCATTER_MIN`` exposures on, refined to a
     full 3×3 scatter by trimmed reweighting (97.5 % χ²₃ cut, median-consistency rescaling,
     eigenvalues floored), so that anisotropic errors in any direction keep the χ²₃ calibration.
     """
-    S = np.diag(np.maximum(_MAD_TO_SIGMA * np.median(np.abs(v), axis=0), floor) ** 2)
-    if len(v) >= _FULL_SCATTER_MIN:
+    S = np.zeros((len(v), 3, 3))
+    S[:, [0, 1, 2], [0, 1, 2]] = np.maximum(_MAD_TO_SIGMA * _masked_median(np.abs(v), mask), floor[:, None]) ** 2
+    full = np.flatnonzero(mask.sum(axis=1) >= _FULL_SCATTER_MIN)
+    if full.size:
+        v_f, mask_f, S_f, floor2_f = v[full], mask[full], S[full], floor[full, None] ** 2
         for _ in range(3):
-            d2 = np.einsum("ni,ij,nj->n", v, np.linalg.inv(S), v)
-            keep = d2 <= _TRIM_Q / _CHI2_3_MEDIAN * max(float(np.median(d2)), 1e-300)
-            S = v[keep].T @ v[keep] / keep.sum() / _TRIM_CORRECTION
-            lam, V = np.linalg.eigh(S)
-            S = (V * np.maximum(lam, floor ** 2)) @ V.T
-    d2 = np.einsum("ni,ij,nj->n", v, np.linalg.inv(S), v)
-    return d2 > bound2, np.sqrt(np.diag(S))
+            d2 = np.einsum("bki,bij,bkj->bk", v_f, np.linalg.inv(S_f), v_f)
+            cut = _TRIM_Q / _CHI2_3_MEDIAN * np.maximum(_masked_median(d2, mask_f), 1e-300)
+            keep = mask_f & (d2 <= cut[:, None])
+            S_f = np.einsum("bk,bki,bkj->bij", keep.astype(np.float64), v_f, v_f) \
+                / keep.sum(axis=1)[:, None, None] / _TRIM_CORRECTION
+            lam, V = np.linalg.eigh(S_f)
+            S_f = (V * np.maximum(lam, floor2_f)[:, None, :]) @ np.swapaxes(V, 1, 2)
+        S[full] = S_f
+    d2 = np.einsum("bki,bij,bkj->bk", v, np.linalg.inv(S), v)
+    return mask & (d2 > bound2[:, None]), np.sqrt(np.diagonal(S, axis1=1, axis2=2))
 
 
-def _dispersion(values: np.ndarray, factor: float = 1.0) -> dict:
-    if values.size == 0:
-        return {"median": None, "max": None}
-    return {"median": float(np.median(values) * factor), "max": float(np.max(values) * factor)}
+@dataclass(frozen=True)
+class SensorAverages:
+    """The averaged relative poses of B sensors against their reference, from K exposures each (masked)."""
+
+    rotation: np.ndarray      # (B, 3, 3) chordal mean over the kept exposures
+    centre: np.ndarray        # (B, 3) mean centre of the sensor in the reference frame, kept exposures
+    outlier: np.ndarray       # (B, K) bool, exposures flagged by the robust pass (False where masked)
+    angle: np.ndarray         # (B, K) rad, of each exposure's rotation from ``rotation``
+    distance: np.ndarray      # (B, K) of each exposure's centre from ``centre``
+    outlier_test: list[dict]  # (B,) the report's "outlier_test" entries
+
+
+def _masked_mean(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Mean over axis 1 of the entries where ``mask``: x (B, K, 3), mask (B, K) -> (B, 3); np.mean's sums."""
+    return np.sum(x * mask[..., None], axis=1) / mask.sum(axis=1)[:, None]
+
+
+def _medians(R: np.ndarray, c: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Geodesic median of R (B, K, 3, 3) and geometric median of c (B, K, 3) where mask (B, K) -> (B, 3, 3), (B, 3).
+
+    Rows with equal counts share one batch, packed without gaps: the medians stop when the sum of
+    distances stops decreasing, a test at round-off level, so a row's sums must be those it would
+    have alone, not sums over gaps (numpy's pairwise summation would group them differently).
+    """
+    n = mask.sum(axis=1)
+    R_med, c_med = np.empty((len(n), 3, 3)), np.empty((len(n), 3))
+    for k in np.unique(n).tolist():
+        rows = np.flatnonzero(n == k)
+        ones = np.ones((rows.size, k), dtype=bool)
+        R_med[rows] = geodesic_median(R[rows][mask[rows]].reshape(rows.size, k, 3, 3), ones)
+        c_med[rows] = geometric_median(c[rows][mask[rows]].reshape(rows.size, k, 3), ones)
+    return R_med, c_med
+
+
+def average_sensors(R_e: np.ndarray, c_e: np.ndarray, mask: np.ndarray, floor_rot: float, floor_ctr: float,
+                    p_half: float, min_exposures: int, names: Sequence[str]) -> SensorAverages:
+    """Robust averages of B sensors' relative poses, each as it would be alone, in one batch.
+
+    R_e (B, K, 3, 3) ``sensor_from_ref`` rotations and c_e (B, K, 3) the sensor's centres in the
+    reference frame where mask (B, K) (finite values elsewhere); floors of the robust rotation (rad)
+    and centre scales; ``p_half`` the false-rejection rate of each of the two tests; rows with fewer
+    than ``min_exposures`` exposures are not tested; ``names`` (B,) for the log.
+    """
+    n = mask.sum(axis=1)
+    outlier = np.zeros(mask.shape, dtype=bool)
+    outlier_test: list[dict] = [{"applied": False} for _ in n]
+    robust = np.flatnonzero(n >= min_exposures)
+    if robust.size:
+        m = mask[robust]
+        R_med, c_med = _medians(R_e[robust], c_e[robust], m)
+        bound2 = np.array([outlier_bound2(int(k), p_half) for k in n[robust]])
+        v = np.concatenate([so3.log(np.swapaxes(R_med, 1, 2)[:, None] @ R_e[robust]), c_e[robust] - c_med[:, None]])
+        floors = np.repeat([floor_rot, floor_ctr], robust.size)
+        out, sig = _classify(v, np.concatenate([m, m]), floors, np.concatenate([bound2, bound2]))
+        flagged = out[:robust.size] | out[robust.size:]
+        for i, row in enumerate(robust):
+            outlier_test[row] = {"applied": True, "bound_sigma": float(np.sqrt(bound2[i])),
+                                 "rotation_sigma_arcsec": (sig[i] * _ARCSEC).tolist(),
+                                 "centre_sigma": sig[robust.size + i].tolist()}
+        count = flagged.sum(axis=1)
+        for i in np.flatnonzero(2 * count > n[robust]):
+            log.warning("sensor %s: the robust pass flags %d of %d exposures; none rejected",
+                        names[robust[i]], count[i], n[robust[i]])
+            flagged[i] = False
+        outlier[robust] = flagged
+    keep = mask & ~outlier
+    R_mean = chordal_mean(R_e, keep)
+    c_mean = _masked_mean(c_e, keep)
+    angle = np.linalg.norm(so3.log(np.swapaxes(R_mean, 1, 2)[:, None] @ R_e), axis=-1)
+    distance = np.linalg.norm(c_e - c_mean[:, None], axis=-1)
+    return SensorAverages(rotation=R_mean, centre=c_mean, outlier=outlier, angle=angle, distance=distance,
+                          outlier_test=outlier_test)
+
+
+def _dispersions(values: np.ndarray, masks: np.ndarray, factor: float) -> list[dict]:
+    """{median, max} × ``factor`` of each row of values (B, K) over its mask (B, K) (a True in each row)."""
+    median = _masked_median(values, masks) * factor
+    largest = np.max(np.where(masks, values, -np.inf), axis=1) * factor
+    return [{"median": a, "max": b} for a, b in zip(median.tolist(), largest.tolist())]
 
 
 def _robust_poses(R: np.ndarray, centre: np.ndarray, mask: np.ndarray) -> Rigid:
     """Robust mean of B sets of K ``b_from_a`` poses given as rotation (B,K,3,3), centre of b in a (B,K,3)."""
-    Rm = geodesic_median(R, mask)
-    c = geometric_median(centre, mask)
+    Rm, c = _medians(R, centre, mask)
     return Rigid(Rm, -np.einsum("bij,bj->bi", Rm, c))
 
 
@@ -253,63 +344,52 @@ def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayo
     for r in range(len(layout.rig_id)):
         ref = int(layout.rig_ref_sensor[r])
         frames = np.flatnonzero(layout.frame_rig == r)
-        sensors = [s for s in np.flatnonzero(layout.sensor_rig == r) if s != ref]
-        rel: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        for s in sensors:
-            both = frames[(table[frames, s] >= 0) & (table[frames, ref] >= 0)]
-            if both.size == 0:
-                if not given_mask[s]:
-                    raise InputError(source, f"sensor {layout.sensor_name[s]!r} is never posed in the same exposure "
-                                             f"as its reference sensor {layout.sensor_name[ref]!r}; give its pose "
-                                             f"in a rig config")
-                continue
-            sensor_from_ref = cam_from_world[table[both, s]].compose(cam_from_world[table[both, ref]].inverse())
-            rel[s] = (both, sensor_from_ref.rotation, sensor_from_ref.target_origin_in_source())
-        lever = [np.linalg.norm(c, axis=1) for _, _, c in rel.values()]
-        length_scale = max(float(np.median(np.concatenate(lever))) if lever else 0.0, 1e-6 * extent, 1e-300)
+        sensors = np.array([s for s in np.flatnonzero(layout.sensor_rig == r) if s != ref], dtype=np.int64)
+        mask = (table[np.ix_(frames, sensors)] >= 0).T & (table[frames, ref] >= 0)    # (B, F_r): posed with ref
+        for s in sensors[~mask.any(axis=1) & ~given_mask[sensors]]:
+            raise InputError(source, f"sensor {layout.sensor_name[s]!r} is never posed in the same exposure "
+                                     f"as its reference sensor {layout.sensor_name[ref]!r}; give its pose "
+                                     f"in a rig config")
+        posed_with_ref = mask.any(axis=1)
+        sensors, mask = sensors[posed_with_ref], mask[posed_with_ref]
+        if not sensors.size:
+            continue
+        row, col = np.nonzero(mask)                                 # by sensor, then frame
+        sensor_from_ref = cam_from_world[table[frames[col], sensors[row]]].compose(
+            cam_from_world[table[frames[col], ref]].inverse())
+        R_e = np.broadcast_to(np.eye(3), mask.shape + (3, 3)).copy()
+        c_e = np.zeros(mask.shape + (3,))
+        R_e[row, col], c_e[row, col] = sensor_from_ref.rotation, sensor_from_ref.target_origin_in_source()
+        length_scale = max(float(np.median(np.linalg.norm(c_e[row, col], axis=1))), 1e-6 * extent, 1e-300)
         floor_ctr = options.min_translation_sigma * length_scale
 
-        for s, (both, R_e, c_e) in rel.items():
-            n = both.size
-            outlier = np.zeros(n, dtype=bool)
-            bounds: dict = {"applied": False}
-            if n >= options.min_exposures:
-                ones = np.ones((1, n), dtype=bool)
-                R_med = geodesic_median(R_e[None], ones)[0]
-                c_med = geometric_median(c_e[None], ones)[0]
-                bound2 = outlier_bound2(n, p_half)
-                out_rot, sig_rot = _classify(so3.log(R_med.T @ R_e), floor_rot, bound2)
-                out_ctr, sig_ctr = _classify(c_e - c_med, floor_ctr, bound2)
-                outlier = out_rot | out_ctr
-                bounds = {"applied": True, "bound_sigma": float(np.sqrt(bound2)),
-                          "rotation_sigma_arcsec": (sig_rot * _ARCSEC).tolist(),
-                          "centre_sigma": sig_ctr.tolist()}
-            if 2 * outlier.sum() > n:
-                log.warning("sensor %s: the robust pass flags %d of %d exposures; none rejected",
-                            layout.sensor_name[s], outlier.sum(), n)
-                outlier[:] = False
-            keep = ~outlier
-            R_mean = chordal_mean(R_e[None], keep[None])[0]
-            c_mean = c_e[keep].mean(axis=0)
-            avg_R[s], avg_c[s], averaged[s] = R_mean, c_mean, True
-            flagged[both, s] = outlier
-            rejected_frames[s] = both[outlier]
-            compared[both, s] = True
-            ang = np.linalg.norm(so3.log(R_mean.T @ R_e), axis=1)
-            dist = np.linalg.norm(c_e - c_mean, axis=1)
-            if keep.sum() > 1:
-                centre_sem[s] = np.sqrt(np.sum(dist[keep] ** 2) / (keep.sum() - 1) / keep.sum())
+        names = [layout.sensor_name[s] for s in sensors]
+        means = average_sensors(R_e, c_e, mask, floor_rot, floor_ctr, p_half, options.min_exposures, names)
+        keep = mask & ~means.outlier
+        n_keep = keep.sum(axis=1)
+        avg_R[sensors], avg_c[sensors], averaged[sensors] = means.rotation, means.centre, True
+        flagged[np.ix_(frames, sensors)] = means.outlier.T
+        compared[np.ix_(frames, sensors)] = mask.T
+        several = n_keep > 1
+        centre_sem[sensors[several]] = np.sqrt(np.sum(means.distance[several] ** 2 * keep[several], axis=1)
+                                                / (n_keep[several] - 1) / n_keep[several])
+        both_masks = np.concatenate([keep, mask])                  # over the kept and over all exposures
+        rotation = _dispersions(np.concatenate([means.angle, means.angle]), both_masks, _ARCSEC)
+        centre = _dispersions(np.concatenate([means.distance, means.distance]), both_masks, 1.0)
+        B = len(sensors)
+        for i, s in enumerate(sensors.tolist()):
+            rejected_frames[s] = frames[means.outlier[i]]
             sensor_report[s] = {
-                "exposures_used": [layout.frame_name[f] for f in both[keep]],
-                "exposures_rejected": [layout.frame_name[f] for f in both[outlier]],
-                "rotation_dispersion_arcsec": _dispersion(ang[keep], _ARCSEC),
-                "centre_dispersion": _dispersion(dist[keep]),
-                "rotation_dispersion_all_arcsec": _dispersion(ang, _ARCSEC),
-                "centre_dispersion_all": _dispersion(dist),
-                "outlier_test": bounds,
+                "exposures_used": [layout.frame_name[f] for f in frames[keep[i]]],
+                "exposures_rejected": [layout.frame_name[f] for f in rejected_frames[s]],
+                "rotation_dispersion_arcsec": rotation[i],
+                "centre_dispersion": centre[i],
+                "rotation_dispersion_all_arcsec": rotation[B + i],
+                "centre_dispersion_all": centre[B + i],
+                "outlier_test": means.outlier_test[i],
             }
-            if outlier.any():
-                log.info("sensor %s: %d of %d exposures rejected", layout.sensor_name[s], outlier.sum(), n)
+            if rejected_frames[s].size:
+                log.info("sensor %s: %d of %d exposures rejected", names[i], rejected_frames[s].size, mask[i].sum())
 
     scale = _estimate_scale(given, given_mask & averaged, avg_c, centre_sem, layout, options, source) \
         if options.estimate_scale and given_mask.any() else None
