@@ -219,6 +219,28 @@ def _medians(R: np.ndarray, c: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray
     return R_med, c_med
 
 
+def _flags_nothing(angle: np.ndarray, distance: np.ndarray, centre: np.ndarray, mask: np.ndarray,
+                   floor_rot: float, floor_ctr: float, bound2: np.ndarray) -> np.ndarray:
+    """(B,) bool: rows whose relative poses agree so far below the floors (an exact rig model's agree to
+    round-off) that the robust pass cannot flag any exposure and returns the floors as σ.
+
+    angle, distance (B, K): of each exposure from the mean rotation and the mean centre (B, 3), where
+    mask (B, K); bound2 (B,). Why: the medians lie in the points' convex hull (Weiszfeld's iterates
+    are positively weighted means; on SO(3) to O(r³) and round-off), so every residual about them is
+    at most δ = 2r (r the largest distance from the mean) plus the medians' round-off, allowed here as
+    64 ulps of the largest angle (π) and centre. With δ ≤ κ·floor, κ = ½·min(1/1.4826, √c, √bound²)
+    (c = ``_TRIM_CORRECTION``): the MAD scales are below the floor, so the scatter starts as floor²·I;
+    the trimmed scatter's eigenvalues are at most δ²/c < floor² and are floored to it again, so it stays
+    floor²·I (to round-off); and every vᵀS⁻¹v ≤ δ²/floor² < bound²: nothing is flagged.
+    """
+    eps = np.finfo(float).eps
+    kappa = 0.5 * np.minimum(min(1.0 / _MAD_TO_SIGMA, np.sqrt(_TRIM_CORRECTION)), np.sqrt(bound2))
+    r_rot = np.max(angle, axis=1, where=mask, initial=0.0)
+    r_ctr = np.max(distance, axis=1, where=mask, initial=0.0)
+    size = np.max(np.abs(centre), axis=1)
+    return (2 * r_rot + 64 * eps * np.pi <= kappa * floor_rot) & (2 * r_ctr + 64 * eps * size <= kappa * floor_ctr)
+
+
 def average_sensors(R_e: np.ndarray, c_e: np.ndarray, mask: np.ndarray, floor_rot: float, floor_ctr: float,
                     p_half: float, min_exposures: int, names: Sequence[str]) -> SensorAverages:
     """Robust averages of B sensors' relative poses, each as it would be alone, in one batch.
@@ -229,32 +251,43 @@ def average_sensors(R_e: np.ndarray, c_e: np.ndarray, mask: np.ndarray, floor_ro
     than ``min_exposures`` exposures are not tested; ``names`` (B,) for the log.
     """
     n = mask.sum(axis=1)
+    R_mean = chordal_mean(R_e, mask)                     # the averages while nothing is flagged
+    c_mean = _masked_mean(c_e, mask)
+    angle = np.linalg.norm(so3.log(np.swapaxes(R_mean, 1, 2)[:, None] @ R_e), axis=-1)
+    distance = np.linalg.norm(c_e - c_mean[:, None], axis=-1)
     outlier = np.zeros(mask.shape, dtype=bool)
     outlier_test: list[dict] = [{"applied": False} for _ in n]
     robust = np.flatnonzero(n >= min_exposures)
-    if robust.size:
-        m = mask[robust]
-        R_med, c_med = _medians(R_e[robust], c_e[robust], m)
-        bound2 = np.array([outlier_bound2(int(k), p_half) for k in n[robust]])
-        v = np.concatenate([so3.log(np.swapaxes(R_med, 1, 2)[:, None] @ R_e[robust]), c_e[robust] - c_med[:, None]])
-        floors = np.repeat([floor_rot, floor_ctr], robust.size)
-        out, sig = _classify(v, np.concatenate([m, m]), floors, np.concatenate([bound2, bound2]))
-        flagged = out[:robust.size] | out[robust.size:]
-        for i, row in enumerate(robust):
-            outlier_test[row] = {"applied": True, "bound_sigma": float(np.sqrt(bound2[i])),
-                                 "rotation_sigma_arcsec": (sig[i] * _ARCSEC).tolist(),
-                                 "centre_sigma": sig[robust.size + i].tolist()}
+    bound2 = np.array([outlier_bound2(int(k), p_half) for k in n[robust]])
+    sigma_rot = np.full((robust.size, 3), floor_rot)
+    sigma_ctr = np.full((robust.size, 3), floor_ctr)
+    tested = np.flatnonzero(~_flags_nothing(angle[robust], distance[robust], c_mean[robust], mask[robust],
+                                            floor_rot, floor_ctr, bound2))
+    if tested.size:
+        rows, m, b = robust[tested], mask[robust[tested]], tested.size
+        R_med, c_med = _medians(R_e[rows], c_e[rows], m)
+        v = np.concatenate([so3.log(np.swapaxes(R_med, 1, 2)[:, None] @ R_e[rows]), c_e[rows] - c_med[:, None]])
+        floors = np.repeat([floor_rot, floor_ctr], b)
+        out, sigma = _classify(v, np.concatenate([m, m]), floors, np.tile(bound2[tested], 2))
+        sigma_rot[tested], sigma_ctr[tested] = sigma[:b], sigma[b:]
+        flagged = out[:b] | out[b:]
         count = flagged.sum(axis=1)
-        for i in np.flatnonzero(2 * count > n[robust]):
+        for i in np.flatnonzero(2 * count > n[rows]):
             log.warning("sensor %s: the robust pass flags %d of %d exposures; none rejected",
-                        names[robust[i]], count[i], n[robust[i]])
+                        names[rows[i]], count[i], n[rows[i]])
             flagged[i] = False
-        outlier[robust] = flagged
-    keep = mask & ~outlier
-    R_mean = chordal_mean(R_e, keep)
-    c_mean = _masked_mean(c_e, keep)
-    angle = np.linalg.norm(so3.log(np.swapaxes(R_mean, 1, 2)[:, None] @ R_e), axis=-1)
-    distance = np.linalg.norm(c_e - c_mean[:, None], axis=-1)
+        outlier[rows] = flagged
+    for i, row in enumerate(robust.tolist()):
+        outlier_test[row] = {"applied": True, "bound_sigma": float(np.sqrt(bound2[i])),
+                             "rotation_sigma_arcsec": (sigma_rot[i] * _ARCSEC).tolist(),
+                             "centre_sigma": sigma_ctr[i].tolist()}
+    again = np.flatnonzero(outlier.any(axis=1))          # the averages over the kept exposures
+    if again.size:
+        keep = mask[again] & ~outlier[again]
+        R_mean[again] = chordal_mean(R_e[again], keep)
+        c_mean[again] = _masked_mean(c_e[again], keep)
+        angle[again] = np.linalg.norm(so3.log(np.swapaxes(R_mean[again], 1, 2)[:, None] @ R_e[again]), axis=-1)
+        distance[again] = np.linalg.norm(c_e[again] - c_mean[again, None], axis=-1)
     return SensorAverages(rotation=R_mean, centre=c_mean, outlier=outlier, angle=angle, distance=distance,
                           outlier_test=outlier_test)
 
