@@ -448,7 +448,9 @@ def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayo
     ref_bad = from_others & (table[np.arange(n_frames), layout.rig_ref_sensor[layout.frame_rig]] >= 0)
 
     lever_arm = sensor_from_rig.target_origin_in_source()
-    quat = sensor_from_rig.quat_wxyz()
+    lever_arm_list, quat_list = lever_arm.tolist(), sensor_from_rig.quat_wxyz().tolist()
+    t_list, averaged_lever_arm = sensor_from_rig.translation.tolist(), avg_c * factor
+    given_vs_averaged_arcsec = (so3.angle_between(avg_R, sensor_R) * _ARCSEC).tolist()
     sensors_out = []
     for s in range(n_sensors):
         entry = {"name": layout.sensor_name[s], "rig": int(layout.rig_id[layout.sensor_rig[s]]),
@@ -465,13 +467,13 @@ def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayo
             own = rejected_frames.get(s, np.zeros(0, dtype=np.int64))
             own = own[~ref_bad[own]]                       # the sensor's image, not the reference, is off
             entry["images_rejected"] = [image_name[i] for i in table[own, s]] if image_name else []
-        entry["lever_arm"] = lever_arm[s].tolist()
-        entry["sensor_from_rig"] = {"quat_wxyz": quat[s].tolist(), "t": sensor_from_rig.translation[s].tolist()}
+        entry["lever_arm"] = lever_arm_list[s]
+        entry["sensor_from_rig"] = {"quat_wxyz": quat_list[s], "t": t_list[s]}
         if given_mask[s] and averaged[s]:
             entry["given_vs_averaged"] = {
-                "rotation_arcsec": float(so3.angle_between(avg_R[s][None], sensor_R[s][None])[0] * _ARCSEC),
-                "lever_arm_difference": float(np.linalg.norm(lever_arm[s] - avg_c[s] * factor)),
-                "averaged_lever_arm": (avg_c[s] * factor).tolist(),
+                "rotation_arcsec": given_vs_averaged_arcsec[s],
+                "lever_arm_difference": float(np.linalg.norm(lever_arm[s] - averaged_lever_arm[s])),
+                "averaged_lever_arm": averaged_lever_arm[s].tolist(),
             }
         sensors_out.append(entry)
     report = {
