@@ -5,7 +5,10 @@ Per non-reference sensor, every exposure where it and the reference are both pos
 median on SO(3) by Weiszfeld, geometric median of the sensor centre in the reference frame,
 a MAD-based scatter with a floor) flags outlier exposures by a χ²₃-type bound; the estimate over
 the kept exposures is the chordal L2 (Markley quaternion eigenvector) rotation mean and the
-arithmetic mean of the centre — on clean data COLMAP's ``apply_rig_config`` average.
+arithmetic mean of the centre — on clean data COLMAP's ``apply_rig_config`` average. A rig's
+sensors are averaged in one batch (:func:`average_sensors`), each with the result it has alone; a
+sensor whose relative poses agree far below the robust scales' floors (an exact rig model's agree
+to round-off) skips the robust pass, which could flag nothing there (:func:`_flags_nothing`).
 
 Scale: when a rig config gives sensor poses with translations, ``scale`` (model → rig units) is
 the median ratio of given to averaged lever-arm lengths. Every returned pose is already in rig
@@ -79,7 +82,8 @@ def geodesic_median(R: np.ndarray, mask: np.ndarray) -> np.ndarray:
     Starts from the chordal mean; steps in the tangent space at the current estimate. A row stops on
     a small step or when its sum of distances stops decreasing (rotations that agree to round-off,
     as the relative rotations of an exact rig do: the iteration then cycles); each row stops where
-    it would alone, the others go on.
+    it would alone, the others go on (alone to round-off: masked gaps change how its sums round, and
+    the second test is at round-off level; :func:`_medians` packs rows without gaps).
     """
     Rm = chordal_mean(R, mask)
     w_mask = mask.astype(np.float64)
@@ -109,7 +113,7 @@ def geometric_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
     A row stops on a small step (relative to its spread) or when its sum of distances stops
     decreasing (points that agree to round-off, as the lever arms of an exact rig do: the iteration
-    then cycles); each row stops where it would alone, the others go on.
+    then cycles); each row stops where it would alone, the others go on (see :func:`geodesic_median`).
     """
     w_mask = mask.astype(np.float64)
     m = np.einsum("bk,bki->bi", w_mask, x) / np.sum(w_mask, axis=1)[:, None]
@@ -198,7 +202,8 @@ class SensorAverages:
 
 
 def _masked_mean(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Mean over axis 1 of the entries where ``mask``: x (B, K, 3), mask (B, K) -> (B, 3); np.mean's sums."""
+    """Mean over axis 1 of the entries where ``mask``: x (B, K, 3), mask (B, K) -> (B, 3) (np.mean's sums of them:
+    the masked entries add zeros)."""
     return np.sum(x * mask[..., None], axis=1) / mask.sum(axis=1)[:, None]
 
 
@@ -379,11 +384,12 @@ def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayo
         frames = np.flatnonzero(layout.frame_rig == r)
         sensors = np.array([s for s in np.flatnonzero(layout.sensor_rig == r) if s != ref], dtype=np.int64)
         mask = (table[np.ix_(frames, sensors)] >= 0).T & (table[frames, ref] >= 0)    # (B, F_r): posed with ref
-        for s in sensors[~mask.any(axis=1) & ~given_mask[sensors]]:
-            raise InputError(source, f"sensor {layout.sensor_name[s]!r} is never posed in the same exposure "
+        posed_with_ref = mask.any(axis=1)
+        never = sensors[~posed_with_ref & ~given_mask[sensors]]
+        if never.size:
+            raise InputError(source, f"sensor {layout.sensor_name[never[0]]!r} is never posed in the same exposure "
                                      f"as its reference sensor {layout.sensor_name[ref]!r}; give its pose "
                                      f"in a rig config")
-        posed_with_ref = mask.any(axis=1)
         sensors, mask = sensors[posed_with_ref], mask[posed_with_ref]
         if not sensors.size:
             continue
