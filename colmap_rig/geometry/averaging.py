@@ -5,7 +5,10 @@ Per non-reference sensor, every exposure where it and the reference are both pos
 median on SO(3) by Weiszfeld, geometric median of the sensor centre in the reference frame,
 a MAD-based scatter with a floor) flags outlier exposures by a χ²₃-type bound; the estimate over
 the kept exposures is the chordal L2 (Markley quaternion eigenvector) rotation mean and the
-arithmetic mean of the centre — on clean data COLMAP's ``apply_rig_config`` average.
+arithmetic mean of the centre — on clean data COLMAP's ``apply_rig_config`` average. A rig's
+sensors are averaged in one batch (:func:`average_sensors`), each with the result it has alone; a
+sensor whose relative poses agree far below the robust scales' floors (an exact rig model's agree
+to round-off) skips the robust pass, which could flag nothing there (:func:`_flags_nothing`).
 
 Scale: when a rig config gives sensor poses with translations, ``scale`` (model → rig units) is
 the median ratio of given to averaged lever-arm lengths. Every returned pose is already in rig
@@ -76,24 +79,31 @@ def chordal_mean(R: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def geodesic_median(R: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Geodesic L1 median on SO(3) by Weiszfeld / IRLS: R (B, K, 3, 3), mask (B, K) -> (B, 3, 3).
 
-    Starts from the chordal mean; steps in the tangent space at the current estimate. Stops on a
-    small step or when the sum of distances stops decreasing (rotations that agree to round-off,
-    as the relative rotations of an exact rig do: the iteration then cycles).
+    Starts from the chordal mean; steps in the tangent space at the current estimate. A row stops on
+    a small step or when its sum of distances stops decreasing (rotations that agree to round-off,
+    as the relative rotations of an exact rig do: the iteration then cycles); each row stops where
+    it would alone, the others go on (alone to round-off: masked gaps change how its sums round, and
+    the second test is at round-off level; :func:`_medians` packs rows without gaps).
     """
     Rm = chordal_mean(R, mask)
     w_mask = mask.astype(np.float64)
-    previous = np.inf
+    previous = np.full(len(R), np.inf)
+    rows = np.arange(len(R))                                       # the rows still iterating
     for _ in range(_WEISZFELD_ITERATIONS):
-        v = so3.log(np.swapaxes(Rm, -1, -2)[:, None] @ R)          # (B, K, 3)
+        v = so3.log(np.swapaxes(Rm[rows], -1, -2)[:, None] @ R[rows])   # (b, K, 3)
         d = np.linalg.norm(v, axis=-1)
-        total = np.sum(w_mask * d, axis=1)
-        if np.all(total >= previous * (1.0 - _WEISZFELD_DECREASE)):
-            break
-        previous = total
-        w = w_mask / np.maximum(d, 1e-12)
+        total = np.sum(w_mask[rows] * d, axis=1)
+        going = total < previous[rows] * (1.0 - _WEISZFELD_DECREASE)
+        if not going.all():
+            rows, v, d, total = rows[going], v[going], d[going], total[going]
+            if not rows.size:
+                break
+        previous[rows] = total
+        w = w_mask[rows] / np.maximum(d, 1e-12)
         step = np.einsum("bk,bki->bi", w, v) / np.sum(w, axis=1)[:, None]
-        Rm = Rm @ so3.exp(step)
-        if np.max(np.abs(step)) < _WEISZFELD_TOL:
+        Rm[rows] = Rm[rows] @ so3.exp(step)
+        rows = rows[np.max(np.abs(step), axis=1) >= _WEISZFELD_TOL]
+        if not rows.size:
             break
     return Rm
 
@@ -101,26 +111,33 @@ def geodesic_median(R: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def geometric_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Geometric (L1) median by Weiszfeld: x (B, K, 3), mask (B, K) -> (B, 3).
 
-    Stops on a small step or when the sum of distances stops decreasing (points that agree to
-    round-off, as the lever arms of an exact rig do: the iteration then cycles).
+    A row stops on a small step (relative to its spread) or when its sum of distances stops
+    decreasing (points that agree to round-off, as the lever arms of an exact rig do: the iteration
+    then cycles); each row stops where it would alone, the others go on (see :func:`geodesic_median`).
     """
     w_mask = mask.astype(np.float64)
     m = np.einsum("bk,bki->bi", w_mask, x) / np.sum(w_mask, axis=1)[:, None]
-    scale = max(float(np.max(np.abs(x - m[:, None]) * w_mask[..., None], initial=0.0)), 1e-300)
-    if scale <= _COINCIDENT_ULPS * np.finfo(float).eps * float(np.max(np.abs(m), initial=0.0)):
-        return m            # the points coincide to round-off (an exact rig's lever arms): so do mean and median
-    previous = np.inf
+    scale = np.maximum(np.max(np.abs(x - m[:, None]) * w_mask[..., None], axis=(1, 2), initial=0.0), 1e-300)
+    # the points coincide to round-off (an exact rig's lever arms): so do mean and median
+    rows = np.flatnonzero(scale > _COINCIDENT_ULPS * np.finfo(float).eps * np.max(np.abs(m), axis=1, initial=0.0))
+    if not rows.size:
+        return m
+    previous = np.full(len(x), np.inf)
     for _ in range(_WEISZFELD_ITERATIONS):
-        d = np.linalg.norm(x - m[:, None], axis=-1)
-        total = np.sum(w_mask * d, axis=1)
-        if np.all(total >= previous * (1.0 - _WEISZFELD_DECREASE)):
-            break
-        previous = total
-        w = w_mask / np.maximum(d, 1e-12 * scale)
-        new = np.einsum("bk,bki->bi", w, x) / np.sum(w, axis=1)[:, None]
-        done = np.max(np.abs(new - m)) < _WEISZFELD_TOL * scale
-        m = new
-        if done:
+        d = np.linalg.norm(x[rows] - m[rows, None], axis=-1)
+        total = np.sum(w_mask[rows] * d, axis=1)
+        going = total < previous[rows] * (1.0 - _WEISZFELD_DECREASE)
+        if not going.all():
+            rows, d, total = rows[going], d[going], total[going]
+            if not rows.size:
+                break
+        previous[rows] = total
+        w = w_mask[rows] / np.maximum(d, 1e-12 * scale[rows, None])
+        new = np.einsum("bk,bki->bi", w, x[rows]) / np.sum(w, axis=1)[:, None]
+        moving = np.max(np.abs(new - m[rows]), axis=1) >= _WEISZFELD_TOL * scale[rows]
+        m[rows] = new
+        rows = rows[moving]
+        if not rows.size:
             break
     return m
 
@@ -136,35 +153,160 @@ def outlier_bound2(n: int, probability: float) -> float:
     return 3.0 * f_quantile(3, nu, 1.0 - probability)
 
 
-def _classify(v: np.ndarray, floor: float, bound2: float) -> tuple[np.ndarray, np.ndarray]:
-    """Residuals about the robust centre (n, 3) -> (outlier (n,) bool, per-axis σ (3,)).
+def _masked_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median over axis 1 of the entries where ``mask``: x (B, K, ...), mask (B, K), a True in each row -> (B, ...).
+
+    Each row's ``np.median`` bit for bit: its middle entry, or the mean of its two middle ones.
+    """
+    ordered = np.sort(np.where(mask.reshape(mask.shape + (1,) * (x.ndim - 2)), x, np.inf), axis=1)
+    n, rows = mask.sum(axis=1), np.arange(len(x))
+    return (ordered[rows, (n - 1) // 2] + ordered[rows, n // 2]) / 2
+
+
+def _classify(v: np.ndarray, mask: np.ndarray, floor: np.ndarray, bound2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals about the robust centres v (B, K, 3) where mask (B, K), floors (B,), squared bounds (B,)
+    -> (outlier (B, K) bool, per-axis σ (B, 3)); each row as it would be alone.
 
     Scatter: per-axis MAD scales (floored); from ``_FULL_SCATTER_MIN`` exposures on, refined to a
     full 3×3 scatter by trimmed reweighting (97.5 % χ²₃ cut, median-consistency rescaling,
     eigenvalues floored), so that anisotropic errors in any direction keep the χ²₃ calibration.
     """
-    S = np.diag(np.maximum(_MAD_TO_SIGMA * np.median(np.abs(v), axis=0), floor) ** 2)
-    if len(v) >= _FULL_SCATTER_MIN:
+    S = np.zeros((len(v), 3, 3))
+    S[:, [0, 1, 2], [0, 1, 2]] = np.maximum(_MAD_TO_SIGMA * _masked_median(np.abs(v), mask), floor[:, None]) ** 2
+    full = np.flatnonzero(mask.sum(axis=1) >= _FULL_SCATTER_MIN)
+    if full.size:
+        v_f, mask_f, S_f, floor2_f = v[full], mask[full], S[full], floor[full, None] ** 2
         for _ in range(3):
-            d2 = np.einsum("ni,ij,nj->n", v, np.linalg.inv(S), v)
-            keep = d2 <= _TRIM_Q / _CHI2_3_MEDIAN * max(float(np.median(d2)), 1e-300)
-            S = v[keep].T @ v[keep] / keep.sum() / _TRIM_CORRECTION
-            lam, V = np.linalg.eigh(S)
-            S = (V * np.maximum(lam, floor ** 2)) @ V.T
-    d2 = np.einsum("ni,ij,nj->n", v, np.linalg.inv(S), v)
-    return d2 > bound2, np.sqrt(np.diag(S))
+            d2 = np.einsum("bki,bij,bkj->bk", v_f, np.linalg.inv(S_f), v_f)
+            cut = _TRIM_Q / _CHI2_3_MEDIAN * np.maximum(_masked_median(d2, mask_f), 1e-300)
+            keep = mask_f & (d2 <= cut[:, None])
+            S_f = np.einsum("bk,bki,bkj->bij", keep.astype(np.float64), v_f, v_f) \
+                / keep.sum(axis=1)[:, None, None] / _TRIM_CORRECTION
+            lam, V = np.linalg.eigh(S_f)
+            S_f = (V * np.maximum(lam, floor2_f)[:, None, :]) @ np.swapaxes(V, 1, 2)
+        S[full] = S_f
+    d2 = np.einsum("bki,bij,bkj->bk", v, np.linalg.inv(S), v)
+    return mask & (d2 > bound2[:, None]), np.sqrt(np.diagonal(S, axis1=1, axis2=2))
 
 
-def _dispersion(values: np.ndarray, factor: float = 1.0) -> dict:
-    if values.size == 0:
-        return {"median": None, "max": None}
-    return {"median": float(np.median(values) * factor), "max": float(np.max(values) * factor)}
+@dataclass(frozen=True)
+class SensorAverages:
+    """The averaged relative poses of B sensors against their reference, from K exposures each (masked)."""
+
+    rotation: np.ndarray      # (B, 3, 3) chordal mean over the kept exposures
+    centre: np.ndarray        # (B, 3) mean centre of the sensor in the reference frame, kept exposures
+    outlier: np.ndarray       # (B, K) bool, exposures flagged by the robust pass (False where masked)
+    angle: np.ndarray         # (B, K) rad, of each exposure's rotation from ``rotation``
+    distance: np.ndarray      # (B, K) of each exposure's centre from ``centre``
+    outlier_test: list[dict]  # (B,) the report's "outlier_test" entries
+
+
+def _masked_mean(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Mean over axis 1 of the entries where ``mask``: x (B, K, 3), mask (B, K) -> (B, 3) (np.mean's sums of them:
+    the masked entries add zeros)."""
+    return np.sum(x * mask[..., None], axis=1) / mask.sum(axis=1)[:, None]
+
+
+def _medians(R: np.ndarray, c: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Geodesic median of R (B, K, 3, 3) and geometric median of c (B, K, 3) where mask (B, K) -> (B, 3, 3), (B, 3).
+
+    Rows with equal counts share one batch, packed without gaps: the medians stop when the sum of
+    distances stops decreasing, a test at round-off level, so a row's sums must be those it would
+    have alone, not sums over gaps (numpy's pairwise summation would group them differently).
+    """
+    n = mask.sum(axis=1)
+    R_med, c_med = np.empty((len(n), 3, 3)), np.empty((len(n), 3))
+    for k in np.unique(n).tolist():
+        rows = np.flatnonzero(n == k)
+        ones = np.ones((rows.size, k), dtype=bool)
+        R_med[rows] = geodesic_median(R[rows][mask[rows]].reshape(rows.size, k, 3, 3), ones)
+        c_med[rows] = geometric_median(c[rows][mask[rows]].reshape(rows.size, k, 3), ones)
+    return R_med, c_med
+
+
+def _flags_nothing(angle: np.ndarray, distance: np.ndarray, centre: np.ndarray, mask: np.ndarray,
+                   floor_rot: float, floor_ctr: float, bound2: np.ndarray) -> np.ndarray:
+    """(B,) bool: rows whose relative poses agree so far below the floors (an exact rig model's agree to
+    round-off) that the robust pass cannot flag any exposure and returns the floors as σ.
+
+    angle, distance (B, K): of each exposure from the mean rotation and the mean centre (B, 3), where
+    mask (B, K); bound2 (B,). Why: the medians lie in the points' convex hull (Weiszfeld's iterates
+    are positively weighted means; on SO(3) to O(r³) and round-off), so every residual about them is
+    at most δ = 2r (r the largest distance from the mean) plus the medians' round-off, allowed here as
+    64 ulps of the largest angle (π) and centre. With δ ≤ κ·floor, κ = ½·min(1/1.4826, √c, √bound²)
+    (c = ``_TRIM_CORRECTION``): the MAD scales are below the floor, so the scatter starts as floor²·I;
+    the trimmed scatter's eigenvalues are at most δ²/c < floor² and are floored to it again, so it stays
+    floor²·I (to round-off); and every vᵀS⁻¹v ≤ δ²/floor² < bound²: nothing is flagged.
+    """
+    eps = np.finfo(float).eps
+    kappa = 0.5 * np.minimum(min(1.0 / _MAD_TO_SIGMA, np.sqrt(_TRIM_CORRECTION)), np.sqrt(bound2))
+    r_rot = np.max(angle, axis=1, where=mask, initial=0.0)
+    r_ctr = np.max(distance, axis=1, where=mask, initial=0.0)
+    size = np.max(np.abs(centre), axis=1)
+    return (2 * r_rot + 64 * eps * np.pi <= kappa * floor_rot) & (2 * r_ctr + 64 * eps * size <= kappa * floor_ctr)
+
+
+def average_sensors(R_e: np.ndarray, c_e: np.ndarray, mask: np.ndarray, floor_rot: float, floor_ctr: float,
+                    p_half: float, min_exposures: int, names: Sequence[str]) -> SensorAverages:
+    """Robust averages of B sensors' relative poses, each as it would be alone, in one batch.
+
+    R_e (B, K, 3, 3) ``sensor_from_ref`` rotations and c_e (B, K, 3) the sensor's centres in the
+    reference frame where mask (B, K) (finite values elsewhere); floors of the robust rotation (rad)
+    and centre scales; ``p_half`` the false-rejection rate of each of the two tests; rows with fewer
+    than ``min_exposures`` exposures are not tested; ``names`` (B,) for the log.
+    """
+    n = mask.sum(axis=1)
+    R_mean = chordal_mean(R_e, mask)                     # the averages while nothing is flagged
+    c_mean = _masked_mean(c_e, mask)
+    angle = np.linalg.norm(so3.log(np.swapaxes(R_mean, 1, 2)[:, None] @ R_e), axis=-1)
+    distance = np.linalg.norm(c_e - c_mean[:, None], axis=-1)
+    outlier = np.zeros(mask.shape, dtype=bool)
+    outlier_test: list[dict] = [{"applied": False} for _ in n]
+    robust = np.flatnonzero(n >= min_exposures)
+    bound2 = np.array([outlier_bound2(int(k), p_half) for k in n[robust]])
+    sigma_rot = np.full((robust.size, 3), floor_rot)
+    sigma_ctr = np.full((robust.size, 3), floor_ctr)
+    tested = np.flatnonzero(~_flags_nothing(angle[robust], distance[robust], c_mean[robust], mask[robust],
+                                            floor_rot, floor_ctr, bound2))
+    if tested.size:
+        rows, m, b = robust[tested], mask[robust[tested]], tested.size
+        R_med, c_med = _medians(R_e[rows], c_e[rows], m)
+        v = np.concatenate([so3.log(np.swapaxes(R_med, 1, 2)[:, None] @ R_e[rows]), c_e[rows] - c_med[:, None]])
+        floors = np.repeat([floor_rot, floor_ctr], b)
+        out, sigma = _classify(v, np.concatenate([m, m]), floors, np.tile(bound2[tested], 2))
+        sigma_rot[tested], sigma_ctr[tested] = sigma[:b], sigma[b:]
+        flagged = out[:b] | out[b:]
+        count = flagged.sum(axis=1)
+        for i in np.flatnonzero(2 * count > n[rows]):
+            log.warning("sensor %s: the robust pass flags %d of %d exposures; none rejected",
+                        names[rows[i]], count[i], n[rows[i]])
+            flagged[i] = False
+        outlier[rows] = flagged
+    for i, row in enumerate(robust.tolist()):
+        outlier_test[row] = {"applied": True, "bound_sigma": float(np.sqrt(bound2[i])),
+                             "rotation_sigma_arcsec": (sigma_rot[i] * _ARCSEC).tolist(),
+                             "centre_sigma": sigma_ctr[i].tolist()}
+    again = np.flatnonzero(outlier.any(axis=1))          # the averages over the kept exposures
+    if again.size:
+        keep = mask[again] & ~outlier[again]
+        R_mean[again] = chordal_mean(R_e[again], keep)
+        c_mean[again] = _masked_mean(c_e[again], keep)
+        angle[again] = np.linalg.norm(so3.log(np.swapaxes(R_mean[again], 1, 2)[:, None] @ R_e[again]), axis=-1)
+        distance[again] = np.linalg.norm(c_e[again] - c_mean[again, None], axis=-1)
+    return SensorAverages(rotation=R_mean, centre=c_mean, outlier=outlier, angle=angle, distance=distance,
+                          outlier_test=outlier_test)
+
+
+def _dispersions(values: np.ndarray, masks: np.ndarray, factor: float) -> list[dict]:
+    """{median, max} × ``factor`` of each row of values (B, K) over its mask (B, K) (a True in each row)."""
+    median = _masked_median(values, masks) * factor
+    largest = np.max(np.where(masks, values, -np.inf), axis=1) * factor
+    return [{"median": a, "max": b} for a, b in zip(median.tolist(), largest.tolist())]
 
 
 def _robust_poses(R: np.ndarray, centre: np.ndarray, mask: np.ndarray) -> Rigid:
     """Robust mean of B sets of K ``b_from_a`` poses given as rotation (B,K,3,3), centre of b in a (B,K,3)."""
-    Rm = geodesic_median(R, mask)
-    c = geometric_median(centre, mask)
+    Rm, c = _medians(R, centre, mask)
     return Rigid(Rm, -np.einsum("bij,bj->bi", Rm, c))
 
 
@@ -240,63 +382,53 @@ def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayo
     for r in range(len(layout.rig_id)):
         ref = int(layout.rig_ref_sensor[r])
         frames = np.flatnonzero(layout.frame_rig == r)
-        sensors = [s for s in np.flatnonzero(layout.sensor_rig == r) if s != ref]
-        rel: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        for s in sensors:
-            both = frames[(table[frames, s] >= 0) & (table[frames, ref] >= 0)]
-            if both.size == 0:
-                if not given_mask[s]:
-                    raise InputError(source, f"sensor {layout.sensor_name[s]!r} is never posed in the same exposure "
-                                             f"as its reference sensor {layout.sensor_name[ref]!r}; give its pose "
-                                             f"in a rig config")
-                continue
-            sensor_from_ref = cam_from_world[table[both, s]].compose(cam_from_world[table[both, ref]].inverse())
-            rel[s] = (both, sensor_from_ref.rotation, sensor_from_ref.target_origin_in_source())
-        lever = [np.linalg.norm(c, axis=1) for _, _, c in rel.values()]
-        length_scale = max(float(np.median(np.concatenate(lever))) if lever else 0.0, 1e-6 * extent, 1e-300)
+        sensors = np.array([s for s in np.flatnonzero(layout.sensor_rig == r) if s != ref], dtype=np.int64)
+        mask = (table[np.ix_(frames, sensors)] >= 0).T & (table[frames, ref] >= 0)    # (B, F_r): posed with ref
+        posed_with_ref = mask.any(axis=1)
+        never = sensors[~posed_with_ref & ~given_mask[sensors]]
+        if never.size:
+            raise InputError(source, f"sensor {layout.sensor_name[never[0]]!r} is never posed in the same exposure "
+                                     f"as its reference sensor {layout.sensor_name[ref]!r}; give its pose "
+                                     f"in a rig config")
+        sensors, mask = sensors[posed_with_ref], mask[posed_with_ref]
+        if not sensors.size:
+            continue
+        row, col = np.nonzero(mask)                                 # by sensor, then frame
+        sensor_from_ref = cam_from_world[table[frames[col], sensors[row]]].compose(
+            cam_from_world[table[frames[col], ref]].inverse())
+        R_e = np.broadcast_to(np.eye(3), mask.shape + (3, 3)).copy()
+        c_e = np.zeros(mask.shape + (3,))
+        R_e[row, col], c_e[row, col] = sensor_from_ref.rotation, sensor_from_ref.target_origin_in_source()
+        length_scale = max(float(np.median(np.linalg.norm(c_e[row, col], axis=1))), 1e-6 * extent, 1e-300)
         floor_ctr = options.min_translation_sigma * length_scale
 
-        for s, (both, R_e, c_e) in rel.items():
-            n = both.size
-            outlier = np.zeros(n, dtype=bool)
-            bounds: dict = {"applied": False}
-            if n >= options.min_exposures:
-                ones = np.ones((1, n), dtype=bool)
-                R_med = geodesic_median(R_e[None], ones)[0]
-                c_med = geometric_median(c_e[None], ones)[0]
-                bound2 = outlier_bound2(n, p_half)
-                out_rot, sig_rot = _classify(so3.log(R_med.T @ R_e), floor_rot, bound2)
-                out_ctr, sig_ctr = _classify(c_e - c_med, floor_ctr, bound2)
-                outlier = out_rot | out_ctr
-                bounds = {"applied": True, "bound_sigma": float(np.sqrt(bound2)),
-                          "rotation_sigma_arcsec": (sig_rot * _ARCSEC).tolist(),
-                          "centre_sigma": sig_ctr.tolist()}
-            if 2 * outlier.sum() > n:
-                log.warning("sensor %s: the robust pass flags %d of %d exposures; none rejected",
-                            layout.sensor_name[s], outlier.sum(), n)
-                outlier[:] = False
-            keep = ~outlier
-            R_mean = chordal_mean(R_e[None], keep[None])[0]
-            c_mean = c_e[keep].mean(axis=0)
-            avg_R[s], avg_c[s], averaged[s] = R_mean, c_mean, True
-            flagged[both, s] = outlier
-            rejected_frames[s] = both[outlier]
-            compared[both, s] = True
-            ang = np.linalg.norm(so3.log(R_mean.T @ R_e), axis=1)
-            dist = np.linalg.norm(c_e - c_mean, axis=1)
-            if keep.sum() > 1:
-                centre_sem[s] = np.sqrt(np.sum(dist[keep] ** 2) / (keep.sum() - 1) / keep.sum())
+        names = [layout.sensor_name[s] for s in sensors]
+        means = average_sensors(R_e, c_e, mask, floor_rot, floor_ctr, p_half, options.min_exposures, names)
+        keep = mask & ~means.outlier
+        n_keep = keep.sum(axis=1)
+        avg_R[sensors], avg_c[sensors], averaged[sensors] = means.rotation, means.centre, True
+        flagged[np.ix_(frames, sensors)] = means.outlier.T
+        compared[np.ix_(frames, sensors)] = mask.T
+        several = n_keep > 1
+        centre_sem[sensors[several]] = np.sqrt(np.sum(means.distance[several] ** 2 * keep[several], axis=1)
+                                                / (n_keep[several] - 1) / n_keep[several])
+        both_masks = np.concatenate([keep, mask])                  # over the kept and over all exposures
+        rotation = _dispersions(np.concatenate([means.angle, means.angle]), both_masks, _ARCSEC)
+        centre = _dispersions(np.concatenate([means.distance, means.distance]), both_masks, 1.0)
+        B = len(sensors)
+        for i, s in enumerate(sensors.tolist()):
+            rejected_frames[s] = frames[means.outlier[i]]
             sensor_report[s] = {
-                "exposures_used": [layout.frame_name[f] for f in both[keep]],
-                "exposures_rejected": [layout.frame_name[f] for f in both[outlier]],
-                "rotation_dispersion_arcsec": _dispersion(ang[keep], _ARCSEC),
-                "centre_dispersion": _dispersion(dist[keep]),
-                "rotation_dispersion_all_arcsec": _dispersion(ang, _ARCSEC),
-                "centre_dispersion_all": _dispersion(dist),
-                "outlier_test": bounds,
+                "exposures_used": [layout.frame_name[f] for f in frames[keep[i]]],
+                "exposures_rejected": [layout.frame_name[f] for f in rejected_frames[s]],
+                "rotation_dispersion_arcsec": rotation[i],
+                "centre_dispersion": centre[i],
+                "rotation_dispersion_all_arcsec": rotation[B + i],
+                "centre_dispersion_all": centre[B + i],
+                "outlier_test": means.outlier_test[i],
             }
-            if outlier.any():
-                log.info("sensor %s: %d of %d exposures rejected", layout.sensor_name[s], outlier.sum(), n)
+            if rejected_frames[s].size:
+                log.info("sensor %s: %d of %d exposures rejected", names[i], rejected_frames[s].size, mask[i].sum())
 
     scale = _estimate_scale(given, given_mask & averaged, avg_c, centre_sem, layout, options, source) \
         if options.estimate_scale and given_mask.any() else None
@@ -322,7 +454,9 @@ def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayo
     ref_bad = from_others & (table[np.arange(n_frames), layout.rig_ref_sensor[layout.frame_rig]] >= 0)
 
     lever_arm = sensor_from_rig.target_origin_in_source()
-    quat = sensor_from_rig.quat_wxyz()
+    lever_arm_list, quat_list = lever_arm.tolist(), sensor_from_rig.quat_wxyz().tolist()
+    t_list, averaged_lever_arm = sensor_from_rig.translation.tolist(), avg_c * factor
+    given_vs_averaged_arcsec = (so3.angle_between(avg_R, sensor_R) * _ARCSEC).tolist()
     sensors_out = []
     for s in range(n_sensors):
         entry = {"name": layout.sensor_name[s], "rig": int(layout.rig_id[layout.sensor_rig[s]]),
@@ -339,13 +473,13 @@ def average_rig(cam_from_world: Rigid, image_posed: np.ndarray, layout: "RigLayo
             own = rejected_frames.get(s, np.zeros(0, dtype=np.int64))
             own = own[~ref_bad[own]]                       # the sensor's image, not the reference, is off
             entry["images_rejected"] = [image_name[i] for i in table[own, s]] if image_name else []
-        entry["lever_arm"] = lever_arm[s].tolist()
-        entry["sensor_from_rig"] = {"quat_wxyz": quat[s].tolist(), "t": sensor_from_rig.translation[s].tolist()}
+        entry["lever_arm"] = lever_arm_list[s]
+        entry["sensor_from_rig"] = {"quat_wxyz": quat_list[s], "t": t_list[s]}
         if given_mask[s] and averaged[s]:
             entry["given_vs_averaged"] = {
-                "rotation_arcsec": float(so3.angle_between(avg_R[s][None], sensor_R[s][None])[0] * _ARCSEC),
-                "lever_arm_difference": float(np.linalg.norm(lever_arm[s] - avg_c[s] * factor)),
-                "averaged_lever_arm": (avg_c[s] * factor).tolist(),
+                "rotation_arcsec": given_vs_averaged_arcsec[s],
+                "lever_arm_difference": float(np.linalg.norm(lever_arm[s] - averaged_lever_arm[s])),
+                "averaged_lever_arm": averaged_lever_arm[s].tolist(),
             }
         sensors_out.append(entry)
     report = {
