@@ -415,6 +415,28 @@ def test_rank_deficiency_of_free_network():
     assert held.summary.rank_deficiency == 0
 
 
+def test_undamped_steps_first_at_small_lambda(monkeypatch):
+    """From λ ≤ 1e-6 on the step at λ = 0 is tried first: on a held block the solution's system is the last
+    step's (one reduction per linearisation); on a free network (not positive definite at λ = 0) it is tried
+    once, not at every iteration."""
+    import colmap_rig.solve.lm as lm
+
+    lams = []
+    original = lm._step
+    monkeypatch.setattr(lm, "_step", lambda system, lam, *args: lams.append(lam) or original(system, lam, *args))
+    held = ToyRig(seed=15)
+    result = solve(held, held.initial_state(seed=16), SolverOptions())
+    assert result.summary.converged and 0.0 in lams
+    assert len(lams) == len(result.summary.cost_history)       # a step per linearisation, the last one undamped
+    assert lams[-1] == 0.0 and result.reduced.lam == 0.0 and result.factorization is not None
+    lams.clear()
+    free = ToyRig(seed=15, num_sensors=2, hold_frame0=False, num_held_points=0, priors=False)
+    result = solve(free, free.initial_state(seed=16), SolverOptions())
+    assert result.summary.converged
+    first_direct = next(i for i, lam in enumerate(lams) if lam == 0.0)
+    assert 0.0 not in lams[first_direct + 1:-3]      # the end's Gauss–Newton check tries 0, 1e-9, 1e-7 itself
+
+
 def test_points_only_when_every_camera_dof_is_held():
     toy = ToyRig(seed=17, priors=False)
     toy.frame_columns[:] = -1

@@ -231,6 +231,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
     lam, nu = float(options.initial_lambda), 2.0
     rejected = cheirality_rejected = iteration = 0
     gauss_newton_rejected = False   # at the current linearisation: then the damped prediction decides
+    undamped_factorizes = True      # until the system at λ = 0 proves not positive definite
     logger.info("LM: %d observations, %d points eliminated, %d reduced unknowns (%s), loss %s, cost %.6e",
                 residual.shape[0], structure.num_eliminated, num_columns, kind.value,
                 loss.kind.value, cost)
@@ -262,8 +263,9 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         if lam > options.max_lambda:
             status, message = Status.FAILURE, f"no decrease found: lambda {lam:.1e} > max_lambda {options.max_lambda:g}"
             break
-        direct = lam <= _DIRECT_GAUSS_NEWTON_LAMBDA and not gauss_newton_rejected
+        direct = undamped_factorizes and lam <= _DIRECT_GAUSS_NEWTON_LAMBDA and not gauss_newton_rejected
         step = _step(system, 0.0, analysis, clock) if direct else None
+        undamped_factorizes &= step is not None or not direct     # a gauge freedom: not tried again
         direct = step is not None
         step = step or _step(system, lam, analysis, clock)
         if step is None:
