@@ -6,8 +6,8 @@ All figures as defined in DESIGN.md "Counting": RMSRE per scalar coordinate (pap
 
 from __future__ import annotations
 
-
 import logging
+import math
 
 import numpy as np
 
@@ -52,9 +52,12 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
     uniform = bool(np.all(sigma_px == sigma_px[0])) if sigma_px.size else False
 
     lay = rig_scene.layout
-    obs_sensor = lay.image_sensor[problem.obs_image]
-    n_obs, rms = grouped_rms(v_px, obs_sensor, lay.num_sensors)
-    median_norm, mad_sigma = grouped_robust(v_px, obs_sensor, lay.num_sensors)
+    obs_frame = lay.image_frame[problem.obs_image]
+    groupings = [(lay.image_sensor[problem.obs_image], lay.num_sensors), (problem.obs_image, rig_scene.num_images),
+                 (obs_frame, lay.num_frames), (lay.frame_rig[obs_frame], len(lay.rig_id))]
+    by_sensor, by_image, by_exposure, by_rig = (
+        _residual_figures(v_px, group, count, *robust)
+        for (group, count), robust in zip(groupings, grouped_robust(v_px, groupings)))
     is_ref = lay.sensor_is_ref
     sfr = rig_scene.sensor_from_rig
     q = sfr.quat_wxyz()
@@ -66,27 +69,15 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
         "is_reference": bool(is_ref[s]),
         "sensor_from_rig": {"rotation_wxyz": q[s].tolist(), "translation": sfr.translation[s].tolist()},
         "lever_arm": lever[s].tolist(),
-        "num_observations": int(n_obs[s]),
-        "rms_px": _finite(rms[s]),
-        "median_residual_px": _finite(median_norm[s]),
-        "mad_sigma_px": _finite(mad_sigma[s]),
+        **by_sensor[s],
     } for s in range(lay.num_sensors)]
-
-    obs_frame = lay.image_frame[problem.obs_image]
-
-    def table(group: np.ndarray, count: int, names, extra) -> list[dict]:
-        n, r = grouped_rms(v_px, group, count)
-        med, mad = grouped_robust(v_px, group, count)
-        return [{"name": names[g], **extra(g), "num_observations": int(n[g]), "rms_px": _finite(r[g]),
-                 "median_residual_px": _finite(med[g]), "mad_sigma_px": _finite(mad[g])} for g in range(count)]
-
-    images = table(problem.obs_image, rig_scene.num_images, rig_scene.image_name,
-                   lambda i: {"sensor": lay.sensor_name[lay.image_sensor[i]],
-                              "exposure": lay.frame_name[lay.image_frame[i]]})
-    exposures = table(obs_frame, lay.num_frames, lay.frame_name,
-                      lambda f: {"rig_id": int(lay.rig_id[lay.frame_rig[f]])})
-    rigs = table(lay.frame_rig[obs_frame], len(lay.rig_id), [f"rig {r}" for r in lay.rig_id],
-                 lambda r: {"rig_id": int(lay.rig_id[r])})
+    rig_ids = lay.rig_id.tolist()
+    images = [{"name": name, "sensor": lay.sensor_name[s], "exposure": lay.frame_name[f], **figures}
+              for name, s, f, figures in zip(rig_scene.image_name, lay.image_sensor.tolist(), lay.image_frame.tolist(),
+                                             by_image)]
+    exposures = [{"name": name, "rig_id": rig_ids[r], **figures}
+                 for name, r, figures in zip(lay.frame_name, lay.frame_rig.tolist(), by_exposure)]
+    rigs = [{"name": f"rig {r}", "rig_id": r, **figures} for r, figures in zip(rig_ids, by_rig)]
     cheirality = problem.cheirality(solution.state)
     expected = int(problem.expected_rank_deficiency)
     numerical = summary.rank_deficiency
@@ -148,5 +139,14 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
     }
 
 
+def _residual_figures(v_px: np.ndarray, group: np.ndarray, count: int, median_norm: np.ndarray,
+                      mad_sigma: np.ndarray) -> list[dict]:
+    """Per group (``count``) of the observations (``group`` (M,)): its number of observations, residual RMS
+    and the robust figures of :func:`grouped_robust` (JSON: None where not finite)."""
+    n, rms = grouped_rms(v_px, group, count)
+    return [{"num_observations": k, "rms_px": _finite(r), "median_residual_px": _finite(m), "mad_sigma_px": _finite(d)}
+            for k, r, m, d in zip(n.tolist(), rms.tolist(), median_norm.tolist(), mad_sigma.tolist())]
+
+
 def _finite(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None
+    return x if math.isfinite(x) else None

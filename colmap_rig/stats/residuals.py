@@ -5,12 +5,11 @@ v = measured − projected, in pixels, (M, 2). Whitened residuals r = −v / σ.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
 
 import numpy as np
 
 _MAD_TO_SIGMA = 1.482602218505602  # 1 / Φ⁻¹(3/4)
-_FEW = 4                           # size classes of at most this many groups: np.median per group
 
 
 def rmsre(v_px: np.ndarray) -> float:
@@ -30,68 +29,73 @@ def grouped_rms(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tuple[n
     """Per-group observation counts (G,) and residual RMS per coordinate (G,) of v (M, 2); NaN where empty."""
     group = np.asarray(group, dtype=np.int64)
     counts = np.bincount(group, minlength=num_groups)
-    sq = np.bincount(group, weights=np.sum(v_px * v_px, axis=1), minlength=num_groups)
+    sq = np.bincount(group, weights=_squared_norm(v_px), minlength=num_groups)
     with np.errstate(invalid="ignore", divide="ignore"):
         rms = np.sqrt(sq / (2.0 * counts))
     return counts, np.where(counts > 0, rms, np.nan)
 
 
-@dataclass(frozen=True)
-class _Groups:
-    """Items (N,) in groups (G,), laid out for medians: groups of similar size (within a factor 2)
-    share one (groups × width) index table, padded and sorted along its rows; a class of a few
-    groups takes np.median per group (a selection, cheaper than sorting large groups). A loop over
-    at most log₂N size classes and ``_FEW`` groups per class, not over groups.
+def grouped_robust(v_px: np.ndarray, groupings: Sequence[tuple[np.ndarray, int]]
+                   ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per grouping (group (M,), number of groups G) of the observations of v (M, 2): the median of the
+    2-D residual norm (G,) and the MAD-based σ per coordinate (G,); NaN where a group is empty or holds a NaN.
 
-    ``classes``: per size class (member groups (g,), item index table (g, width), valid (g, width))."""
-
-    counts: np.ndarray
-    classes: tuple
-
-    @staticmethod
-    def of(group: np.ndarray, num_groups: int) -> "_Groups":
-        group = np.asarray(group, dtype=np.int64)
-        counts = np.bincount(group, minlength=num_groups)
-        narrow = np.int16 if num_groups <= np.iinfo(np.int16).max else np.int64     # int16: a radix sort
-        order = np.argsort(group.astype(narrow), kind="stable")
-        starts = np.cumsum(counts) - counts
-        size_class = np.floor(np.log2(np.maximum(counts, 1))).astype(np.int64)
-        classes = []
-        for c in np.unique(size_class[counts > 0]):
-            members = np.flatnonzero((size_class == c) & (counts > 0))
-            slot = np.arange(int(counts[members].max()))
-            valid = slot[None, :] < counts[members, None]
-            index = order[np.minimum(starts[members, None] + slot[None, :], max(order.size - 1, 0))]
-            classes.append((members, index, valid))
-        return _Groups(counts, tuple(classes))
-
-    def pooled(self, width: int) -> "_Groups":
-        """The groups of the items' ``width`` components (item i → components i·width … i·width + width − 1)."""
-        return _Groups(self.counts * width, tuple(
-            (members, (index[:, :, None] * width + np.arange(width)).reshape(len(members), -1),
-             np.repeat(valid, width, axis=1)) for members, index, valid in self.classes))
-
-    def median(self, values: np.ndarray) -> np.ndarray:
-        """Median of ``values`` (N,) per group (G,), NaN where empty."""
-        out = np.full(self.counts.size, np.nan)
-        for members, index, valid in self.classes:
-            if members.size <= _FEW:
-                out[members] = [np.median(values[row[ok]]) for row, ok in zip(index, valid)]
-                continue
-            table = np.sort(np.where(valid, values[index], np.inf), axis=1)
-            n, rows = self.counts[members], np.arange(members.size)
-            out[members] = 0.5 * (table[rows, (n - 1) // 2] + table[rows, n // 2])
-        return out
-
-
-def grouped_robust(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-group median of the 2-D residual norm (G,) and MAD-based σ per coordinate (G,).
-
-    The MAD scale is taken over both coordinates pooled: 1.4826 · median(|v − median(v)|).
+    The MAD scale is taken over both coordinates pooled: 1.4826 · median(|v − median(v)|), the values of
+    ``np.median`` per group. The norms and the coordinates are sorted once for all groupings; a grouping
+    then takes them in (group, value) order by a stable radix sort of its group labels (no sort per group).
     """
     v_px = np.asarray(v_px, dtype=np.float64)
-    groups = _Groups.of(group, num_groups)
-    coords, pooled = v_px.ravel(), groups.pooled(2)
-    centre = pooled.median(coords)
-    mad = pooled.median(np.abs(coords - np.repeat(centre[np.asarray(group, dtype=np.int64)], 2)))
-    return groups.median(np.linalg.norm(v_px, axis=1)), _MAD_TO_SIGMA * mad
+    norm, coords = np.sqrt(_squared_norm(v_px)), v_px.ravel()
+    by_norm, by_coord = np.argsort(norm), np.argsort(coords)          # NaN last
+    coord_obs = by_coord // 2
+    out = []
+    for group, num_groups in groupings:
+        label = np.asarray(group).astype(np.uint16 if num_groups <= 1 << 16 else np.int64)
+        counts = np.bincount(label, minlength=num_groups)
+        norm_order = by_norm[np.argsort(label[by_norm], kind="stable")]
+        coord_label = label[coord_obs]
+        coord_order = np.argsort(coord_label, kind="stable")
+        x = coords[by_coord[coord_order]]                              # (group, value) order
+        with np.errstate(invalid="ignore"):                           # ∞ − ∞: that group's figures are NaN
+            centre = _median(x, 2 * counts)
+            mad = _median_deviation(np.abs(x - centre[coord_label[coord_order]]), 2 * counts)
+            out.append((_median(norm[norm_order], counts), np.where(np.isfinite(centre), _MAD_TO_SIGMA * mad, np.nan)))
+    return out
+
+
+def _squared_norm(v_px: np.ndarray) -> np.ndarray:
+    """(M,) vᵀv per row of v (M, 2), the values of ``np.sum(v * v, axis=1)`` (a tenth of its time)."""
+    return v_px[:, 0] * v_px[:, 0] + v_px[:, 1] * v_px[:, 1]
+
+
+def _median(ordered: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``np.median`` per group (G,) of values (N,) in (group, value) order, NaN last in a group: NaN where
+    empty or where the group holds a NaN; groups of ``counts`` (G,) values, one after another."""
+    out = np.full(counts.size, np.nan)
+    full = counts > 0
+    start, n = (np.cumsum(counts) - counts)[full], counts[full]
+    low, high = ordered[start + (n - 1) // 2], ordered[start + n // 2]
+    middle = np.where(n % 2 == 1, low, 0.5 * (low + high))
+    out[full] = np.where(np.isnan(ordered[start + n - 1]), np.nan, middle)
+    return out
+
+
+def _median_deviation(deviation: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``np.median`` per group (G,) of the deviations |x − c| (N,) of values x ascending within each
+    group from a value c; groups of ``counts`` (G,), one after another (NaN where empty).
+
+    Within a group the deviations fall, then rise: the k smallest are k consecutive ones, and the
+    largest deviation of k consecutive values is at one of their ends, so the k-th smallest deviation
+    is the least, over the runs of k consecutive values, of the larger of its two ends. No sort."""
+    out = np.full(counts.size, np.nan)
+    full = counts > 0
+    start, n = (np.cumsum(counts) - counts)[full], counts[full]
+    position = np.arange(deviation.size)
+    room = np.repeat(n, n) - (position - np.repeat(start, n))         # values from here to the group's end
+    kth = []
+    for rank in ((n - 1) // 2 + 1, n // 2 + 1):                        # the two middle ranks (1-based)
+        k = np.repeat(rank, n)
+        ends = np.maximum(deviation, deviation[np.minimum(position + k - 1, deviation.size - 1)])
+        kth.append(np.minimum.reduceat(np.where(room >= k, ends, np.inf), start))
+    out[full] = np.where(n % 2 == 1, kth[0], 0.5 * (kth[0] + kth[1]))
+    return out
