@@ -41,26 +41,28 @@ def grouped_robust(v_px: np.ndarray, groupings: Sequence[tuple[np.ndarray, int]]
     2-D residual norm (G,) and the MAD-based σ per coordinate (G,); NaN where a group is empty or holds a NaN.
 
     The MAD scale is taken over both coordinates pooled: 1.4826 · median(|v − median(v)|), the values of
-    ``np.median`` per group. The norms and the coordinates are sorted once for all groupings; a grouping
-    then takes them in (group, value) order by a stable radix sort of its group labels (no sort per group).
+    ``np.median`` per group. The norms and the coordinates are sorted once; each grouping takes them in
+    (group, value) order by a stable (radix) sort of its labels, and the medians of the groups of all
+    groupings, one after another, are taken at once. (One sort of all groupings' labels together would
+    be slower: the radix sort's arrays would leave the cache.)
     """
     v_px = np.asarray(v_px, dtype=np.float64)
     norm, coords = np.sqrt(_squared_norm(v_px)), v_px.ravel()
-    by_norm, by_coord = np.argsort(norm), np.argsort(coords)          # NaN last
+    by_norm, by_coord = np.argsort(norm), np.argsort(coords)              # NaN last
     coord_obs = by_coord // 2
-    out = []
+    counts, norms, x = [], [], []
     for group, num_groups in groupings:
-        label = np.asarray(group).astype(np.uint16 if num_groups <= 1 << 16 else np.int64)
-        counts = np.bincount(label, minlength=num_groups)
-        norm_order = by_norm[np.argsort(label[by_norm], kind="stable")]
-        coord_label = label[coord_obs]
-        coord_order = np.argsort(coord_label, kind="stable")
-        x = coords[by_coord[coord_order]]                              # (group, value) order
-        with np.errstate(invalid="ignore"):                           # ∞ − ∞: that group's figures are NaN
-            centre = _median(x, 2 * counts)
-            mad = _median_deviation(np.abs(x - centre[coord_label[coord_order]]), 2 * counts)
-            out.append((_median(norm[norm_order], counts), np.where(np.isfinite(centre), _MAD_TO_SIGMA * mad, np.nan)))
-    return out
+        label = np.asarray(group).astype(np.uint16 if num_groups <= 1 << 16 else np.int64)   # 16 bits: radix
+        counts.append(np.bincount(label, minlength=num_groups))
+        norms.append(norm[by_norm[np.argsort(label[by_norm], kind="stable")]])             # (group, value) order
+        x.append(coords[by_coord[np.argsort(label[coord_obs], kind="stable")]])
+    counts, norms, x = np.concatenate(counts), np.concatenate(norms), np.concatenate(x)
+    with np.errstate(invalid="ignore"):                                   # ∞ − ∞: that group's figures are NaN
+        centre = _median(x, 2 * counts)
+        mad = np.where(np.isfinite(centre), _MAD_TO_SIGMA * _median_deviation(x, centre, 2 * counts), np.nan)
+    median_norm = _median(norms, counts)
+    offset = np.cumsum([0] + [int(num_groups) for _, num_groups in groupings])
+    return [(median_norm[lo:hi], mad[lo:hi]) for lo, hi in zip(offset[:-1], offset[1:])]
 
 
 def _squared_norm(v_px: np.ndarray) -> np.ndarray:
@@ -80,22 +82,28 @@ def _median(ordered: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return out
 
 
-def _median_deviation(deviation: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """``np.median`` per group (G,) of the deviations |x − c| (N,) of values x ascending within each
-    group from a value c; groups of ``counts`` (G,), one after another (NaN where empty).
+def _median_deviation(x: np.ndarray, centre: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``np.median(np.abs(x − c))`` per group (G,) of values x (N,) ascending within each group, c its
+    ``centre`` (G,); groups of ``counts`` (G,) values, one after another (NaN where empty).
 
-    Within a group the deviations fall, then rise: the k smallest are k consecutive ones, and the
-    largest deviation of k consecutive values is at one of their ends, so the k-th smallest deviation
-    is the least, over the runs of k consecutive values, of the larger of its two ends. No sort."""
+    The k smallest deviations are those of k consecutive values, and the largest deviation of k
+    consecutive values x[i] … x[i+k−1] is the larger of a(i) = c − x[i] (falling with i) and
+    b(i) = x[i+k−1] − c (rising): the k-th smallest deviation is min(a(i* − 1), b(i*)) at the first i*
+    with b(i*) ≥ a(i*), found by bisection in all groups at once (log₂ N steps over groups, no sort)."""
     out = np.full(counts.size, np.nan)
     full = counts > 0
-    start, n = (np.cumsum(counts) - counts)[full], counts[full]
-    position = np.arange(deviation.size)
-    room = np.repeat(n, n) - (position - np.repeat(start, n))         # values from here to the group's end
-    kth = []
-    for rank in ((n - 1) // 2 + 1, n // 2 + 1):                        # the two middle ranks (1-based)
-        k = np.repeat(rank, n)
-        ends = np.maximum(deviation, deviation[np.minimum(position + k - 1, deviation.size - 1)])
-        kth.append(np.minimum.reduceat(np.where(room >= k, ends, np.inf), start))
-    out[full] = np.where(n % 2 == 1, kth[0], 0.5 * (kth[0] + kth[1]))
+    n, c, start = (np.tile(a[full], 2) for a in (counts, centre, np.cumsum(counts) - counts))
+    k = np.concatenate([(counts[full] - 1) // 2 + 1, counts[full] // 2 + 1])     # the two middle ranks (1-based)
+    last = x.size - 1
+    low, high = start, start + n - k + 1              # i* in [low, high]; high: no run has b ≥ a
+    for _ in range(int(np.max(high - low, initial=0)).bit_length()):
+        mid = (low + high) // 2
+        rising = x[np.minimum(mid + k - 1, last)] - c >= c - x[np.minimum(mid, last)]
+        searching = low < high
+        high = np.where(searching & rising, mid, high)
+        low = np.where(searching & ~rising, mid + 1, low)
+    b = np.where(low <= start + n - k, x[np.minimum(low + k - 1, last)] - c, np.inf)
+    a = np.where(low > start, c - x[np.maximum(low - 1, 0)], np.inf)
+    kth = np.minimum(a, b).reshape(2, -1)
+    out[full] = np.where(counts[full] % 2 == 1, kth[0], 0.5 * (kth[0] + kth[1]))
     return out
