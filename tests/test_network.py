@@ -43,3 +43,15 @@ def test_network_report_is_json_ready():
                          np.array([100.0, 100.0]), np.array([100.0, 100.0]))
     assert rep["rays_per_point"]["histogram"] == {"2": 1}
     assert abs(rep["intersection_angle_deg"]["median"] - np.degrees(np.arctan2(1, 5))) < 1e-9
+
+
+def test_coverage_is_the_fraction_of_distinct_cells_per_image():
+    rng = np.random.default_rng(3)
+    width, height = np.array([640.0, 1000.0, 80.0, 300.0]), np.array([480.0, 700.0, 60.0, 200.0])
+    obs_image = np.sort(rng.choice([0, 1, 3], size=500))             # image 2 has no observations
+    xy = rng.uniform(0, 1, size=(500, 2)) * np.c_[width, height][obs_image]
+    cov = coverage(xy, obs_image, width, height, 4)
+    for i in range(4):
+        mine = xy[obs_image == i]
+        cells = {(min(int(x / width[i] * 8), 7), min(int(y / height[i] * 8), 7)) for x, y in mine}
+        assert cov[i] == len(cells) / 64.0

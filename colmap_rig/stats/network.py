@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 from colmap_rig.compiled import LIBRARY, pointer, threads_for
 from colmap_rig.geometry.se3 import Rigid
-from colmap_rig.indexsets import distinct
 
 
 def rays_per_point(obs_point: np.ndarray, num_points: int) -> np.ndarray:
@@ -21,10 +20,11 @@ def max_intersection_angle_deg(points_in_world: np.ndarray, centres: np.ndarray,
     of a point's rays is compared (Σ k²/2 pairs for tracks of length k), in a compiled loop.
     """
     P = len(points_in_world)
-    order = np.argsort(obs_point, kind="stable")
+    narrow = np.uint16 if P <= 1 << 16 else np.int64          # 16 bits: a radix sort
+    order = np.argsort(np.asarray(obs_point).astype(narrow), kind="stable")
     pts, imgs = obs_point[order], obs_image[order]
-    rays = centres[imgs] - points_in_world[pts]
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    rays = np.take(centres, imgs, axis=0) - np.take(points_in_world, pts, axis=0)
+    rays /= np.sqrt(rays[:, 0] * rays[:, 0] + rays[:, 1] * rays[:, 1] + rays[:, 2] * rays[:, 2])[:, None]  # np.linalg.norm
     counts = np.bincount(pts, minlength=P).astype(np.int64)
     cosine = np.empty(P)
     rays, starts = np.ascontiguousarray(rays, dtype=np.float64), np.cumsum(counts) - counts
@@ -41,8 +41,9 @@ def coverage(obs_xy: np.ndarray, obs_image: np.ndarray, width: np.ndarray, heigh
     """
     col = np.clip((obs_xy[:, 0] / width[obs_image] * cells).astype(np.int64), 0, cells - 1)
     row = np.clip((obs_xy[:, 1] / height[obs_image] * cells).astype(np.int64), 0, cells - 1)
-    occupied = distinct(obs_image * cells * cells + row * cells + col) // (cells * cells)
-    return np.bincount(occupied, minlength=num_images) / float(cells * cells)
+    occupied = np.zeros(num_images * cells * cells, dtype=bool)
+    occupied[obs_image * cells * cells + row * cells + col] = True
+    return np.count_nonzero(occupied.reshape(num_images, cells * cells), axis=1) / float(cells * cells)
 
 
 def network_report(points_in_world: np.ndarray, cam_from_world: Rigid, obs_image: np.ndarray,
