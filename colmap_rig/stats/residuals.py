@@ -50,13 +50,18 @@ def grouped_robust(v_px: np.ndarray, groupings: Sequence[tuple[np.ndarray, int]]
     norm, coords = np.sqrt(_squared_norm(v_px)), v_px.ravel()
     by_norm, by_coord = np.argsort(norm), np.argsort(coords)              # NaN last
     coord_obs = by_coord // 2
-    counts, norms, x = [], [], []
-    for group, num_groups in groupings:
+    counts = np.concatenate([np.bincount(np.asarray(group, dtype=np.int64), minlength=num_groups)
+                             for group, num_groups in groupings])
+    norms, x = np.empty((len(groupings), norm.size)), np.empty((len(groupings), coords.size))   # (group, value) order
+    for (group, num_groups), norms_g, x_g in zip(groupings, norms, x):
+        if num_groups == 1:                                               # one group: the values' order
+            np.take(norm, by_norm, out=norms_g)
+            np.take(coords, by_coord, out=x_g)
+            continue
         label = np.asarray(group).astype(np.uint16 if num_groups <= 1 << 16 else np.int64)   # 16 bits: radix
-        counts.append(np.bincount(label, minlength=num_groups))
-        norms.append(norm[by_norm[np.argsort(label[by_norm], kind="stable")]])             # (group, value) order
-        x.append(coords[by_coord[np.argsort(label[coord_obs], kind="stable")]])
-    counts, norms, x = np.concatenate(counts), np.concatenate(norms), np.concatenate(x)
+        np.take(norm, by_norm[np.argsort(label[by_norm], kind="stable")], out=norms_g)
+        np.take(coords, by_coord[np.argsort(label[coord_obs], kind="stable")], out=x_g)
+    norms, x = norms.ravel(), x.ravel()
     with np.errstate(invalid="ignore"):                                   # ∞ − ∞: that group's figures are NaN
         centre = _median(x, 2 * counts)
         mad = np.where(np.isfinite(centre), _MAD_TO_SIGMA * _median_deviation(x, centre, 2 * counts), np.nan)
@@ -88,22 +93,20 @@ def _median_deviation(x: np.ndarray, centre: np.ndarray, counts: np.ndarray) -> 
 
     The k smallest deviations are those of k consecutive values, and the largest deviation of k
     consecutive values x[i] … x[i+k−1] is the larger of a(i) = c − x[i] (falling with i) and
-    b(i) = x[i+k−1] − c (rising): the k-th smallest deviation is min(a(i* − 1), b(i*)) at the first i*
-    with b(i*) ≥ a(i*), found by bisection in all groups at once (log₂ N steps over groups, no sort)."""
+    b(i) = x[i+k−1] − c (rising): the k-th smallest deviation is min(a(p), b(p + 1)) at the last p with
+    b(p) < a(p), found by bisection in all groups at once (log₂ N steps over groups, no sort)."""
     out = np.full(counts.size, np.nan)
     full = counts > 0
     n, c, start = (np.tile(a[full], 2) for a in (counts, centre, np.cumsum(counts) - counts))
     k = np.concatenate([(counts[full] - 1) // 2 + 1, counts[full] // 2 + 1])     # the two middle ranks (1-based)
-    last = x.size - 1
-    low, high = start, start + n - k + 1              # i* in [low, high]; high: no run has b ≥ a
-    for _ in range(int(np.max(high - low, initial=0)).bit_length()):
-        mid = (low + high) // 2
-        rising = x[np.minimum(mid + k - 1, last)] - c >= c - x[np.minimum(mid, last)]
-        searching = low < high
-        high = np.where(searching & rising, mid, high)
-        low = np.where(searching & ~rising, mid + 1, low)
-    b = np.where(low <= start + n - k, x[np.minimum(low + k - 1, last)] - c, np.inf)
-    a = np.where(low > start, c - x[np.maximum(low - 1, 0)], np.inf)
+    last_run, reach = start + n - k, k - 1                # runs start at start … last_run and end reach later
+    p = start - 1                                          # b(p) < a(p) (start − 1: none yet)
+    for step in 1 << np.arange(int(np.max(n - k + 1, initial=0)).bit_length())[::-1]:
+        q = p + step
+        at = np.minimum(q, last_run)                       # q itself when it is a run
+        p = np.where((x[at + reach] - c < c - x[at]) & (q <= last_run), q, p)
+    a = np.where(p >= start, c - x[np.maximum(p, 0)], np.inf)
+    b = np.where(p < last_run, x[np.minimum(p + 1 + reach, x.size - 1)] - c, np.inf)
     kth = np.minimum(a, b).reshape(2, -1)
     out[full] = np.where(counts[full] % 2 == 1, kth[0], 0.5 * (kth[0] + kth[1]))
     return out
