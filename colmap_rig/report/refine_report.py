@@ -42,7 +42,7 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
     """The report dict. ``rig_scene``: the result on the grouped rig layout (in unconstrained mode the
     relative orientations implied by the refined images); ``initial_image_residual`` (M, 2) whitened."""
     summary = solution.summary
-    image_r, prior_r = problem.residuals(solution.state)
+    image_r, prior_r, in_front = problem.evaluate(solution.state)
     sigma_px = problem.obs_sigma_px
     v_px = -image_r * sigma_px[:, None]
     v0_px = -initial_image_residual * sigma_px[:, None]
@@ -78,7 +78,6 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
     exposures = [{"name": name, "rig_id": rig_ids[r], **figures}
                  for name, r, figures in zip(lay.frame_name, lay.frame_rig.tolist(), by_exposure)]
     rigs = [{"name": f"rig {r}", "rig_id": r, **figures} for r, figures in zip(rig_ids, by_rig)]
-    cheirality = problem.cheirality(solution.state)
     expected = int(problem.expected_rank_deficiency)
     numerical = summary.rank_deficiency
     datum = {
@@ -131,7 +130,7 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
         },
         "datum": datum,
         "behind_camera": {"initial": int(problem.initial_behind_camera),
-                          "final": int(np.count_nonzero(~cheirality))},
+                          "final": int(np.count_nonzero(~in_front))},
         "sensors": sensors,
         "rigs": rigs,
         "exposures": exposures,

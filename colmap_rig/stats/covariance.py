@@ -41,6 +41,8 @@ from colmap_rig.solve.lm import SolveResult
 logger = logging.getLogger(__name__)
 
 DOF_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz")
+_UPPER = np.triu_indices(6, k=1)                          # the 15 dof pairs of a 6 × 6 correlation
+_UPPER_NAMES = tuple((DOF_NAMES[i], DOF_NAMES[j]) for i, j in zip(*_UPPER))
 _ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
 
 
@@ -271,22 +273,20 @@ def covariance_report(outcome: Adjusted, *, correlation_threshold: float = 0.95)
     sfr = outcome.rig_scene.sensor_from_rig
     rot, tr, lever = rotation_std_arcsec(cov), translation_std(cov), lever_arm_std(sfr, cov)
     rho = correlation(cov)
-    upper_i, upper_j = np.triu_indices(6, k=1)
+    pairs = rho[:, _UPPER[0], _UPPER[1]]                                       # (S, 15)
+    high = np.abs(np.nan_to_num(pairs)) > correlation_threshold
     lay = outcome.rig_scene.layout
-    sensors = []
-    for s in range(lay.num_sensors):    # a loop over sensors (a handful), not observations
-        r = rho[s, upper_i, upper_j]
-        high = np.flatnonzero(np.abs(np.nan_to_num(r)) > correlation_threshold)
-        sensors.append({
-            "name": lay.sensor_name[s],
-            "is_reference": bool(lay.sensor_is_ref[s]),
-            "held_dofs": [DOF_NAMES[k] for k in np.flatnonzero(held[s])],
-            "sensor_from_rig_std": {"rotation_arcsec": rot[s].tolist(), "translation": tr[s].tolist()},
-            "lever_arm_std": lever[s].tolist(),
-            "correlation": rho[s].tolist() if not held[s].all() else None,
-            "high_correlations": [{"dofs": [DOF_NAMES[upper_i[k]], DOF_NAMES[upper_j[k]]], "rho": float(r[k])}
-                                  for k in high],
-        })
+    sensors = [{                        # a loop over sensors (a handful), not observations
+        "name": name,
+        "is_reference": bool(is_ref),
+        "held_dofs": [dof for dof, h in zip(DOF_NAMES, held_s) if h],
+        "sensor_from_rig_std": {"rotation_arcsec": rot_s, "translation": tr_s},
+        "lever_arm_std": lever_s,
+        "correlation": rho_s if not all(held_s) else None,
+        "high_correlations": [{"dofs": list(dofs), "rho": r} for dofs, r, h in zip(_UPPER_NAMES, pairs_s, high_s) if h],
+    } for name, is_ref, held_s, rot_s, tr_s, lever_s, rho_s, pairs_s, high_s in zip(
+        lay.sensor_name, lay.sensor_is_ref.tolist(), held.tolist(), rot.tolist(), tr.tolist(), lever.tolist(),
+        rho.tolist(), pairs.tolist(), high.tolist())]
     if len(distinct(outcome.problem.obs_frame)) <= MAX_INNER_CONSTRAINT_EXPOSURES:
         frames, centre_cov = exposure_centres_inner_constraint(outcome)
         names = outcome.rig_scene.layout.frame_name if Mode(outcome.problem.mode) != Mode.UNCONSTRAINED \
