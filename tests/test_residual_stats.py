@@ -64,7 +64,7 @@ def test_grouped_rms_matches_numpy_per_group():
     v = rng.standard_t(3, size=(1001, 2))
     group = rng.integers(0, 7, 1001)
     group[group == 3] = 4                                  # an empty group
-    counts, rms = grouped_rms(v, group, 8)
+    ((counts, rms),) = grouped_rms(v, [(group, 8)])
     for g in range(8):
         sel = group == g
         assert counts[g] == sel.sum()

@@ -56,8 +56,8 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
     groupings = [(lay.image_sensor[problem.obs_image], lay.num_sensors), (problem.obs_image, rig_scene.num_images),
                  (obs_frame, lay.num_frames), (lay.frame_rig[obs_frame], len(lay.rig_id))]
     by_sensor, by_image, by_exposure, by_rig = (
-        _residual_figures(v_px, group, count, *robust)
-        for (group, count), robust in zip(groupings, grouped_robust(v_px, groupings)))
+        _residual_figures(*rms, *robust) for rms, robust in zip(grouped_rms(v_px, groupings),
+                                                                 grouped_robust(v_px, groupings)))
     is_ref = lay.sensor_is_ref
     sfr = rig_scene.sensor_from_rig
     q = sfr.quat_wxyz()
@@ -138,13 +138,12 @@ def refine_report(rig_scene: Scene, problem: Problem, solution: SolveResult, opt
     }
 
 
-def _residual_figures(v_px: np.ndarray, group: np.ndarray, count: int, median_norm: np.ndarray,
-                      mad_sigma: np.ndarray) -> list[dict]:
-    """Per group (``count``) of the observations (``group`` (M,)): its number of observations, residual RMS
-    and the robust figures of :func:`grouped_robust` (JSON: None where not finite)."""
-    n, rms = grouped_rms(v_px, group, count)
+def _residual_figures(counts: np.ndarray, rms: np.ndarray, median_norm: np.ndarray, mad_sigma: np.ndarray
+                      ) -> list[dict]:
+    """Per group: its number of observations, residual RMS and the robust figures of
+    :func:`grouped_robust` (JSON: None where not finite)."""
     return [{"num_observations": k, "rms_px": _finite(r), "median_residual_px": _finite(m), "mad_sigma_px": _finite(d)}
-            for k, r, m, d in zip(n.tolist(), rms.tolist(), median_norm.tolist(), mad_sigma.tolist())]
+            for k, r, m, d in zip(counts.tolist(), rms.tolist(), median_norm.tolist(), mad_sigma.tolist())]
 
 
 def _finite(x: float) -> float | None:

@@ -25,14 +25,18 @@ def sigma0(weighted_square_sum: float, redundancy: int) -> float:
     return float(np.sqrt(weighted_square_sum / redundancy)) if redundancy > 0 else float("nan")
 
 
-def grouped_rms(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-group observation counts (G,) and residual RMS per coordinate (G,) of v (M, 2); NaN where empty."""
-    group = np.asarray(group, dtype=np.int64)
-    counts = np.bincount(group, minlength=num_groups)
-    sq = np.bincount(group, weights=_squared_norm(v_px), minlength=num_groups)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rms = np.sqrt(sq / (2.0 * counts))
-    return counts, np.where(counts > 0, rms, np.nan)
+def grouped_rms(v_px: np.ndarray, groupings: Sequence[tuple[np.ndarray, int]]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per grouping (group (M,), number of groups G) of the observations of v (M, 2): the observation
+    counts (G,) and the residual RMS per coordinate (G,); NaN where empty."""
+    squares = _squared_norm(np.asarray(v_px, dtype=np.float64))
+    out = []
+    for group, num_groups in groupings:
+        group = np.asarray(group, dtype=np.int64)
+        counts = np.bincount(group, minlength=num_groups)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rms = np.sqrt(np.bincount(group, weights=squares, minlength=num_groups) / (2.0 * counts))
+        out.append((counts, np.where(counts > 0, rms, np.nan)))
+    return out
 
 
 def grouped_robust(v_px: np.ndarray, groupings: Sequence[tuple[np.ndarray, int]]
