@@ -55,6 +55,7 @@ def network_report(points_in_world: np.ndarray, cam_from_world: Rigid, obs_image
     angle = max_intersection_angle_deg(points_in_world, cam_from_world.target_origin_in_source(), obs_image,
                                        obs_point)
     cover = coverage(obs_xy, obs_image, width, height, I)
+    tally = np.bincount(rays).tolist()              # points by their number of rays
     finite = angle[np.isfinite(angle)]
     edges = np.array([0, 1, 2, 5, 10, 20, 45, 90, 180.0])
     per_sensor = []
@@ -64,8 +65,7 @@ def network_report(points_in_world: np.ndarray, cam_from_world: Rigid, obs_image
                            "coverage_mean": float(mine.mean()) if mine.size else None,
                            "coverage_min": float(mine.min()) if mine.size else None})
     return {
-        "rays_per_point": {"histogram": {str(k): int(n) for k, n in
-                                         zip(*np.unique(rays[rays > 0], return_counts=True))},
+        "rays_per_point": {"histogram": {str(k): n for k, n in enumerate(tally) if n and k > 0},
                            "median": float(np.median(rays[rays > 0])) if np.any(rays > 0) else None},
         "intersection_angle_deg": {
             "definition": "largest angle between two rays of a point",
