@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from colmap_rig.stats import residuals as residual_stats
 from colmap_rig.stats.residuals import grouped_rms, grouped_robust
 
 _MAD_TO_SIGMA = 1.482602218505602
@@ -33,8 +34,11 @@ def residuals(kind, rng, m):
     return v
 
 
+@pytest.mark.parametrize("batch", ["all groupings at once", "one grouping at a time"])
 @pytest.mark.parametrize("kind", ["heavy tails", "ties", "NaN and infinities"])
-def test_grouped_robust_equals_numpy_median_per_group(kind):
+def test_grouped_robust_equals_numpy_median_per_group(kind, batch, monkeypatch):
+    if batch == "one grouping at a time":
+        monkeypatch.setattr(residual_stats, "_BATCH_VALUES", 1)
     rng = np.random.default_rng(len(kind))
     sizes = rng.integers(0, 5, 40) ** 3 + 1                   # uneven groups: 1 … 65 observations each
     sizes[[3, 17, 39]] = 0                                     # empty groups, one of them the last

@@ -10,6 +10,7 @@ from collections.abc import Sequence
 import numpy as np
 
 _MAD_TO_SIGMA = 1.482602218505602  # 1 / Φ⁻¹(3/4)
+_BATCH_VALUES = 1 << 19            # ordered coordinates of the groupings whose medians are taken at once (4 MiB)
 
 
 def rmsre(v_px: np.ndarray) -> float:
@@ -46,32 +47,38 @@ def grouped_robust(v_px: np.ndarray, groupings: Sequence[tuple[np.ndarray, int]]
 
     The MAD scale is taken over both coordinates pooled: 1.4826 · median(|v − median(v)|), the values of
     ``np.median`` per group. The norms and the coordinates are sorted once; each grouping takes them in
-    (group, value) order by a stable (radix) sort of its labels, and the medians of the groups of all
-    groupings, one after another, are taken at once. (One sort of all groupings' labels together would
-    be slower: the radix sort's arrays would leave the cache.)
+    (group, value) order by a stable (radix) sort of its labels (one sort of all groupings' labels
+    together would be slower: the radix sort's arrays would leave the cache), and the medians of the
+    groups of several groupings, one after another, are taken at once (as many as ``_BATCH_VALUES``
+    ordered values hold).
     """
     v_px = np.asarray(v_px, dtype=np.float64)
     norm, coords = np.sqrt(_squared_norm(v_px)), v_px.ravel()
     by_norm, by_coord = np.argsort(norm), np.argsort(coords)              # NaN last
     coord_obs = by_coord // 2
-    counts = np.concatenate([np.bincount(np.asarray(group, dtype=np.int64), minlength=num_groups)
-                             for group, num_groups in groupings])
-    norms, x = np.empty((len(groupings), norm.size)), np.empty((len(groupings), coords.size))   # (group, value) order
-    for (group, num_groups), norms_g, x_g in zip(groupings, norms, x):
-        if num_groups == 1:                                               # one group: the values' order
-            np.take(norm, by_norm, out=norms_g)
-            np.take(coords, by_coord, out=x_g)
-            continue
-        label = np.asarray(group).astype(np.uint16 if num_groups <= 1 << 16 else np.int64)   # 16 bits: radix
-        np.take(norm, by_norm[np.argsort(label[by_norm], kind="stable")], out=norms_g)
-        np.take(coords, by_coord[np.argsort(label[coord_obs], kind="stable")], out=x_g)
-    norms, x = norms.ravel(), x.ravel()
-    with np.errstate(invalid="ignore"):                                   # ∞ − ∞: that group's figures are NaN
-        centre = _median(x, 2 * counts)
-        mad = np.where(np.isfinite(centre), _MAD_TO_SIGMA * _median_deviation(x, centre, 2 * counts), np.nan)
-    median_norm = _median(norms, counts)
-    offset = np.cumsum([0] + [int(num_groups) for _, num_groups in groupings])
-    return [(median_norm[lo:hi], mad[lo:hi]) for lo, hi in zip(offset[:-1], offset[1:])]
+    batch = max(_BATCH_VALUES // max(coords.size, 1), 1)
+    out = []
+    for first in range(0, len(groupings), batch):
+        some = groupings[first:first + batch]
+        counts = np.concatenate([np.bincount(np.asarray(group, dtype=np.int64), minlength=num_groups)
+                                 for group, num_groups in some])
+        norms, x = np.empty((len(some), norm.size)), np.empty((len(some), coords.size))   # (group, value) order
+        for (group, num_groups), norms_g, x_g in zip(some, norms, x):
+            if num_groups == 1:                                           # one group: the values' order
+                np.take(norm, by_norm, out=norms_g)
+                np.take(coords, by_coord, out=x_g)
+                continue
+            label = np.asarray(group).astype(np.uint16 if num_groups <= 1 << 16 else np.int64)   # 16 bits: radix
+            np.take(norm, by_norm[np.argsort(label[by_norm], kind="stable")], out=norms_g)
+            np.take(coords, by_coord[np.argsort(label[coord_obs], kind="stable")], out=x_g)
+        norms, x = norms.ravel(), x.ravel()
+        with np.errstate(invalid="ignore"):                               # ∞ − ∞: that group's figures are NaN
+            centre = _median(x, 2 * counts)
+            mad = np.where(np.isfinite(centre), _MAD_TO_SIGMA * _median_deviation(x, centre, 2 * counts), np.nan)
+        median_norm = _median(norms, counts)
+        offset = np.cumsum([0] + [int(num_groups) for _, num_groups in some])
+        out += [(median_norm[lo:hi], mad[lo:hi]) for lo, hi in zip(offset[:-1], offset[1:])]
+    return out
 
 
 def _squared_norm(v_px: np.ndarray) -> np.ndarray:
