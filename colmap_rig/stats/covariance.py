@@ -139,7 +139,7 @@ def exposure_centres_inner_constraint(outcome: Adjusted, *, sigma0: float | None
     """
     problem, solution = outcome.problem, outcome.solution
     s0 = report_sigma0(outcome, sigma0)
-    frames = distinct(problem.obs_frame)
+    frames = np.flatnonzero(np.bincount(problem.obs_frame))              # the observed frames, ascending
     pose = solution.state.rig_from_world[frames]
     K = len(frames)
     if solution.factorization is None or not np.isfinite(s0):
@@ -287,7 +287,7 @@ def covariance_report(outcome: Adjusted, *, correlation_threshold: float = 0.95)
     } for name, is_ref, held_s, rot_s, tr_s, lever_s, rho_s, pairs_s, high_s in zip(
         lay.sensor_name, lay.sensor_is_ref.tolist(), held.tolist(), rot.tolist(), tr.tolist(), lever.tolist(),
         rho.tolist(), pairs.tolist(), high.tolist())]
-    if len(distinct(outcome.problem.obs_frame)) <= MAX_INNER_CONSTRAINT_EXPOSURES:
+    if np.count_nonzero(np.bincount(outcome.problem.obs_frame)) <= MAX_INNER_CONSTRAINT_EXPOSURES:
         frames, centre_cov = exposure_centres_inner_constraint(outcome)
         names = outcome.rig_scene.layout.frame_name if Mode(outcome.problem.mode) != Mode.UNCONSTRAINED \
             else outcome.rig_scene.image_name
