@@ -24,7 +24,8 @@ def max_intersection_angle_deg(points_in_world: np.ndarray, centres: np.ndarray,
     order = np.argsort(np.asarray(obs_point).astype(narrow), kind="stable")
     pts, imgs = obs_point[order], obs_image[order]
     rays = np.take(centres, imgs, axis=0) - np.take(points_in_world, pts, axis=0)
-    rays /= np.sqrt(rays[:, 0] * rays[:, 0] + rays[:, 1] * rays[:, 1] + rays[:, 2] * rays[:, 2])[:, None]  # np.linalg.norm
+    x, y, z = rays.T
+    rays /= np.sqrt(x * x + y * y + z * z)[:, None]          # np.linalg.norm's values, in a fifth of its time
     counts = np.bincount(pts, minlength=P).astype(np.int64)
     cosine = np.empty(P)
     rays, starts = np.ascontiguousarray(rays, dtype=np.float64), np.cumsum(counts) - counts

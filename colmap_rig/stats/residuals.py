@@ -108,7 +108,7 @@ def _median_deviation(x: np.ndarray, centre: np.ndarray, counts: np.ndarray) -> 
     b(p) < a(p), found by bisection in all groups at once (log₂ N steps over groups, no sort)."""
     out = np.full(counts.size, np.nan)
     full = counts > 0
-    n, c, start = (np.tile(a[full], 2) for a in (counts, centre, np.cumsum(counts) - counts))
+    n, c, start = (np.tile(per_group[full], 2) for per_group in (counts, centre, np.cumsum(counts) - counts))
     k = np.concatenate([(counts[full] - 1) // 2 + 1, counts[full] // 2 + 1])     # the two middle ranks (1-based)
     last_run, reach = start + n - k, k - 1                # runs start at start … last_run and end reach later
     p = start - 1                                          # b(p) < a(p) (start − 1: none yet)
