@@ -55,7 +55,7 @@ def grouped_robust(v_px: np.ndarray, groupings: Sequence[tuple[np.ndarray, int]]
     v_px = np.asarray(v_px, dtype=np.float64)
     norm, coords = np.sqrt(_squared_norm(v_px)), v_px.ravel()
     by_norm, by_coord = np.argsort(norm), np.argsort(coords)              # NaN last
-    coord_obs = by_coord // 2
+    norm_sorted, coords_sorted, coord_obs = norm[by_norm], coords[by_coord], by_coord // 2
     batch = max(_BATCH_VALUES // max(coords.size, 1), 1)
     out = []
     for first in range(0, len(groupings), batch):
@@ -65,12 +65,11 @@ def grouped_robust(v_px: np.ndarray, groupings: Sequence[tuple[np.ndarray, int]]
         norms, x = np.empty((len(some), norm.size)), np.empty((len(some), coords.size))   # (group, value) order
         for (group, num_groups), norms_g, x_g in zip(some, norms, x):
             if num_groups == 1:                                           # one group: the values' order
-                np.take(norm, by_norm, out=norms_g)
-                np.take(coords, by_coord, out=x_g)
+                norms_g[:], x_g[:] = norm_sorted, coords_sorted
                 continue
             label = np.asarray(group).astype(np.uint16 if num_groups <= 1 << 16 else np.int64)   # 16 bits: radix
-            np.take(norm, by_norm[np.argsort(label[by_norm], kind="stable")], out=norms_g)
-            np.take(coords, by_coord[np.argsort(label[coord_obs], kind="stable")], out=x_g)
+            np.take(norm_sorted, np.argsort(label[by_norm], kind="stable"), out=norms_g)
+            np.take(coords_sorted, np.argsort(label[coord_obs], kind="stable"), out=x_g)
         norms, x = norms.ravel(), x.ravel()
         with np.errstate(invalid="ignore"):                               # ∞ − ∞: that group's figures are NaN
             centre = _median(x, 2 * counts)
