@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 from colmap_rig.compiled import LIBRARY, pointer, threads_for
 from colmap_rig.geometry.se3 import Rigid
-from colmap_rig.indexsets import distinct
 
 
 def rays_per_point(obs_point: np.ndarray, num_points: int) -> np.ndarray:
@@ -21,10 +20,12 @@ def max_intersection_angle_deg(points_in_world: np.ndarray, centres: np.ndarray,
     of a point's rays is compared (Σ k²/2 pairs for tracks of length k), in a compiled loop.
     """
     P = len(points_in_world)
-    order = np.argsort(obs_point, kind="stable")
+    narrow = np.uint16 if P <= 1 << 16 else np.int64          # 16 bits: a radix sort
+    order = np.argsort(np.asarray(obs_point).astype(narrow), kind="stable")
     pts, imgs = obs_point[order], obs_image[order]
-    rays = centres[imgs] - points_in_world[pts]
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    rays = np.take(centres, imgs, axis=0) - np.take(points_in_world, pts, axis=0)
+    x, y, z = rays.T
+    rays /= np.sqrt(x * x + y * y + z * z)[:, None]          # np.linalg.norm's values, in a fifth of its time
     counts = np.bincount(pts, minlength=P).astype(np.int64)
     cosine = np.empty(P)
     rays, starts = np.ascontiguousarray(rays, dtype=np.float64), np.cumsum(counts) - counts
@@ -41,8 +42,9 @@ def coverage(obs_xy: np.ndarray, obs_image: np.ndarray, width: np.ndarray, heigh
     """
     col = np.clip((obs_xy[:, 0] / width[obs_image] * cells).astype(np.int64), 0, cells - 1)
     row = np.clip((obs_xy[:, 1] / height[obs_image] * cells).astype(np.int64), 0, cells - 1)
-    occupied = distinct(obs_image * cells * cells + row * cells + col) // (cells * cells)
-    return np.bincount(occupied, minlength=num_images) / float(cells * cells)
+    occupied = np.zeros(num_images * cells * cells, dtype=bool)
+    occupied[obs_image * cells * cells + row * cells + col] = True
+    return np.count_nonzero(occupied.reshape(num_images, cells * cells), axis=1) / float(cells * cells)
 
 
 def network_report(points_in_world: np.ndarray, cam_from_world: Rigid, obs_image: np.ndarray,
@@ -54,6 +56,7 @@ def network_report(points_in_world: np.ndarray, cam_from_world: Rigid, obs_image
     angle = max_intersection_angle_deg(points_in_world, cam_from_world.target_origin_in_source(), obs_image,
                                        obs_point)
     cover = coverage(obs_xy, obs_image, width, height, I)
+    tally = np.bincount(rays).tolist()              # points by their number of rays
     finite = angle[np.isfinite(angle)]
     edges = np.array([0, 1, 2, 5, 10, 20, 45, 90, 180.0])
     per_sensor = []
@@ -63,8 +66,7 @@ def network_report(points_in_world: np.ndarray, cam_from_world: Rigid, obs_image
                            "coverage_mean": float(mine.mean()) if mine.size else None,
                            "coverage_min": float(mine.min()) if mine.size else None})
     return {
-        "rays_per_point": {"histogram": {str(k): int(n) for k, n in
-                                         zip(*np.unique(rays[rays > 0], return_counts=True))},
+        "rays_per_point": {"histogram": {str(k): n for k, n in enumerate(tally) if n and k > 0},
                            "median": float(np.median(rays[rays > 0])) if np.any(rays > 0) else None},
         "intersection_angle_deg": {
             "definition": "largest angle between two rays of a point",

@@ -5,12 +5,12 @@ v = measured − projected, in pixels, (M, 2). Whitened residuals r = −v / σ.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
 
 import numpy as np
 
 _MAD_TO_SIGMA = 1.482602218505602  # 1 / Φ⁻¹(3/4)
-_FEW = 4                           # size classes of at most this many groups: np.median per group
+_BATCH_VALUES = 1 << 19            # ordered coordinates of the groupings whose medians are taken at once (4 MiB)
 
 
 def rmsre(v_px: np.ndarray) -> float:
@@ -26,72 +26,97 @@ def sigma0(weighted_square_sum: float, redundancy: int) -> float:
     return float(np.sqrt(weighted_square_sum / redundancy)) if redundancy > 0 else float("nan")
 
 
-def grouped_rms(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-group observation counts (G,) and residual RMS per coordinate (G,) of v (M, 2); NaN where empty."""
-    group = np.asarray(group, dtype=np.int64)
-    counts = np.bincount(group, minlength=num_groups)
-    sq = np.bincount(group, weights=np.sum(v_px * v_px, axis=1), minlength=num_groups)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rms = np.sqrt(sq / (2.0 * counts))
-    return counts, np.where(counts > 0, rms, np.nan)
-
-
-@dataclass(frozen=True)
-class _Groups:
-    """Items (N,) in groups (G,), laid out for medians: groups of similar size (within a factor 2)
-    share one (groups × width) index table, padded and sorted along its rows; a class of a few
-    groups takes np.median per group (a selection, cheaper than sorting large groups). A loop over
-    at most log₂N size classes and ``_FEW`` groups per class, not over groups.
-
-    ``classes``: per size class (member groups (g,), item index table (g, width), valid (g, width))."""
-
-    counts: np.ndarray
-    classes: tuple
-
-    @staticmethod
-    def of(group: np.ndarray, num_groups: int) -> "_Groups":
+def grouped_rms(v_px: np.ndarray, groupings: Sequence[tuple[np.ndarray, int]]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per grouping (group (M,), number of groups G) of the observations of v (M, 2): the observation
+    counts (G,) and the residual RMS per coordinate (G,); NaN where empty."""
+    squares = _squared_norm(np.asarray(v_px, dtype=np.float64))
+    out = []
+    for group, num_groups in groupings:
         group = np.asarray(group, dtype=np.int64)
         counts = np.bincount(group, minlength=num_groups)
-        narrow = np.int16 if num_groups <= np.iinfo(np.int16).max else np.int64     # int16: a radix sort
-        order = np.argsort(group.astype(narrow), kind="stable")
-        starts = np.cumsum(counts) - counts
-        size_class = np.floor(np.log2(np.maximum(counts, 1))).astype(np.int64)
-        classes = []
-        for c in np.unique(size_class[counts > 0]):
-            members = np.flatnonzero((size_class == c) & (counts > 0))
-            slot = np.arange(int(counts[members].max()))
-            valid = slot[None, :] < counts[members, None]
-            index = order[np.minimum(starts[members, None] + slot[None, :], max(order.size - 1, 0))]
-            classes.append((members, index, valid))
-        return _Groups(counts, tuple(classes))
-
-    def pooled(self, width: int) -> "_Groups":
-        """The groups of the items' ``width`` components (item i → components i·width … i·width + width − 1)."""
-        return _Groups(self.counts * width, tuple(
-            (members, (index[:, :, None] * width + np.arange(width)).reshape(len(members), -1),
-             np.repeat(valid, width, axis=1)) for members, index, valid in self.classes))
-
-    def median(self, values: np.ndarray) -> np.ndarray:
-        """Median of ``values`` (N,) per group (G,), NaN where empty."""
-        out = np.full(self.counts.size, np.nan)
-        for members, index, valid in self.classes:
-            if members.size <= _FEW:
-                out[members] = [np.median(values[row[ok]]) for row, ok in zip(index, valid)]
-                continue
-            table = np.sort(np.where(valid, values[index], np.inf), axis=1)
-            n, rows = self.counts[members], np.arange(members.size)
-            out[members] = 0.5 * (table[rows, (n - 1) // 2] + table[rows, n // 2])
-        return out
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rms = np.sqrt(np.bincount(group, weights=squares, minlength=num_groups) / (2.0 * counts))
+        out.append((counts, np.where(counts > 0, rms, np.nan)))
+    return out
 
 
-def grouped_robust(v_px: np.ndarray, group: np.ndarray, num_groups: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-group median of the 2-D residual norm (G,) and MAD-based σ per coordinate (G,).
+def grouped_robust(v_px: np.ndarray, groupings: Sequence[tuple[np.ndarray, int]]
+                   ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per grouping (group (M,), number of groups G) of the observations of v (M, 2): the median of the
+    2-D residual norm (G,) and the MAD-based σ per coordinate (G,); NaN where a group is empty or holds a NaN.
 
-    The MAD scale is taken over both coordinates pooled: 1.4826 · median(|v − median(v)|).
+    The MAD scale is taken over both coordinates pooled: 1.4826 · median(|v − median(v)|), the values of
+    ``np.median`` per group. The norms and the coordinates are sorted once; each grouping takes them in
+    (group, value) order by a stable (radix) sort of its labels (one sort of all groupings' labels
+    together would be slower: the radix sort's arrays would leave the cache), and the medians of the
+    groups of several groupings, one after another, are taken at once (as many as ``_BATCH_VALUES``
+    ordered values hold).
     """
     v_px = np.asarray(v_px, dtype=np.float64)
-    groups = _Groups.of(group, num_groups)
-    coords, pooled = v_px.ravel(), groups.pooled(2)
-    centre = pooled.median(coords)
-    mad = pooled.median(np.abs(coords - np.repeat(centre[np.asarray(group, dtype=np.int64)], 2)))
-    return groups.median(np.linalg.norm(v_px, axis=1)), _MAD_TO_SIGMA * mad
+    norm, coords = np.sqrt(_squared_norm(v_px)), v_px.ravel()
+    by_norm, by_coord = np.argsort(norm), np.argsort(coords)              # NaN last
+    norm_sorted, coords_sorted, coord_obs = norm[by_norm], coords[by_coord], by_coord // 2
+    batch = max(_BATCH_VALUES // max(coords.size, 1), 1)
+    out = []
+    for first in range(0, len(groupings), batch):
+        some = groupings[first:first + batch]
+        counts = np.concatenate([np.bincount(np.asarray(group, dtype=np.int64), minlength=num_groups)
+                                 for group, num_groups in some])
+        norms, x = np.empty((len(some), norm.size)), np.empty((len(some), coords.size))   # (group, value) order
+        for (group, num_groups), norms_g, x_g in zip(some, norms, x):
+            if num_groups == 1:                                           # one group: the values' order
+                norms_g[:], x_g[:] = norm_sorted, coords_sorted
+                continue
+            label = np.asarray(group).astype(np.uint16 if num_groups <= 1 << 16 else np.int64)   # 16 bits: radix
+            np.take(norm_sorted, np.argsort(label[by_norm], kind="stable"), out=norms_g)
+            np.take(coords_sorted, np.argsort(label[coord_obs], kind="stable"), out=x_g)
+        norms, x = norms.ravel(), x.ravel()
+        with np.errstate(invalid="ignore"):                               # ∞ − ∞: that group's figures are NaN
+            centre = _median(x, 2 * counts)
+            mad = np.where(np.isfinite(centre), _MAD_TO_SIGMA * _median_deviation(x, centre, 2 * counts), np.nan)
+        median_norm = _median(norms, counts)
+        offset = np.cumsum([0] + [int(num_groups) for _, num_groups in some])
+        out += [(median_norm[lo:hi], mad[lo:hi]) for lo, hi in zip(offset[:-1], offset[1:])]
+    return out
+
+
+def _squared_norm(v_px: np.ndarray) -> np.ndarray:
+    """(M,) vᵀv per row of v (M, 2), the values of ``np.sum(v * v, axis=1)`` (a tenth of its time)."""
+    return v_px[:, 0] * v_px[:, 0] + v_px[:, 1] * v_px[:, 1]
+
+
+def _median(ordered: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``np.median`` per group (G,) of values (N,) in (group, value) order, NaN last in a group: NaN where
+    empty or where the group holds a NaN; groups of ``counts`` (G,) values, one after another."""
+    out = np.full(counts.size, np.nan)
+    full = counts > 0
+    start, n = (np.cumsum(counts) - counts)[full], counts[full]
+    low, high = ordered[start + (n - 1) // 2], ordered[start + n // 2]
+    middle = np.where(n % 2 == 1, low, 0.5 * (low + high))
+    out[full] = np.where(np.isnan(ordered[start + n - 1]), np.nan, middle)
+    return out
+
+
+def _median_deviation(x: np.ndarray, centre: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``np.median(np.abs(x − c))`` per group (G,) of values x (N,) ascending within each group, c its
+    ``centre`` (G,); groups of ``counts`` (G,) values, one after another (NaN where empty).
+
+    The k smallest deviations are those of k consecutive values, and the largest deviation of k
+    consecutive values x[i] … x[i+k−1] is the larger of a(i) = c − x[i] (falling with i) and
+    b(i) = x[i+k−1] − c (rising): the k-th smallest deviation is min(a(p), b(p + 1)) at the last p with
+    b(p) < a(p), found by bisection in all groups at once (log₂ N steps over groups, no sort)."""
+    out = np.full(counts.size, np.nan)
+    full = counts > 0
+    n, c, start = (np.tile(per_group[full], 2) for per_group in (counts, centre, np.cumsum(counts) - counts))
+    k = np.concatenate([(counts[full] - 1) // 2 + 1, counts[full] // 2 + 1])     # the two middle ranks (1-based)
+    last_run, reach = start + n - k, k - 1                # runs start at start … last_run and end reach later
+    p = start - 1                                          # b(p) < a(p) (start − 1: none yet)
+    for step in 1 << np.arange(int(np.max(n - k + 1, initial=0)).bit_length())[::-1]:
+        q = p + step
+        at = np.minimum(q, last_run)                       # q itself when it is a run
+        p = np.where((x[at + reach] - c < c - x[at]) & (q <= last_run), q, p)
+    a = np.where(p >= start, c - x[np.maximum(p, 0)], np.inf)
+    b = np.where(p < last_run, x[np.minimum(p + 1 + reach, x.size - 1)] - c, np.inf)
+    kth = np.minimum(a, b).reshape(2, -1)
+    out[full] = np.where(counts[full] % 2 == 1, kth[0], 0.5 * (kth[0] + kth[1]))
+    return out
