@@ -10,7 +10,7 @@ too slowly: the street and Maltese benchmarks took 8 iterations with 1/3, 5 with
   step predicts little, the step at λ ≈ 0 is computed: if it also predicts little the solve has
   converged, otherwise it is tried (a large λ on an ill-conditioned block — a forward-moving rig —
   makes damped steps, and actual decreases, small long before the minimum). From λ ≤ 1e-6 on, the
-  step at λ = 0 is tried first (until one is rejected at that linearisation);
+  step at λ = 0 is tried first, until one is rejected or does not factorise;
 - parameter: scaled step ‖D^½ δ‖ ≤ parameter_tolerance · ‖r‖ (D = diag JᵀJ: the step in residual units);
 - max_iterations (trial steps, accepted or not).
 
@@ -231,7 +231,10 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
     lam, nu = float(options.initial_lambda), 2.0
     rejected = cheirality_rejected = iteration = 0
     gauss_newton_rejected = False   # at the current linearisation: then the damped prediction decides
-    undamped_factorizes = True      # until the system at λ = 0 proves not positive definite
+    # undamped steps first at small λ until one fails to factorise (a gauge freedom) or is rejected (an
+    # ill-conditioned block, where the damping keeps steps in weak directions short: tried at every
+    # linearisation, the 250-exposure aerial scale block took 60 iterations, half of them rejected, against 23)
+    undamped_first = True
     logger.info("LM: %d observations, %d points eliminated, %d reduced unknowns (%s), loss %s, cost %.6e",
                 residual.shape[0], structure.num_eliminated, num_columns, kind.value,
                 loss.kind.value, cost)
@@ -263,9 +266,9 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         if lam > options.max_lambda:
             status, message = Status.FAILURE, f"no decrease found: lambda {lam:.1e} > max_lambda {options.max_lambda:g}"
             break
-        direct = undamped_factorizes and lam <= _DIRECT_GAUSS_NEWTON_LAMBDA and not gauss_newton_rejected
+        direct = undamped_first and lam <= _DIRECT_GAUSS_NEWTON_LAMBDA
         step = _step(system, 0.0, analysis, clock) if direct else None
-        undamped_factorizes &= step is not None or not direct     # a gauge freedom: not tried again
+        undamped_first &= step is not None or not direct
         direct = step is not None
         step = step or _step(system, lam, analysis, clock)
         if step is None:
@@ -300,6 +303,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
             rejected += 1
             cheirality_rejected += 1
             gauss_newton_rejected |= bool(note)
+            undamped_first &= not direct
             lam, nu = lam * nu, nu * 2.0
             record(False, float("nan"), step_norm,
                    note + f"rejected: {int(np.count_nonzero(front & ~new_front))} observations behind the camera")
@@ -329,6 +333,7 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         else:
             rejected += 1
             gauss_newton_rejected |= bool(note)
+            undamped_first &= not direct
             lam, nu = lam * nu, nu * 2.0
             record(False, change, step_norm, note + ("rejected: cost not finite" if not np.isfinite(new_cost)
                                                      else f"rejected: rho {rho:.3f}"))
