@@ -266,9 +266,10 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         if lam > options.max_lambda:
             status, message = Status.FAILURE, f"no decrease found: lambda {lam:.1e} > max_lambda {options.max_lambda:g}"
             break
-        direct = undamped_first and lam <= _DIRECT_GAUSS_NEWTON_LAMBDA
-        step = _step(system, 0.0, analysis, clock) if direct else None
-        undamped_first &= step is not None or not direct
+        step = None
+        if undamped_first and lam <= _DIRECT_GAUSS_NEWTON_LAMBDA:
+            step = _step(system, 0.0, analysis, clock)
+            undamped_first = step is not None          # not positive definite at λ = 0: a gauge freedom
         direct = step is not None
         step = step or _step(system, lam, analysis, clock)
         if step is None:
