@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from colmap_rig.compiled import LIBRARY, pointer, threads_for
 from colmap_rig.geometry.se3 import Rigid
+from colmap_rig.indexsets import stable_order
 
 
 def rays_per_point(obs_point: np.ndarray, num_points: int) -> np.ndarray:
@@ -20,8 +21,7 @@ def max_intersection_angle_deg(points_in_world: np.ndarray, centres: np.ndarray,
     of a point's rays is compared (Σ k²/2 pairs for tracks of length k), in a compiled loop.
     """
     P = len(points_in_world)
-    narrow = np.uint16 if P <= 1 << 16 else np.int64          # 16 bits: a radix sort
-    order = np.argsort(np.asarray(obs_point).astype(narrow), kind="stable")
+    order = stable_order(obs_point, P)
     pts, imgs = obs_point[order], obs_image[order]
     rays = np.take(centres, imgs, axis=0) - np.take(points_in_world, pts, axis=0)
     x, y, z = rays.T

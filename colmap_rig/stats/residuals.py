@@ -9,6 +9,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from colmap_rig.indexsets import stable_order
+
 _MAD_TO_SIGMA = 1.482602218505602  # 1 / Φ⁻¹(3/4)
 _BATCH_VALUES = 1 << 19            # ordered coordinates of the groupings whose medians are taken at once (4 MiB)
 
@@ -67,9 +69,9 @@ def grouped_robust(v_px: np.ndarray, groupings: Sequence[tuple[np.ndarray, int]]
             if num_groups == 1:                                           # one group: the values' order
                 norms_g[:], x_g[:] = norm_sorted, coords_sorted
                 continue
-            label = np.asarray(group).astype(np.uint16 if num_groups <= 1 << 16 else np.int64)   # 16 bits: radix
-            np.take(norm_sorted, np.argsort(label[by_norm], kind="stable"), out=norms_g)
-            np.take(coords_sorted, np.argsort(label[coord_obs], kind="stable"), out=x_g)
+            group = np.asarray(group)
+            np.take(norm_sorted, stable_order(group[by_norm], num_groups), out=norms_g)
+            np.take(coords_sorted, stable_order(group[coord_obs], num_groups), out=x_g)
         norms, x = norms.ravel(), x.ravel()
         with np.errstate(invalid="ignore"):                               # ∞ − ∞: that group's figures are NaN
             centre = _median(x, 2 * counts)
