@@ -78,7 +78,7 @@ def point_blocks(w: np.ndarray, r: np.ndarray, Jp: np.ndarray, jacobians: tuple,
     LIBRARY.point_blocks(pointer(w), pointer(r), pointer(Jp), len(jacobians), pointers(jacobians),
                          pointer(k, np.int64), pointer(obs_entry, np.int64), w.size, pointer(point_obs_ptr, np.int64),
                          pointer(point_obs, np.int64), Pe, pointer(offset, np.int64), pointer(V), pointer(g),
-                         pointer(W), threads_for(w.size))
+                         pointer(W), threads_for(w.size * (1 + len(jacobians))))   # V and a W block per type
     return V, g, W
 
 
