@@ -151,8 +151,11 @@ void fill_targets(const i64 *point_major_instance, const i64 *point_ptr, const i
 void coupling_blocks(const double *v_inv, const double *w_point_major, const i64 *point_major_offset,
                      const i64 *point_major_instance, const i64 *point_ptr, i64 num_points, const i64 *instance_k,
                      const i64 *target_ptr, const i64 *target_col, const i64 *target_offset, i64 max_k,
-                     double *out, int threads)
+                     const double *g_points, const i64 *instance_columns, const i64 *instance_column_ptr,
+                     double *out, double *w_v_inv_g, int threads)
 {
+    /* With the blocks, W V⁻¹ g_p (the right-hand side's point term) from the same y = W_e V_p⁻¹: each
+       column is an instance's, so its thread alone sums it, over the points in ascending order. */
     /* Instances (rows) dealt round-robin: a target block is written by its row's thread only, and
        each thread walks the points in order, taking the entries of its own rows, so that every
        point's W blocks are read once per thread (not once per entry) and every target block sums
@@ -175,6 +178,11 @@ void coupling_blocks(const double *v_inv, const double *w_point_major, const i64
                 for (i64 i = 0; i < ka; ++i)
                     for (int b = 0; b < 3; ++b)
                         y[b * ka + i] = wa[3 * i] * vi[b] + wa[3 * i + 1] * vi[3 + b] + wa[3 * i + 2] * vi[6 + b];
+                const double *gp = g_points + 3 * p;
+                const i64 *columns = instance_columns + instance_column_ptr[g];
+                for (i64 i = 0; i < ka; ++i)
+                    if (columns[i] >= 0)
+                        w_v_inv_g[columns[i]] += y[i] * gp[0] + y[ka + i] * gp[1] + y[2 * ka + i] * gp[2];
                 i64 t = target_ptr[g];
                 for (i64 q = qa; q < point_ptr[p + 1]; ++q) {
                     const i64 gb = point_major_instance[q];

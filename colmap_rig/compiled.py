@@ -48,7 +48,7 @@ _SIGNATURES = {
     "pinhole_family": "ppppqppppii",
     "count_targets": "pppppqpp",
     "fill_targets": "pppppqppp",
-    "coupling_blocks": "pppppqppppqpi",
+    "coupling_blocks": "pppppqppppqpppppi",
     "point_blocks": "pppqpppqppqppppi",
     "column_gradient": "ppqqpppppp",
     "w_product": "ppppqppipp",

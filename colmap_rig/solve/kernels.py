@@ -42,22 +42,25 @@ def target_blocks(entries) -> tuple[np.ndarray, np.ndarray, int]:
     return ptr, col, int(num_pairs)
 
 
-def coupling_blocks(v_inv: np.ndarray, w_point_major: np.ndarray, entries, targets) -> np.ndarray:
+def coupling_blocks(v_inv: np.ndarray, w_point_major: np.ndarray, entries, targets, g_points: np.ndarray,
+                    num_columns: int) -> tuple[np.ndarray, np.ndarray]:
     """Σ_p W_gp V_p⁻¹ W_g'pᵀ of every target block (g, g'), flat (Σ k_g·k_g',): k_g × k_g' blocks stored
-    column by column.
+    column by column; and W V⁻¹ g_p (n,), from the same products W_gp V_p⁻¹.
 
-    v_inv (Pe,3,3); w_point_major the entries' k×3 blocks in point-major order; ``entries`` and
-    ``targets`` the index arrays of :class:`colmap_rig.solve.schur.SchurStructure`.
+    v_inv (Pe,3,3); w_point_major the entries' k×3 blocks in point-major order; g_points (Pe,3);
+    ``entries`` and ``targets`` the index arrays of :class:`colmap_rig.solve.schur.SchurStructure`.
     """
-    out = np.zeros(int(targets.offset[-1]))
+    out, w_v_inv_g = np.zeros(int(targets.offset[-1])), np.zeros(num_columns)
     index = [_i64(a) for a in (entries.point_major_offset, entries.point_major_instance, entries.point_ptr)]
     instance_k = _i64(entries.instance_k)
     target = [_i64(a) for a in (targets.ptr, targets.col, targets.offset)]
-    v_inv, w_point_major = _f64(v_inv), _f64(w_point_major)
+    columns = [_i64(a) for a in (entries.instance_columns, entries.instance_column_ptr)]
+    v_inv, w_point_major, g_points = _f64(v_inv), _f64(w_point_major), _f64(g_points)
     LIBRARY.coupling_blocks(pointer(v_inv), pointer(w_point_major), *(pointer(a, np.int64) for a in index),
                             index[-1].size - 1, pointer(instance_k, np.int64), *(pointer(a, np.int64) for a in target),
-                            int(entries.max_k), pointer(out), threads_for(targets.num_pairs))
-    return out
+                            int(entries.max_k), pointer(g_points), *(pointer(a, np.int64) for a in columns),
+                            pointer(out), pointer(w_v_inv_g), threads_for(targets.num_pairs))
+    return out, w_v_inv_g
 
 
 def point_blocks(w: np.ndarray, r: np.ndarray, Jp: np.ndarray, jacobians: tuple, entries, point_obs_ptr: np.ndarray,

@@ -30,7 +30,7 @@ from colmap_rig.indexsets import distinct, stable_order, unique_inverse
 from colmap_rig.problem.linearization import Linearization
 from colmap_rig.solve.linear import mirror_upper
 from colmap_rig.solve.kernels import (column_gradient, coupling_blocks, gram_blocks, negated_triplets, point_blocks,
-                                      subtract_from_dense, target_blocks, w_times, w_transpose_times)
+                                      subtract_from_dense, target_blocks, w_transpose_times)
 
 if TYPE_CHECKING:
     import scipy.sparse as sp
@@ -416,8 +416,8 @@ class ReducedSystem:
         idx = np.arange(3)
         Vd[:, idx, idx] += lam * self.D_points
         v_inv, ok = symmetric_inverse_3x3(Vd)
-        rhs = w_times(self.w_point_major, st.entries, np.einsum("pab,pb->pa", v_inv, self.g_points), n) - self.g_columns
-        coupling = coupling_blocks(v_inv, self.w_point_major, st.entries, st.targets)
+        coupling, w_v_inv_g = coupling_blocks(v_inv, self.w_point_major, st.entries, st.targets, self.g_points, n)
+        rhs = w_v_inv_g - self.g_columns
         if sparse:
             import scipy.sparse as sp
 
