@@ -18,7 +18,10 @@ BundleAdjustmentOptions())`` with the intrinsics fixed (all cores, its default t
 ``colmap_rig.io.colmap_ba.run_colmap_bundle_adjustment(..., defaults=True)``.
 
 Wall time: in this process, ours and COLMAP alternating, ``--repeats`` times each on fresh copies of
-the same input; the median is reported. Ours is timed around ``refine`` (Reconstruction in →
+the same input; the median is reported. Before the first problem both run once, untimed, on S
+(:func:`warm_up`): the first call in a process pays once-only costs (ours: the solver's and the
+statistics' imports, OpenMP's threads, threadpoolctl's look at the BLAS libraries: 20–25 ms on S),
+which would otherwise fall on whichever problem comes first. Ours is timed around ``refine`` (Reconstruction in →
 Reconstruction out, conversions included); COLMAP around ``pycolmap.bundle_adjustment`` only.
 Final cost: Ceres' ½Σ‖r‖² (pixels) of both outputs, evaluated by the same function with COLMAP's own
 camera models (``colmap_ba.colmap_cost``), both over the observations COLMAP's output holds
@@ -157,6 +160,14 @@ def measure_memory(method: str, model: Path) -> dict:
     out = subprocess.run([sys.executable, __file__, "--child", method, "--model", str(model)],
                          check=True, capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def warm_up(seed: int, workdir: Path) -> None:
+    """One untimed run of each method on S, so that every timed run is one of many in its process."""
+    model = workdir / "warm_up"
+    write_model(make_problem("S", seed), model, overwrite=True)
+    run_ours(pycolmap.Reconstruction(str(model)))
+    run_colmap(read_model(model))
 
 
 def bench_problem(name: str, seed: int, repeats: int, workdir: Path) -> dict:
@@ -456,6 +467,8 @@ def main(argv: list[str] | None = None) -> None:
           f"load {os.getloadavg()[0]:.1f}, repeats {args.repeats}, seed {args.seed}")
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_vs_colmap_") as tmp:
+        if not args.cli:                 # (--cli times fresh processes: their first calls are the point)
+            warm_up(args.seed, Path(tmp))
         for name in names:
             bench = bench_cli if args.cli else bench_ttc if args.ttc else bench_problem
             rows.append(bench(name, args.seed, args.repeats, Path(tmp)))
