@@ -21,7 +21,10 @@ Wall time: in this process, ours and COLMAP alternating, ``--repeats`` times eac
 the same input; the median is reported. Before the first problem both run once, untimed, on S
 (:func:`warm_up`): the first call in a process pays once-only costs (ours: the solver's and the
 statistics' imports, OpenMP's threads, threadpoolctl's look at the BLAS libraries: 20–25 ms on S),
-which would otherwise fall on whichever problem comes first. Ours is timed around ``refine`` (Reconstruction in →
+which would otherwise fall on whichever problem comes first. "ratio" is the ratio of the two medians,
+"paired" the median of the repeats' own ratios (each run of ours and the COLMAP run right after it):
+the machine's speed drifts over seconds (COLMAP's time on S moved between 0.25 and 0.45 s), and a
+drift between the runs that give the two medians moves the first, not the second. Ours is timed around ``refine`` (Reconstruction in →
 Reconstruction out, conversions included); COLMAP around ``pycolmap.bundle_adjustment`` only.
 Final cost: Ceres' ½Σ‖r‖² (pixels) of both outputs, evaluated by the same function with COLMAP's own
 camera models (``colmap_ba.colmap_cost``), both over the observations COLMAP's output holds
@@ -191,6 +194,7 @@ def bench_problem(name: str, seed: int, repeats: int, workdir: Path) -> dict:
         "points": int(len(scene.point_id)), "initial_cost": colmap_cost(scene),
         "ours_s": statistics.median(ours_t), "colmap_s": statistics.median(colmap_t),
         "ours_times_s": ours_t, "colmap_times_s": colmap_t,
+        "paired_ratio": statistics.median(o / c for o, c in zip(ours_t, colmap_t)),
         "ours_cost": ours_cost, "colmap_cost": colmap_cost_,
         "rel_cost_diff": (ours_cost - colmap_cost_) / colmap_cost_,
         "colmap_dropped_obs": int(np.count_nonzero(~kept)),
@@ -408,7 +412,8 @@ def print_cli_table(rows: list[dict]) -> None:
 def print_table(rows: list[dict]) -> None:
     _print_rows([("problem", 8, _cell("problem", "s")), ("#obs", 8, _cell("observations", "d")),
                  ("ours s", 8, _cell("ours_s", ".3f")), ("colmap s", 9, _cell("colmap_s", ".3f")),
-                 ("ratio", 6, _ratio("ours_s", "colmap_s")), ("our cost", 13, _cell("ours_cost", ".6f")),
+                 ("ratio", 6, _ratio("ours_s", "colmap_s")), ("paired", 6, _cell("paired_ratio", ".2f")),
+                 ("our cost", 13, _cell("ours_cost", ".6f")),
                  ("colmap cost", 13, _cell("colmap_cost", ".6f")), ("rel diff", 10, _cell("rel_cost_diff", ".2e")),
                  ("our MiB", 8, _cell("ours_peak_mib", ".1f")), ("colmap MiB", 10, _cell("colmap_peak_mib", ".1f")),
                  ("ratio", 6, _ratio("ours_peak_mib", "colmap_peak_mib")),
