@@ -142,8 +142,9 @@ class Problem:
         sensor_has_free = np.any(sensor_columns >= 0, axis=1)
         self._with_sensor_block = bool(np.any(sensor_has_free))
         self._obs_sensor_block = np.where(sensor_has_free[self.obs_sensor], self.obs_sensor, -1)
-        self._evaluated: tuple[State, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
-        self.initial_behind_camera = int(np.count_nonzero(~self.evaluate(initial_state)[2]))
+        self._initial_in_front = self._in_front(initial_state)
+        self._initial_in_front.flags.writeable = False
+        self.initial_behind_camera = int(np.count_nonzero(~self._initial_in_front))
         if self.initial_behind_camera:
             logger.warning("%d of %d observations have their point behind the camera at the start",
                            self.initial_behind_camera, len(obs_index))
@@ -231,22 +232,12 @@ class Problem:
         return self.evaluate(state)[:2]
 
     def evaluate(self, state: State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`residuals` and :meth:`cheirality` from one pose composition: (M,2), (Q + 3K,), (M,) bool.
-
-        The last result is kept, read-only, and returned again for the same State object: the start is
-        asked for by the build, the convergence rounds, the pipeline and the solver, the solution (the
-        last accepted trial) by the report and σ0 (S benchmark: 14 pose compositions per refine, now 9)."""
-        if self._evaluated is not None and self._evaluated[0] is state:
-            return self._evaluated[1]
-        full = self._complete(state)
-        p_cam = points_in_cam(full, self.obs_sensor, self.obs_frame, self.obs_point)
-        res, _, _ = self._project(p_cam, full, jacobian=False)
-        prior = np.concatenate([self._prior_residual(full), self.point_priors.residual(full.points).ravel()])
-        result = (res, prior, p_cam[:, 2] > 0)
-        for array in result:
-            array.flags.writeable = False
-        self._evaluated = (state, result)
-        return result
+        """:meth:`residuals` and :meth:`cheirality` from one pose composition: (M,2), (Q + 3K,), (M,) bool."""
+        state = self._complete(state)
+        p_cam = points_in_cam(state, self.obs_sensor, self.obs_frame, self.obs_point)
+        res, _, _ = self._project(p_cam, state, jacobian=False)
+        prior = np.concatenate([self._prior_residual(state), self.point_priors.residual(state.points).ravel()])
+        return res, prior, p_cam[:, 2] > 0
 
     def linearize(self, state: State) -> Linearization:
         """Residuals and Jacobians (of the local increments) at ``state``."""
@@ -309,10 +300,13 @@ class Problem:
                                    for d, g in zip(state.intrinsics_delta, groups)))
 
     def cheirality(self, state: State) -> np.ndarray:
-        """(M,) bool: the observation's point is in front of its camera (z_cam > 0); the kept result of
-        :meth:`evaluate` for its last State."""
-        if self._evaluated is not None and self._evaluated[0] is state:
-            return self._evaluated[1][2]
+        """(M,) bool: the observation's point is in front of its camera (z_cam > 0). That of ``initial_state``
+        is found once, with the problem, and returned read-only: the convergence rounds and the solver ask
+        for it again. (Its residuals are not kept: held from the build on, the (M, 2) array raised the sfm
+        benchmark's peak by 17 MiB, the heap's layout changing.)"""
+        return self._initial_in_front if state is self.initial_state else self._in_front(state)
+
+    def _in_front(self, state: State) -> np.ndarray:
         return points_in_cam(state, self.obs_sensor, self.obs_frame, self.obs_point)[:, 2] > 0
 
     def observation_rays(self, state: State, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
