@@ -403,6 +403,12 @@ def test_cheirality_and_single_view_points():
     # the same scene starting there counts its behind-camera observations
     behind = build_problem(scene.with_changes(points_in_world=moved.points), RefineOptions())
     assert behind.initial_behind_camera == np.count_nonzero(~ok)
+    # the start's cheirality is found once: equal to a state with the same values, and read-only
+    kept = behind.cheirality(behind.initial_state)
+    assert np.array_equal(kept, behind.cheirality(behind.retract(behind.initial_state, np.zeros(behind.num_columns),
+                                                                 np.zeros_like(moved.points))))
+    with pytest.raises(ValueError):
+        kept[0] = not kept[0]
 
 
 def test_per_sensor_sigma_whitens_and_unknown_sensor_is_an_input_error():
