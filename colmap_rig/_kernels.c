@@ -154,12 +154,12 @@ void coupling_blocks(const double *v_inv, const double *w_point_major, const i64
                      const double *g_points, const i64 *instance_columns, const i64 *instance_column_ptr,
                      double *out, double *w_v_inv_g, int threads)
 {
-    /* With the blocks, W V⁻¹ g_p (the right-hand side's point term) from the same y = W_e V_p⁻¹: each
-       column is an instance's, so its thread alone sums it, over the points in ascending order. */
     /* Instances (rows) dealt round-robin: a target block is written by its row's thread only, and
        each thread walks the points in order, taking the entries of its own rows, so that every
        point's W blocks are read once per thread (not once per entry) and every target block sums
-       its points in ascending order, whatever the number of threads.
+       its points in ascending order, whatever the number of threads. W V⁻¹ g_p (the right-hand
+       side's point term) comes from the same y = W_e V_p⁻¹: a column is one instance's, so its
+       thread alone sums it, over the points in ascending order too.
        Blocks are stored column by column (o[j·ka + i]) and y = W_e V_p⁻¹ transposed (y[b·ka + i]), so
        that the innermost loop runs along contiguous memory in both: it vectorises, and each entry
        is summed in the same order as element by element. */
