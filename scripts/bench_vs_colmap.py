@@ -23,9 +23,10 @@ the same input; the median is reported. Before the first problem both run once, 
 statistics' imports, OpenMP's threads, threadpoolctl's look at the BLAS libraries: 20–25 ms on S),
 which would otherwise fall on whichever problem comes first. "ratio" is the ratio of the two medians,
 "paired" the median of the repeats' own ratios (each run of ours and the COLMAP run right after it):
-the machine's speed drifts over seconds (COLMAP's time on S moved between 0.25 and 0.45 s), and a
-drift between the runs that give the two medians moves the first, not the second. Ours is timed around ``refine`` (Reconstruction in →
-Reconstruction out, conversions included); COLMAP around ``pycolmap.bundle_adjustment`` only.
+the machine's speed drifts over seconds (COLMAP's time on S moved between 0.25 and 0.45 s); a drift
+between two pairs moves the first, only one within a pair moves the second. Ours is timed around
+``refine`` (Reconstruction in → Reconstruction out, conversions included); COLMAP around
+``pycolmap.bundle_adjustment`` only.
 Final cost: Ceres' ½Σ‖r‖² (pixels) of both outputs, evaluated by the same function with COLMAP's own
 camera models (``colmap_ba.colmap_cost``), both over the observations COLMAP's output holds
 (``ColmapBAResult.kept_observations``). Relative cost difference = (ours − COLMAP) / COLMAP.
