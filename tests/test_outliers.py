@@ -207,18 +207,36 @@ def test_coupling_products_equal_numpy(outcome):
     dense, sparse = SchurInverse(sol), SchurInverse(sol, dense_inverse_max=0)
     assert dense.entries.dense is not None and sparse.entries.dense is None
     inv = np.linalg.inv(np.asarray(sol.reduced.matrix))
-    c = dense.coupling
-    for p in range(c.count.size):           # the reference, point by point
-        e = slice(c.start[p], c.start[p] + c.count[p])
-        Y = inv[np.ix_(c.column[e], c.column[e])] @ c.w[e]
-        np.testing.assert_allclose(dense.y[e], Y, rtol=1e-9, atol=1e-9 * np.abs(Y).max())
-        np.testing.assert_allclose(dense.q[p], c.w[e].T @ Y, rtol=1e-9, atol=1e-9 * np.abs(dense.q[p]).max())
-    np.testing.assert_allclose(sparse.y, dense.y, rtol=1e-9, atol=1e-9 * np.abs(dense.y).max())
-    np.testing.assert_allclose(sparse.q, dense.q, rtol=1e-9, atol=1e-9 * np.abs(dense.q).max())
+    for (c, y, q), (cs, ys, qs) in zip(dense.coupling_products(), sparse.coupling_products(), strict=True):
+        for p in range(c.count.size):           # the reference, point by point
+            e = slice(c.start[p], c.start[p] + c.count[p])
+            Y = inv[np.ix_(c.column[e], c.column[e])] @ c.w[e]
+            np.testing.assert_allclose(y[e], Y, rtol=1e-9, atol=1e-9 * np.abs(Y).max())
+            np.testing.assert_allclose(q[p], c.w[e].T @ Y, rtol=1e-9, atol=1e-9 * np.abs(q[p]).max())
+        np.testing.assert_array_equal(cs.column, c.column)
+        np.testing.assert_allclose(ys, y, rtol=1e-9, atol=1e-9 * np.abs(y).max())
+        np.testing.assert_allclose(qs, q, rtol=1e-9, atol=1e-9 * np.abs(q).max())
     rows, cols = np.triu_indices(sol.reduced.matrix.shape[0])
     keep = np.asarray(sol.reduced.matrix)[rows, cols] != 0
     np.testing.assert_allclose(sparse.entries.gather(rows[keep], cols[keep]),
                                dense.entries.gather(rows[keep], cols[keep]), rtol=1e-9, atol=1e-12)
+
+
+def test_ranges_of_points_give_what_one_range_gives(outcome, monkeypatch):
+    """Y and W's rows formed a few rows of W at a time (many ranges of points) give the redundancy blocks
+    and Q of one range, bit for bit, and the ranges cover every eliminated point once, in order."""
+    from colmap_rig.stats import schur_inverse
+
+    whole = SchurInverse(outcome.solution)
+    assert len(list(whole.coupling_products())) == 1
+    R = ol.redundancy_blocks(outcome, inverse=whole)
+    monkeypatch.setattr(schur_inverse, "CHUNK_ROWS", 50)
+    pieces = SchurInverse(outcome.solution)
+    ranges = [c.points for c, _, _ in pieces.coupling_products()]
+    assert len(ranges) > 10 and ranges[0].start == 0 and ranges[-1].stop == whole.q.shape[0]
+    assert all(a.stop == b.start for a, b in zip(ranges[:-1], ranges[1:]))
+    np.testing.assert_array_equal(ol.redundancy_blocks(outcome, inverse=pieces), R)
+    np.testing.assert_array_equal(pieces.q, whole.q)
 
 
 def test_square_blocks_of_s_inverse_equal_numpy_indexing(outcome):
@@ -243,11 +261,12 @@ def test_coupling_rows_sorted_by_column_within_each_point(outcome):
     sol = outcome.solution
     point, column, w = sol.system.w_rows()
     flip = np.lexsort((-column, point))                                   # columns descending within a point
+    everything = slice(0, sol.system.structure.num_eliminated)
     system = SimpleNamespace(V=sol.system.V, structure=sol.system.structure,
-                             w_rows=lambda: (point[flip], column[flip], w[flip]))
-    shuffled = PointCoupling.of(SimpleNamespace(system=system))
-    plain = SchurInverse(sol).coupling
-    for name in ("point", "column", "w", "start", "count"):
+                             w_rows=lambda points: (point[flip], column[flip], w[flip]))
+    shuffled = PointCoupling.of(system, everything)
+    plain = PointCoupling.of(sol.system, everything)
+    for name in ("column", "w", "start", "count"):
         np.testing.assert_array_equal(getattr(shuffled, name), getattr(plain, name))
 
 

@@ -88,7 +88,7 @@ def test_blocks_equal_the_dense_inverse_of_the_normal_matrix(block, outcome, den
     np.testing.assert_array_equal(i2, sub)
     np.testing.assert_allclose(prior * s0 ** 2, cov[[7, 2, 40]], rtol=1e-12)
     # the correction term V⁻¹WᵀS⁻¹WV⁻¹ matters: V⁻¹ alone (cameras known) is clearly smaller
-    v_inv = SchurInverse(out.solution).coupling.v_inv
+    v_inv = SchurInverse(out.solution).v_inv
     assert np.median(np.trace(cov, axis1=1, axis2=2) / np.trace(s0 ** 2 * v_inv, axis1=1, axis2=2)) > 1.2
 
 
@@ -194,6 +194,16 @@ def test_inner_constraint_is_the_gauge_free_minimum_trace_covariance(block, outc
     np.testing.assert_allclose(pc.points_inner_constraint(a, points=sub)[1], ic_a[[3, 0]], rtol=1e-12)
 
 
+def test_covariance_blocks_formed_a_chunk_of_points_at_a_time(outcome, monkeypatch):
+    """The covariance blocks in both data formed a few points at a time are those formed all at once."""
+    whole = [pc.point_covariances(outcome)[1], pc.points_inner_constraint(outcome)[1]]
+    monkeypatch.setattr(pc, "_POINT_CHUNK", 7)
+    pieces = [pc.point_covariances(outcome)[1], pc.points_inner_constraint(outcome)[1]]
+    assert whole[0].shape[0] > 7 * 10
+    for a, b in zip(pieces, whole):
+        np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-14 * np.abs(b).max())
+
+
 def test_report_summarises_without_per_point_arrays(outcome):
     report, arrays = pc.point_precision_report(outcome)
     index, cov = pc.point_covariances(outcome)
@@ -223,7 +233,7 @@ def test_degenerate_point_and_singular_system_are_nan(outcome):
     V = sol.system.V.copy()
     V[5] = np.diag([1.0, 1.0, 0.0])
     system = SimpleNamespace(V=V, structure=sol.system.structure, w_rows=sol.system.w_rows,
-                             w_point_major=sol.system.w_point_major)
+                             w_rows_before=sol.system.w_rows_before, w_point_major=sol.system.w_point_major)
     fake = SimpleNamespace(problem=outcome.problem, report=outcome.report, scene=outcome.scene,
                            solution=SimpleNamespace(system=system, linearization=sol.linearization, state=sol.state,
                                                     reduced=sol.reduced, factorization=sol.factorization))

@@ -396,17 +396,28 @@ class ReducedSystem:
         cosine = np.abs(g) / np.where(norm > 0, norm, np.inf) / self.residual_norm
         return float(cosine.max()) if cosine.size else 0.0
 
-    def w_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The rows of W on free columns: eliminated point (R,), column (R,) and values (R,3), point-major."""
+    def w_rows(self, points: slice = slice(None)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rows of W on free columns of the eliminated points ``points`` (a range; all by default):
+        eliminated point (R,), column (R,) and values (R,3), point-major."""
         e = self.structure.entries
-        k = e.instance_k[e.point_major_instance]                                 # (E,) dofs per entry
+        p0, p1, _ = points.indices(e.point_ptr.size - 1)
+        lo, hi = e.point_ptr[p0], e.point_ptr[p1]
+        instance = e.point_major_instance[lo:hi]
+        k = e.instance_k[instance]                                               # (E,) dofs per entry
         entry = np.repeat(np.arange(k.size), k)
         dof = np.arange(entry.size) - np.repeat(np.cumsum(k) - k, k)
-        column = e.instance_columns[e.instance_column_ptr[e.point_major_instance[entry]] + dof]
-        point = np.repeat(np.repeat(np.arange(e.point_ptr.size - 1), np.diff(e.point_ptr)), k)
-        start = e.point_major_offset[entry] + 3 * dof
+        column = e.instance_columns[e.instance_column_ptr[instance[entry]] + dof]
+        point = np.repeat(np.repeat(np.arange(p0, p1), np.diff(e.point_ptr[p0:p1 + 1])), k)
+        start = e.point_major_offset[lo:hi][entry] + 3 * dof
         free = column >= 0
         return point[free], column[free], self.w_point_major[start[free, None] + np.arange(3)]
+
+    def w_rows_before(self) -> np.ndarray:
+        """(Pe+1,) rows of W before each eliminated point, point-major (held columns' rows counted): an
+        upper bound on what :meth:`w_rows` returns for a range of points."""
+        e = self.structure.entries
+        rows = np.concatenate([[0], np.cumsum(e.instance_k[e.point_major_instance])])
+        return rows[e.point_ptr]
 
     def reduce(self, lam: float, sparse: bool) -> Reduced:
         """Assemble S = U + λD_c − W (V + λD_p)⁻¹ Wᵀ (+ priors) and its right-hand side."""

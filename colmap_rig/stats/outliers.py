@@ -51,7 +51,7 @@ from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult
 from colmap_rig.config import Loss
 from colmap_rig.solve.loss import RobustLoss
-from colmap_rig.stats.schur_inverse import CHUNK_FLOATS, DENSE_INVERSE_MAX, InverseEntries, SchurInverse
+from colmap_rig.stats.schur_inverse import CHUNK_FLOATS, DENSE_INVERSE_MAX, InverseEntries, PointCoupling, SchurInverse
 
 logger = logging.getLogger(__name__)
 
@@ -75,18 +75,17 @@ def observation_weights(outcome: Adjusted) -> np.ndarray:
     return loss.cost_and_weights(outcome.solution.linearization.residual)[1]
 
 
-def _camera_stack(lin, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-side columns (M, Kc) (−1 none) and Jacobians (M, 2, Kc) times ``scale`` (M,) of every
-    observation, all block types (the Jacobians of held columns are left as they are: unused)."""
-    M = lin.residual.shape[0]
+def _camera_stack(lin, scale: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-side columns (R, Kc) (−1 none) and Jacobians (R, 2, Kc) times ``scale`` (M,) of the
+    observations ``rows`` (R,), all block types (the Jacobians of held columns are left as they are: unused)."""
     widths = [np.asarray(block.column).shape[1] for block in lin.camera_blocks]
-    cols, jacs = np.empty((M, sum(widths)), np.int64), np.empty((M, 2, sum(widths)))
+    cols, jacs = np.empty((rows.size, sum(widths)), np.int64), np.empty((rows.size, 2, sum(widths)))
     k0 = 0
     for block, k in zip(lin.camera_blocks, widths):
-        ob = np.asarray(block.obs_block, dtype=np.int64)
+        ob = np.asarray(block.obs_block, dtype=np.int64)[rows]
         column = np.asarray(block.column, dtype=np.int64)
         cols[:, k0:k0 + k] = np.where((ob >= 0)[:, None], column[np.maximum(ob, 0)], -1)
-        np.multiply(scale[:, None, None], block.jacobian, out=jacs[:, :, k0:k0 + k])
+        np.multiply(scale[rows, None, None], block.jacobian[rows], out=jacs[:, :, k0:k0 + k])
         k0 += k
     return cols, jacs
 
@@ -106,7 +105,9 @@ def _schur_inverse(outcome: Adjusted, inverse: SchurInverse | None, dense_invers
 
 
 def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, float]:
-    """(R (M,2,2), the prior rows' redundancy share) — see :func:`redundancy_blocks`."""
+    """(R (M,2,2), the prior rows' redundancy share) — see :func:`redundancy_blocks`. The observations
+    go range of eliminated points by range (:meth:`SchurInverse.coupling_products`), those of held
+    points after them."""
     sol = outcome.solution
     lin = sol.linearization
     M = lin.residual.shape[0]
@@ -117,40 +118,50 @@ def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, f
         return out, float("nan")
     st = sol.system.structure
     sw = np.sqrt(observation_weights(outcome))
-    cols, C = _camera_stack(lin, sw)                                # (M,Kc), (M,2,Kc)
-    E = sw[:, None, None] * np.asarray(lin.point_jacobian, dtype=np.float64)    # (M,2,3)
     pe = np.full(st.num_points, -1, dtype=np.int64)
     pe[st.eliminated] = np.arange(st.num_eliminated)
     obs_pe = pe[lin.obs_point]                                      # −1: a held point (no point columns)
-    Kc = cols.shape[1]
-    step = max(1, CHUNK_FLOATS // (Kc * Kc + 1))                   # S⁻¹ on the own columns per chunk
-    for m0 in range(0, M, step):            # a loop over chunks of observations, not over observations
-        m = slice(m0, m0 + step)
-        out[m] = _observation_blocks(cols[m], C[m], E[m], obs_pe[m], inverse)
+    for c, y, q in inverse.coupling_products():
+        rows = st.point_obs[st.point_obs_ptr[c.points.start]:st.point_obs_ptr[c.points.stop]]
+        _observation_blocks(out, rows, obs_pe[rows] - c.points.start, lin, sw, inverse, c, y, q)
+    held = np.flatnonzero(obs_pe < 0)
+    none = PointCoupling(points=slice(0, 0), column=np.zeros(0, np.int64), w=np.zeros((0, 3)),
+                         start=np.zeros(0, np.int64), count=np.zeros(0, np.int64))
+    _observation_blocks(out, held, np.full(held.size, -1, np.int64), lin, sw, inverse, none, none.w,
+                        np.zeros((0, 3, 3)))
     prior = _prior_share(lin, inverse.entries)
     logger.info("redundancy numbers: sum over image observations %.3f, prior rows %.3f",
                 float(np.nansum(np.trace(out, axis1=1, axis2=2))), prior)
     return out, prior
 
 
-def _observation_blocks(cols, C, E, point, inverse: SchurInverse) -> np.ndarray:
-    """R_m (Mc,2,2) of observations with camera columns ``cols`` (Mc,Kc) (−1 none), whitened Jacobians
-    ``C`` (Mc,2,Kc), ``E`` (Mc,2,3) and eliminated point ``point`` (Mc,) (−1 held): the module docstring's
+def _observation_blocks(out, rows, point, lin, sw, inverse: SchurInverse, c: PointCoupling, y, q) -> None:
+    """R_m into ``out[rows]`` for the observations ``rows`` (R,) of the range of points ``c`` (their
+    index ``point`` in it, −1 held; Y ``y`` and Q ``q`` of the range; ``sw`` (M,) the square roots of
+    the IRLS weights): the module docstring's
     I − E V⁻¹ Eᵀ − G S⁻¹ Gᵀ, for a held point I − C S⁻¹ Cᵀ, by one compiled loop over the observations
-    (S⁻¹ on their own columns read in the dense inverse, or gathered on S's pattern first)."""
-    entries, c = inverse.entries, inverse.coupling
+    (S⁻¹ on their own columns read in the dense inverse, or gathered on S's pattern first), in chunks."""
+    entries = inverse.entries
     dense = entries.dense
-    smm = None if dense is not None else entries.square(np.where(cols >= 0, cols, inverse.n))   # (Mc,Kc,Kc)
-    point = np.ascontiguousarray(point, dtype=np.int64)
-    out = np.empty((len(cols), 2, 2))
-    Mc, Kc = cols.shape
-    LIBRARY.observation_redundancy(
-        pointer(cols, np.int64), pointer(C), None if dense is None else pointer(dense), inverse.n + 1,
-        None if smm is None else pointer(smm), pointer(E), pointer(point, np.int64), Mc, Kc,
-        pointer(c.start, np.int64), pointer(c.count, np.int64), pointer(c.column, np.int64), pointer(inverse.y),
-        pointer(inverse.q), pointer(c.v_inv), pointer(out), threads_for(Mc * (Kc * Kc + 20)))
-    out[(point >= 0) & ~c.ok[np.maximum(point, 0)]] = np.nan
-    return out
+    v_inv = np.ascontiguousarray(inverse.v_inv[c.points])
+    bad = ~inverse.ok[c.points]
+    Kc = sum(np.asarray(block.column).shape[1] for block in lin.camera_blocks)
+    step = max(1, CHUNK_FLOATS // (Kc * Kc + 1))                   # S⁻¹ on the own columns per chunk
+    for m0 in range(0, rows.size, step):    # a loop over chunks of observations, not over observations
+        m = rows[m0:m0 + step]
+        pt = np.ascontiguousarray(point[m0:m0 + step], dtype=np.int64)
+        cols, C = _camera_stack(lin, sw, m)                                    # (Mc,Kc), (Mc,2,Kc)
+        Em = sw[m, None, None] * np.asarray(lin.point_jacobian[m], dtype=np.float64)  # (Mc,2,3)
+        smm = None if dense is not None else entries.square(np.where(cols >= 0, cols, inverse.n))  # (Mc,Kc,Kc)
+        block = np.empty((m.size, 2, 2))
+        LIBRARY.observation_redundancy(
+            pointer(cols, np.int64), pointer(C), None if dense is None else pointer(dense), inverse.n + 1,
+            None if smm is None else pointer(smm), pointer(Em), pointer(pt, np.int64), m.size, Kc,
+            pointer(c.start, np.int64), pointer(c.count, np.int64), pointer(c.column, np.int64), pointer(y),
+            pointer(q), pointer(v_inv), pointer(block), threads_for(m.size * (Kc * Kc + 20)))
+        if bad.size:
+            block[(pt >= 0) & bad[np.maximum(pt, 0)]] = np.nan
+        out[m] = block
 
 
 def _prior_share(lin, inverse: InverseEntries) -> float:

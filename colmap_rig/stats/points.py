@@ -50,7 +50,7 @@ class Adjusted(Protocol):
 
 def _free_v_inverse(inverse: SchurInverse) -> np.ndarray:
     """V_p⁻¹ (Pe,3,3) with the rows and columns of held point axes 0 (their covariance)."""
-    v_inv = inverse.coupling.v_inv
+    v_inv = inverse.v_inv
     held = inverse.solution.linearization.point_axis_held
     if held is None:
         return v_inv
@@ -136,31 +136,39 @@ def _covariances(outcome: Adjusted, index: np.ndarray, s0: float, inverse: Schur
     pe_of[st.eliminated] = np.arange(Pe)
     mine = np.flatnonzero(pe_of[index] >= 0)
     p = pe_of[index[mine]]
-    c = inverse.coupling
     v_inv = _free_v_inverse(inverse)
-    Sigma = v_inv[p] + v_inv[p] @ inverse.q[p] @ v_inv[p]                           # unscaled
-    Sigma = 0.5 * (Sigma + np.swapaxes(Sigma, 1, 2))
-    bad = ~c.ok[p]
-    out[mine] = np.where(bad[:, None, None], np.nan, s0 ** 2 * Sigma)
-    if inner:
+    bad = ~inverse.ok[p]
+    if inner:          # the gauge's null space G_p and (ΣG)_p = V_p⁻¹(G_p + (Wᵀ S⁻¹ W V⁻¹ G)_p), column by column
         d = int(outcome.problem.counts["datum_defect"])
         G = np.zeros((Pe, 3, d))
-        ok = np.flatnonzero(c.ok)
+        ok = np.flatnonzero(inverse.ok)
         G[ok] = inner_constraint_basis(sol.state.points[st.eliminated[ok]], d)
         G_flat = G.reshape(3 * Pe, d)
-        system = sol.system                                                           # Y = W V⁻¹
-        VG = v_inv @ G
-        YG = np.stack([w_times(system.w_point_major, st.entries, VG[:, :, j], n) for j in range(d)], axis=1)
+        w_pm = sol.system.w_point_major
+        YG = np.stack([w_times(w_pm, st.entries, np.einsum("pab,pb->pa", v_inv, G[:, :, j]), n) for j in range(d)],
+                      axis=1)                                                          # W V⁻¹ G (n,d)
         Z = np.asarray(sol.factorization.solve(YG)).reshape(n, d)
-        WZ = np.stack([w_transpose_times(system.w_point_major, st.entries, Z[:, j]) for j in range(d)], axis=2)
-        SG = VG + v_inv @ WZ                                                          # (ΣG)_p (Pe,3,d)
+        SG = np.empty((Pe, 3, d))                                                      # (ΣG)_p (Pe,3,d)
+        for j in range(d):
+            SG[:, :, j] = np.einsum("pab,pb->pa", v_inv, G[:, :, j] + w_transpose_times(w_pm, st.entries, Z[:, j]))
         GSG = G_flat.T @ SG.reshape(3 * Pe, d)
-        Hs = G[p] @ np.linalg.inv(G_flat.T @ G_flat)                                  # H_p (K',3,d)
-        HSG = Hs @ np.swapaxes(SG[p], 1, 2)
-        blocks = Sigma - HSG - np.swapaxes(HSG, 1, 2) + Hs @ GSG @ np.swapaxes(Hs, 1, 2)
-        blocks = s0 ** 2 * 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
-        out_ic[mine] = np.where(bad[:, None, None], np.nan, blocks)
+        GtG_inv = np.linalg.inv(G_flat.T @ G_flat)
+    for k0 in range(0, p.size, _POINT_CHUNK):         # a loop over chunks of points, not over points
+        k = slice(k0, k0 + _POINT_CHUNK)
+        vi = v_inv[p[k]]
+        Sigma = vi + vi @ inverse.q[p[k]] @ vi                                          # unscaled
+        Sigma = 0.5 * (Sigma + np.swapaxes(Sigma, 1, 2))
+        out[mine[k]] = np.where(bad[k, None, None], np.nan, s0 ** 2 * Sigma)
+        if inner:
+            Hs = G[p[k]] @ GtG_inv                                                    # H_p (K',3,d)
+            HSG = Hs @ np.swapaxes(SG[p[k]], 1, 2)
+            blocks = Sigma - HSG - np.swapaxes(HSG, 1, 2) + Hs @ GSG @ np.swapaxes(Hs, 1, 2)
+            blocks = s0 ** 2 * 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
+            out_ic[mine[k]] = np.where(bad[k, None, None], np.nan, blocks)
     return out, out_ic
+
+
+_POINT_CHUNK = 20_000      # points whose covariance blocks are formed at once (~10 MB of (K,3,7) arrays)
 
 
 def _datum(outcome: Adjusted) -> str:

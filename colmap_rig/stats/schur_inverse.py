@@ -16,13 +16,15 @@ place); above, only its entries on S's sparsity pattern (which holds every K_p �
 for, in batches of columns, with the solver's factorisation, and Y, Q formed in chunks of points.
 
 A :class:`SchurInverse` is made by whoever holds the solution (the pipeline makes one for both
-statistics) and computes each part when first asked for it.
+statistics) and computes each part when first asked for it; Y and W's rows go range of points by
+range of points (:meth:`SchurInverse.coupling_products`), only Q_p is kept.
 """
 
 from __future__ import annotations
 
 import functools
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +37,7 @@ logger = logging.getLogger(__name__)
 
 DENSE_INVERSE_MAX = 4000        # reduced systems up to this many columns: a dense S⁻¹
 CHUNK_FLOATS = 1_000_000       # floats per chunk of gathered S⁻¹ blocks (4M: +65 MB peak)
+CHUNK_ROWS = 50_000             # rows of W per range of points whose Y is formed at once (≈ 8 MB in all)
 _COLUMN_BATCH = 256             # right-hand sides per solve on the selected-inverse path
 
 
@@ -100,34 +103,33 @@ class InverseEntries:
 
 @dataclass(frozen=True)
 class PointCoupling:
-    """The rows of W on free columns, entries e sorted point-major (columns ascending within a point),
-    and the undamped point blocks' inverses."""
+    """The rows of W on free columns of a range of eliminated points, entries sorted point-major
+    (columns ascending within a point)."""
 
-    point: np.ndarray       # (Ne,) eliminated-point index
+    points: slice           # the eliminated points p0:p1 (step 1)
     column: np.ndarray      # (Ne,) reduced-system column
     w: np.ndarray           # (Ne,3) rows of W_p
-    start: np.ndarray       # (Pe,) first entry of each point
-    count: np.ndarray       # (Pe,) K_p
-    v_inv: np.ndarray       # (Pe,3,3) V_p⁻¹ (held axes: their unit pivot's 1); 0 where singular
-    ok: np.ndarray          # (Pe,) the point block was invertible
+    start: np.ndarray       # (Pc,) first entry of each point of the range
+    count: np.ndarray       # (Pc,) K_p
 
     @staticmethod
-    def of(solution: SolveResult) -> "PointCoupling":
-        system = solution.system
-        point, column, w = system.w_rows()                          # point-major
+    def of(system, points: slice) -> "PointCoupling":
+        """``system``: the solution's :class:`~colmap_rig.solve.schur.ReducedSystem`."""
+        point, column, w = system.w_rows(points)                    # point-major
         key = point * (system.structure.num_columns + 1) + column
         if np.any(key[1:] <= key[:-1]):                             # columns not ascending within a point
             order = np.argsort(key, kind="stable")
             point, column, w = point[order], column[order], w[order]
-        count = np.bincount(point, minlength=system.structure.num_eliminated)
-        v_inv, ok = symmetric_inverse_3x3(system.V)
-        return PointCoupling(point=point, column=np.ascontiguousarray(column, dtype=np.int64),
-                             w=np.ascontiguousarray(w), start=np.cumsum(count) - count, count=count, v_inv=v_inv, ok=ok)
+        count = np.bincount(point - points.start, minlength=points.stop - points.start)
+        return PointCoupling(points=points, column=np.ascontiguousarray(column, dtype=np.int64),
+                             w=np.ascontiguousarray(w), start=np.cumsum(count) - count, count=count)
 
 
 class SchurInverse:
-    """S⁻¹ at ``solution`` (:attr:`entries`), the points' couplings (:attr:`coupling`) and the products
-    Y_p, Q_p (:attr:`y`, :attr:`q`); each computed when first used, once.
+    """S⁻¹ at ``solution`` (:attr:`entries`), the undamped point blocks' inverses (:attr:`v_inv`,
+    :attr:`ok`), and the products Y_p, Q_p (:meth:`coupling_products`, :attr:`q`); each computed
+    when first used, once, except Y: it and W's rows are formed for ``CHUNK_ROWS`` rows of W at a
+    time and not kept (on a 740 k-observation block they were 0.6 GB at once).
 
     :attr:`usable` is False when the reduced system at the solution was not factorised undamped (gauge
     freedom): then S⁻¹ does not exist.
@@ -138,6 +140,7 @@ class SchurInverse:
         self.dense_inverse_max = int(dense_inverse_max)
         self.n = solution.system.structure.num_columns
         self.usable = solution.factorization is not None and solution.reduced.lam == 0.0
+        self._q: np.ndarray | None = None
 
     @functools.cached_property
     def entries(self) -> InverseEntries:
@@ -145,37 +148,58 @@ class SchurInverse:
         return InverseEntries(self.solution.reduced, self.solution.factorization, self.dense_inverse_max)
 
     @functools.cached_property
-    def coupling(self) -> PointCoupling:
-        return PointCoupling.of(self.solution)
+    def _v_inverse(self) -> tuple[np.ndarray, np.ndarray]:
+        return symmetric_inverse_3x3(self.solution.system.V)
 
     @property
-    def y(self) -> np.ndarray:
-        """(Ne,3): entry e's row of Y_p = S⁻¹[K_p, K_p] W_p."""
-        return self._products[0]
+    def v_inv(self) -> np.ndarray:
+        """(Pe,3,3) V_p⁻¹ (held axes: their unit pivot's 1); 0 where singular."""
+        return self._v_inverse[0]
+
+    @property
+    def ok(self) -> np.ndarray:
+        """(Pe,) the point block was invertible."""
+        return self._v_inverse[1]
 
     @property
     def q(self) -> np.ndarray:
-        """(Pe,3,3): Q_p = W_pᵀ S⁻¹ W_p (symmetric)."""
-        return self._products[1]
+        """(Pe,3,3): Q_p = W_pᵀ S⁻¹ W_p (symmetric), kept from the first complete pass of
+        :meth:`coupling_products` (one is made here if none was)."""
+        if self._q is None:
+            for _ in self.coupling_products():
+                pass
+        return self._q
 
-    @functools.cached_property
-    def _products(self) -> tuple[np.ndarray, np.ndarray]:
-        y, q = self._dense_products() if self.entries.dense is not None else self._chunked_products()
-        return y, 0.5 * (q + np.swapaxes(q, 1, 2))
+    def coupling_products(self) -> Iterator[tuple[PointCoupling, np.ndarray, np.ndarray]]:
+        """(W's rows, Y (Ne,3): entry e's row of Y_p = S⁻¹[K_p, K_p] W_p, Q (Pc,3,3)) of consecutive
+        ranges of eliminated points of about ``CHUNK_ROWS`` rows of W each, covering all of them."""
+        system = self.solution.system
+        bounds = system.w_rows_before()
+        Pe = bounds.size - 1
+        cuts = np.unique(np.concatenate([[0], np.searchsorted(bounds, np.arange(CHUNK_ROWS, bounds[-1], CHUNK_ROWS)),
+                                         [Pe]]))
+        q = np.empty((Pe, 3, 3)) if self._q is None else None
+        for p0, p1 in zip(cuts[:-1], cuts[1:]):    # a loop over ranges of points, not over points
+            c = PointCoupling.of(system, slice(int(p0), int(p1)))
+            y, qc = self._dense_products(c) if self.entries.dense is not None else self._chunked_products(c)
+            qc = 0.5 * (qc + np.swapaxes(qc, 1, 2))
+            if q is not None:
+                q[p0:p1] = qc
+            yield c, y, qc
+        if q is not None and self._q is None:
+            self._q = q
 
-    def _dense_products(self) -> tuple[np.ndarray, np.ndarray]:
+    def _dense_products(self, c: PointCoupling) -> tuple[np.ndarray, np.ndarray]:
         """Y and Q by the compiled loop over the points, S⁻¹[K_p, K_p] read in the dense inverse."""
-        c = self.coupling
-        Pe = c.count.size
-        y, q = np.empty_like(c.w), np.empty((Pe, 3, 3))
+        Pc = c.count.size
+        y, q = np.empty_like(c.w), np.empty((Pc, 3, 3))
         LIBRARY.coupling_inverse(pointer(self.entries.dense), self.n + 1, pointer(c.start, np.int64),
-                                 pointer(c.count, np.int64), Pe, pointer(c.column, np.int64), pointer(c.w),
+                                 pointer(c.count, np.int64), Pc, pointer(c.column, np.int64), pointer(c.w),
                                  pointer(y), pointer(q), threads_for(int(np.sum(c.count ** 2))))
         return y, q
 
-    def _chunked_products(self) -> tuple[np.ndarray, np.ndarray]:
+    def _chunked_products(self, c: PointCoupling) -> tuple[np.ndarray, np.ndarray]:
         """Y and Q from S⁻¹[K_p, K_p] gathered on S's pattern, points in chunks padded to the chunk's largest K_p."""
-        c = self.coupling
         y, q = np.empty_like(c.w), np.empty((c.count.size, 3, 3))
         order = np.argsort(c.count, kind="stable")
         at = 0
