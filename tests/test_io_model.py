@@ -184,6 +184,26 @@ def test_in_memory_conversion_and_unposed_frames():
     assert np.all(errors < 1e-9) and back.compute_mean_reprojection_error() < 1e-9
 
 
+def test_tracks_made_a_chunk_of_points_at_a_time(monkeypatch):
+    """Track elements made a few at a time give every point the track they give made at once."""
+    from colmap_rig.io import colmap_model
+
+    scene = scene_from_reconstruction(_synth(2, 5))
+    first = scene.obs_point == 0                            # the first point's track empty, the others shorter
+    posed = scene.frame_posed.copy()
+    posed[scene.layout.image_frame[scene.obs_image[first]]] = False
+    scene = scene.with_changes(frame_posed=posed)
+    whole = reconstruction_from_scene(scene)
+    monkeypatch.setattr(colmap_model, "_TRACK_CHUNK", 3)
+    pieces = reconstruction_from_scene(scene)
+    assert sorted(pieces.points3D) == sorted(whole.points3D) == sorted(scene.point_id.tolist())
+    assert whole.points3D[int(scene.point_id[0])].track.length() == 0
+    for pid, point in whole.points3D.items():
+        assert [(e.image_id, e.point2D_idx) for e in pieces.points3D[pid].track.elements] == \
+            [(e.image_id, e.point2D_idx) for e in point.track.elements]
+        np.testing.assert_array_equal(pieces.points3D[pid].xyz, point.xyz)
+
+
 def test_point_errors_recomputed():
     scene = scene_from_reconstruction(_synth(2, 6))
     shifted = scene.with_changes(points_in_world=scene.points_in_world + 0.01)

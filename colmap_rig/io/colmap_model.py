@@ -448,16 +448,24 @@ def reconstruction_from_scene(scene: Scene) -> pycolmap.Reconstruction:
         logger.warning("%d observations in unposed images left out of the tracks", int(np.sum(~keep)))
     obs = np.flatnonzero(keep)
     obs = obs[np.argsort(scene.obs_point[obs], kind="stable")]
-    elements = [pycolmap.TrackElement(a, b) for a, b in
-                zip(scene.image_id[scene.obs_image[obs]].tolist(), scene.obs_keypoint[obs].tolist())]
+    element_image, element_keypoint = scene.image_id[scene.obs_image[obs]], scene.obs_keypoint[obs]
     bounds = np.concatenate([[0], np.cumsum(np.bincount(scene.obs_point[obs], minlength=len(scene.point_id)))])
     points_world = scene.points_in_world + scene.origin
-    for p, pid in enumerate(scene.point_id.tolist()):
-        point = pycolmap.Point3D(xyz=points_world[p], color=scene.point_color[p],
-                                 track=pycolmap.Track(elements[bounds[p]:bounds[p + 1]]))
-        rec.add_point3D_with_id(pid, point)
+    cuts = np.unique(np.concatenate([[0], np.searchsorted(bounds, np.arange(0, bounds[-1], _TRACK_CHUNK), side="right") - 1,
+                                     [len(scene.point_id)]]))
+    for p0, p1 in zip(cuts[:-1].tolist(), cuts[1:].tolist()):   # the track elements of a chunk of points at a time
+        lo = bounds[p0]
+        elements = [pycolmap.TrackElement(a, b) for a, b in
+                    zip(element_image[lo:bounds[p1]].tolist(), element_keypoint[lo:bounds[p1]].tolist())]
+        for p, pid in zip(range(p0, p1), scene.point_id[p0:p1].tolist()):
+            point = pycolmap.Point3D(xyz=points_world[p], color=scene.point_color[p],
+                                     track=pycolmap.Track(elements[bounds[p] - lo:bounds[p + 1] - lo]))
+            rec.add_point3D_with_id(pid, point)
     rec.update_point_3d_errors()
     return rec
+
+
+_TRACK_CHUNK = 50_000   # track elements made at once (as Python objects, ~100 B each)
 
 
 def _same_structure(a: Scene, b: Scene) -> bool:
