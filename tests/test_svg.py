@@ -64,6 +64,20 @@ def test_colour_maps_end_on_their_anchors():
     assert svg.hex_colours(svg.colormap("RdBu_r", np.array([0.5]))) == ["#f7f6f6"]
 
 
+def test_colour_maps_formed_in_chunks_interpolate_their_anchors(monkeypatch):
+    """A (H, W) image coloured a few values at a time: the linear interpolation of the anchors, rounded."""
+    t = np.random.default_rng(0).uniform(-0.1, 1.1, (37, 23))
+    t[3, 4] = np.nan
+    anchors = np.array([[(c >> 16) & 255, (c >> 8) & 255, c & 255] for c in svg._MAPS["viridis"]], dtype=float)
+    pos = np.clip(np.nan_to_num(t), 0.0, 1.0) * (len(anchors) - 1)
+    expected = np.stack([np.interp(pos, np.arange(len(anchors)), anchors[:, c]) for c in range(3)], axis=-1)
+    expected[3, 4] = 255.0
+    monkeypatch.setattr(svg, "_COLOURS_AT_ONCE", 10)
+    rgb = svg.colormap("viridis", t)
+    assert rgb.shape == (37, 23, 3) and rgb.dtype == np.uint8
+    assert np.max(np.abs(rgb - expected)) <= 0.5 + 1e-9
+
+
 def test_axes_map_data_into_their_box():
     fig = svg.Figure(400, 300)
     ax = fig.axes(50, 20, 300, 200, (0.0, 10.0), (0.0, 4.0))

@@ -24,7 +24,7 @@ RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
 _PANEL_W, _PANEL_H = 390, 300     # px per per-sensor panel
 _PANEL_BOX = (64, 30, 16, 48)     # left, top, right, bottom margins of an axes in its panel (px)
 _MAX_POINT_LABELS = 60            # control / check points labelled by name in the plan view
-_COVISIBILITY_PAIRS = 1 << 18     # pairs of (point, bin) entries per chunk of the matches figure (≈ 8 MB)
+_COVISIBILITY_PAIRS = 1 << 16     # pairs of (point, bin) entries per chunk of the matches figure (≈ 3 MB)
 
 
 def _panels(num: int, max_cols: int = 3, *, top: float = 0.0) -> tuple[Figure, list[tuple[float, float, float, float]]]:

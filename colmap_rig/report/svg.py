@@ -37,15 +37,24 @@ def esc(text) -> str:
 
 
 def colormap(name: str, t: np.ndarray) -> np.ndarray:
-    """RGB uint8 (..., 3) of the colour map ``name`` at t (...) in [0, 1] (clipped; NaN → white)."""
+    """RGB uint8 (..., 3) of the colour map ``name`` at t (...) in [0, 1] (clipped; NaN → white),
+    ``_COLOURS_AT_ONCE`` values at a time (a 800 × 800 matches figure took 40 MB at once)."""
     anchors = np.array([[(c >> 16) & 255, (c >> 8) & 255, c & 255] for c in _MAPS[name]], dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
-    pos = np.clip(np.nan_to_num(t, nan=0.0), 0.0, 1.0) * (len(anchors) - 1)
-    lo = np.minimum(pos.astype(np.int64), len(anchors) - 2)
-    frac = (pos - lo)[..., None]
-    rgb = anchors[lo] * (1.0 - frac) + anchors[lo + 1] * frac
-    rgb[np.isnan(t)] = 255.0
-    return np.round(rgb).astype(np.uint8)
+    out = np.empty(t.shape + (3,), dtype=np.uint8)
+    flat_t, flat_out = t.reshape(-1), out.reshape(-1, 3)
+    for i in range(0, flat_t.size, _COLOURS_AT_ONCE):       # a loop over chunks of values
+        ti = flat_t[i:i + _COLOURS_AT_ONCE]
+        pos = np.clip(np.nan_to_num(ti, nan=0.0), 0.0, 1.0) * (len(anchors) - 1)
+        lo = np.minimum(pos.astype(np.int64), len(anchors) - 2)
+        frac = (pos - lo)[:, None]
+        rgb = anchors[lo] * (1.0 - frac) + anchors[lo + 1] * frac
+        rgb[np.isnan(ti)] = 255.0
+        flat_out[i:i + _COLOURS_AT_ONCE] = np.round(rgb)
+    return out
+
+
+_COLOURS_AT_ONCE = 1 << 15
 
 
 def hex_colours(rgb: np.ndarray) -> list[str]:
