@@ -125,8 +125,7 @@ def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, f
         rows = st.point_obs[st.point_obs_ptr[c.points.start]:st.point_obs_ptr[c.points.stop]]
         _observation_blocks(out, rows, obs_pe[rows] - c.points.start, lin, sw, inverse, c, y, q)
     held = np.flatnonzero(obs_pe < 0)
-    none = PointCoupling(points=slice(0, 0), column=np.zeros(0, np.int64), w=np.zeros((0, 3)),
-                         start=np.zeros(0, np.int64), count=np.zeros(0, np.int64))
+    none = PointCoupling.empty()
     _observation_blocks(out, held, np.full(held.size, -1, np.int64), lin, sw, inverse, none, none.w,
                         np.zeros((0, 3, 3)))
     prior = _prior_share(lin, inverse.entries)
@@ -138,9 +137,9 @@ def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, f
 def _observation_blocks(out, rows, point, lin, sw, inverse: SchurInverse, c: PointCoupling, y, q) -> None:
     """R_m into ``out[rows]`` for the observations ``rows`` (R,) of the range of points ``c`` (their
     index ``point`` in it, −1 held; Y ``y`` and Q ``q`` of the range; ``sw`` (M,) the square roots of
-    the IRLS weights): the module docstring's
-    I − E V⁻¹ Eᵀ − G S⁻¹ Gᵀ, for a held point I − C S⁻¹ Cᵀ, by one compiled loop over the observations
-    (S⁻¹ on their own columns read in the dense inverse, or gathered on S's pattern first), in chunks."""
+    the IRLS weights): the module docstring's I − E V⁻¹ Eᵀ − G S⁻¹ Gᵀ, for a held point I − C S⁻¹ Cᵀ,
+    by one compiled loop over a chunk of observations at a time (S⁻¹ on their own columns read in the
+    dense inverse, or gathered on S's pattern first)."""
     entries = inverse.entries
     dense = entries.dense
     v_inv = np.ascontiguousarray(inverse.v_inv[c.points])
@@ -151,12 +150,12 @@ def _observation_blocks(out, rows, point, lin, sw, inverse: SchurInverse, c: Poi
         m = rows[m0:m0 + step]
         pt = np.ascontiguousarray(point[m0:m0 + step], dtype=np.int64)
         cols, C = _camera_stack(lin, sw, m)                                    # (Mc,Kc), (Mc,2,Kc)
-        Em = sw[m, None, None] * np.asarray(lin.point_jacobian[m], dtype=np.float64)  # (Mc,2,3)
+        E = sw[m, None, None] * np.asarray(lin.point_jacobian[m], dtype=np.float64)   # (Mc,2,3)
         smm = None if dense is not None else entries.square(np.where(cols >= 0, cols, inverse.n))  # (Mc,Kc,Kc)
         block = np.empty((m.size, 2, 2))
         LIBRARY.observation_redundancy(
             pointer(cols, np.int64), pointer(C), None if dense is None else pointer(dense), inverse.n + 1,
-            None if smm is None else pointer(smm), pointer(Em), pointer(pt, np.int64), m.size, Kc,
+            None if smm is None else pointer(smm), pointer(E), pointer(pt, np.int64), m.size, Kc,
             pointer(c.start, np.int64), pointer(c.count, np.int64), pointer(c.column, np.int64), pointer(y),
             pointer(q), pointer(v_inv), pointer(block), threads_for(m.size * (Kc * Kc + 20)))
         if bad.size:

@@ -113,6 +113,12 @@ class PointCoupling:
     count: np.ndarray       # (Pc,) K_p
 
     @staticmethod
+    def empty() -> "PointCoupling":
+        """No points (for the observations of held points)."""
+        return PointCoupling(points=slice(0, 0), column=np.zeros(0, np.int64), w=np.zeros((0, 3)),
+                             start=np.zeros(0, np.int64), count=np.zeros(0, np.int64))
+
+    @staticmethod
     def of(system, points: slice) -> "PointCoupling":
         """``system``: the solution's :class:`~colmap_rig.solve.schur.ReducedSystem`."""
         point, column, w = system.w_rows(points)                    # point-major
