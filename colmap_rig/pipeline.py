@@ -165,6 +165,7 @@ def refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None = 
 
 def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, parsed_rig_config: list | None,
                   progress) -> RefineOutcome:
+    started = time.perf_counter()
     stats = options.statistics
     removed: list[dict] = []                   # by the χ² tests
     dropped: list[dict] = []                   # after them: inconsistent with the re-triangulated point, or untestable
@@ -172,14 +173,22 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
     given = scene
     kept = np.arange(len(scene.obs_image))     # rows of ``given`` still in the adjustment
     tested_out = np.zeros(0, dtype=np.int64)   # rows of ``given`` removed by the tests
+    spent = _Spent()                           # the seconds of every build and solve of this refine
+
+    def build(s, o):
+        return spent.built(build_scene_problem(s, o, source=source, parsed_rig_config=parsed_rig_config))
+
+    def adjust(s, o, start, built):
+        return spent.solved(_solve_adjustment(s, o, progress=progress, start=start, built=built or build(s, o),
+                                              source=source))
+
+    def report(solved):
+        return spent.reported(_adjustment_outcome, solved, source=source)
 
     def adjust_kept(start):
         return converge(
             given if len(kept) == len(given.obs_image) else subset_observations(given, kept), options,
-            build=lambda s, o: build_scene_problem(s, o, source=source, parsed_rig_config=parsed_rig_config),
-            adjust=lambda s, o, start, built: _solve_adjustment(
-                s, o, source=source, parsed_rig_config=parsed_rig_config, progress=progress, start=start, built=built),
-            report=lambda solved: _adjustment_outcome(solved, source=source), start=start)
+            build=build, adjust=adjust, report=report, start=start)
 
     def rejection_rounds(outcome, first: int):
         """χ² rounds, then the rays inconsistent with their re-triangulated points, until neither removes any;
@@ -221,9 +230,7 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
     if stats.reject_outliers is not None:
         outcome, rounds, inverse = rejection_rounds(outcome, 0)
         if tested_out.size:    # false alarms: removed by a test, plausible at the solution without them
-            back, start = false_alarms(outcome, build_scene_problem(given, options, source=source,
-                                                                    parsed_rig_config=parsed_rig_config).problem,
-                                       tested_out, stats.alpha)
+            back, start = false_alarms(outcome, build(given, options).problem, tested_out, stats.alpha)
             if back.size:      # once: what the rounds then remove again stays out
                 log.info("re-admitting %d image points removed by the tests and plausible at the solution", back.size)
                 kept = distinct(np.concatenate([kept, back]))
@@ -234,8 +241,9 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
                 outcome.report["outliers_readmitted"] = readmitted
     if stats.variance_components:
         inverse = None
-        outcome = _with_variance_components(outcome, options, source=source, parsed_rig_config=parsed_rig_config,
-                                            progress=progress)
+        outcome = _with_variance_components(outcome, options,
+                                            readjust=lambda s, o, start: report(adjust(s, o, start, None)))
+    t_tests = time.perf_counter()
     inverse = SchurInverse(outcome.solution) if inverse is None else inverse
     if stats.outlier_tests or stats.reject_outliers is not None:
         with stage("outlier tests (redundancy numbers)"):
@@ -249,14 +257,50 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
     if stats.point_covariances:
         with stage("point covariances"):
             outcome.report["points"], _ = point_precision_report(outcome, inverse=inverse)
+    outcome.report["timing_s"] = spent.timing_s(total=time.perf_counter() - started,
+                                                statistics=spent.last_report + time.perf_counter() - t_tests)
     return outcome
 
 
-def _with_variance_components(outcome: RefineOutcome, options: RefineOptions, *, source, parsed_rig_config, progress,
+class _Spent:
+    """Seconds spent building and solving over all the adjustments of one refine (the set-aside rounds,
+    the outlier-rejection rounds, the variance-component rounds), and drawing up the last one's report,
+    for report.json's ``timing_s``."""
+
+    def __init__(self) -> None:
+        self.seconds = dict(grouping=0.0, averaging=0.0, build=0.0, solve=0.0)
+        self.solve_stages = dict(linearize=0.0, schur=0.0, factorize=0.0, evaluate=0.0)
+        self.last_report = 0.0
+
+    def reported(self, report, solved: SolvedAdjustment, **kwargs) -> RefineOutcome:
+        t = time.perf_counter()
+        outcome = report(solved, **kwargs)
+        self.last_report = time.perf_counter() - t
+        return outcome
+
+    def built(self, built: BuiltProblem) -> BuiltProblem:
+        self.seconds["grouping"] += built.grouped.report["timing_s"]["grouping"]
+        self.seconds["averaging"] += built.grouped.report["timing_s"]["averaging"]
+        self.seconds["build"] += built.build_s
+        return built
+
+    def solved(self, solved: SolvedAdjustment) -> SolvedAdjustment:
+        self.seconds["solve"] += solved.seconds["solve"]
+        timings = solved.solution.summary.timings
+        for k in self.solve_stages:
+            self.solve_stages[k] += getattr(timings, k)
+        return solved
+
+    def timing_s(self, *, total: float, statistics: float) -> dict:
+        return {"total": total, **self.seconds, "statistics": statistics, "solve_stages": dict(self.solve_stages)}
+
+
+def _with_variance_components(outcome: RefineOutcome, options: RefineOptions, *, readjust,
                               rounds: int = 4, tolerance: float = 0.02) -> RefineOutcome:
     """Re-adjust with each sensor's image σ set to its variance-component estimate until every factor
     is within ``tolerance`` of 1 (at most ``rounds`` re-adjustments); the report gains
-    ``variance_components`` (the estimates of every round) and its σ0 / covariances use the final σ's."""
+    ``variance_components`` (the estimates of every round) and its σ0 / covariances use the final σ's.
+    ``readjust(scene, options, start)``: the adjustment of ``scene`` with ``options`` from ``start``, reported."""
     from colmap_rig.config import SensorOptions
     from colmap_rig.stats.variance_components import sensor_variance_components
 
@@ -274,8 +318,7 @@ def _with_variance_components(outcome: RefineOutcome, options: RefineOptions, *,
         options = dataclasses.replace(options, sensors=sensors)
         log.info("variance components: image σ per sensor %s px; re-adjusting",
                  ", ".join(f"{c['name']} {c['sigma_px']:.3f}" for c in components))
-        outcome = _adjust(outcome.input_scene, options, source=source, parsed_rig_config=parsed_rig_config,
-                          progress=progress, start=outcome.solution.state)
+        outcome = readjust(outcome.input_scene, options, outcome.solution.state)
     outcome.report["variance_components"] = {
         "definition": "per sensor ŝ² = Ω/r (Förstner): Ω = Σ w (v/σ)² over its image coordinates, r = Σ of their "
                       "redundancy numbers; σ̂ = ŝ·σ; re-adjusted with σ̂ until every ŝ is within "
@@ -317,27 +360,19 @@ def build_scene_problem(scene: Scene, options: RefineOptions, *, source: Path | 
     return BuiltProblem(grouped=grouped, geo=geo, problem=problem, build_s=time.perf_counter() - t1)
 
 
-def _adjust(scene: Scene, options: RefineOptions, *, source: Path | None, parsed_rig_config: list | None,
-            progress, start=None, built: BuiltProblem | None = None) -> RefineOutcome:
-    """One adjustment of ``scene`` with its report (no outlier rejection), from ``start`` (a State of
-    this scene's problems, e.g. an earlier solution) or the scene's own values; ``built``: the problem
-    of ``scene`` when the caller has built it already."""
-    return _adjustment_outcome(_solve_adjustment(scene, options, source=source, parsed_rig_config=parsed_rig_config,
-                                                 progress=progress, start=start, built=built), source=source)
-
-
 @dataclass(frozen=True, kw_only=True)
 class SolvedAdjustment:
     """An adjustment solved, its report not drawn up yet (:func:`_adjustment_outcome`): what the convergence
     rounds need of an adjustment that is not the last (its solution and σ0) costs no report.
 
-    ``initial_image_residual`` (M, 2) whitened at the start; ``seconds``: total and solve so far."""
+    ``initial_image_residual`` (M, 2) whitened at the initial values (the input after averaging), None when
+    the adjustment started from another state (a later round); ``seconds``: of the solve."""
 
     scene: Scene
     built: BuiltProblem
     solution: SolveResult
     options: RefineOptions
-    initial_image_residual: np.ndarray
+    initial_image_residual: np.ndarray | None
     seconds: dict
 
     @property
@@ -350,29 +385,28 @@ class SolvedAdjustment:
         return unit_weight_sigma0(self.problem, *self.problem.residuals(self.solution.state), self.options)[0]
 
 
-def _solve_adjustment(scene: Scene, options: RefineOptions, *, source: Path | None, parsed_rig_config: list | None,
-                      progress, start=None, built: BuiltProblem | None = None) -> SolvedAdjustment:
-    """:func:`_adjust` up to the solution."""
-    t0 = time.perf_counter()
-    built = built or build_scene_problem(scene, options, source=source, parsed_rig_config=parsed_rig_config)
+def _solve_adjustment(scene: Scene, options: RefineOptions, *, built: BuiltProblem, source: Path | None, progress,
+                      start=None) -> SolvedAdjustment:
+    """The adjustment of ``built`` (the problem of ``scene``) from ``start`` (a State of it, e.g. an earlier
+    solution) or its initial values, up to the solution (:func:`_adjustment_outcome` draws up its report)."""
     problem = built.problem
+    initial = start is None or start is problem.initial_state
     start = problem.initial_state if start is None else start
-    initial_image, initial_prior = problem.residuals(start)
-    bad = ~np.isfinite(initial_image).all(axis=1)
-    if bad.any() or not np.isfinite(initial_prior).all():
-        raise InputError(source, f"{int(bad.sum())} image residuals and {int((~np.isfinite(initial_prior)).sum())} "
+    image_r, prior_r = problem.residuals(start)
+    bad = ~np.isfinite(image_r).all(axis=1)
+    if bad.any() or not np.isfinite(prior_r).all():
+        raise InputError(source, f"{int(bad.sum())} image residuals and {int((~np.isfinite(prior_r)).sum())} "
                                  f"prior rows are not finite at the start (NaN or infinite coordinates, points at "
                                  f"infinity?): nothing adjusted")
     t2 = time.perf_counter()
     solution = solve(problem, start, options.solver, progress=progress)
-    t3 = time.perf_counter()
     return SolvedAdjustment(scene=scene, built=built, solution=solution, options=options,
-                            initial_image_residual=initial_image, seconds={"total": t3 - t0, "solve": t3 - t2})
+                            initial_image_residual=image_r if initial else None,
+                            seconds={"solve": time.perf_counter() - t2})
 
 
 def _adjustment_outcome(solved: SolvedAdjustment, *, source: Path | None) -> RefineOutcome:
-    """The refined scene and the report of a solved adjustment (:func:`_adjust` after the solution)."""
-    t3 = time.perf_counter()
+    """The refined scene and the report of a solved adjustment (its ``timing_s``: see :class:`_Spent`)."""
     scene, built, solution, options = solved.scene, solved.built, solved.solution, solved.options
     grouped, geo, problem = built.grouped, built.geo, built.problem
     calibrated = problem.intrinsics.adjusted or problem.intrinsics.converted
@@ -393,7 +427,10 @@ def _adjustment_outcome(solved: SolvedAdjustment, *, source: Path | None) -> Ref
                                                points_in_world=refined.points_in_world)
     else:
         rig_scene = refined
-    report = refine_report(rig_scene, problem, solution, options, initial_image_residual=solved.initial_image_residual)
+    initial_image = solved.initial_image_residual          # the report's initial RMSRE: at the input's values
+    if initial_image is None:
+        initial_image = problem.residuals(problem.initial_state)[0]
+    report = refine_report(rig_scene, problem, solution, options, initial_image_residual=initial_image)
     report.update({k: v for k, v in grouped.report.items() if k not in ("timing_s", "warnings")})
     if grouped.report.get("warnings"):
         report["warnings"] = grouped.report["warnings"] + (report.get("warnings") or [])
@@ -404,14 +441,6 @@ def _adjustment_outcome(solved: SolvedAdjustment, *, source: Path | None) -> Ref
         refined.points_in_world, refined.cam_from_world(), problem.obs_image, problem.obs_point, problem.obs_xy,
         rig_scene.layout.image_sensor, rig_scene.layout.sensor_name, cams.width[refined.image_camera],
         cams.height[refined.image_camera])
-    t4 = time.perf_counter()
-    timings = solution.summary.timings
-    report["timing_s"] = {
-        "total": solved.seconds["total"] + t4 - t3, **grouped.report["timing_s"], "build": built.build_s,
-        "solve": solved.seconds["solve"], "statistics": t4 - t3,
-        "solve_stages": {"linearize": timings.linearize, "schur": timings.schur, "factorize": timings.factorize,
-                         "evaluate": timings.evaluate},
-    }
     outcome = RefineOutcome(scene=refined, rig_scene=rig_scene, input_scene=scene, grouped=grouped,
                             problem=problem, solution=solution, report=report)
     if Mode(options.mode) != Mode.UNCONSTRAINED:       # cheap: 6 right-hand sides per non-reference sensor

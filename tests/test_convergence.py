@@ -91,6 +91,37 @@ def test_points_behind_cameras_are_set_aside_and_readmitted(seed):
     assert 'id="convergence"' in section and "readmit" in section and "behind_camera_at_start" in section
 
 
+def test_report_of_several_adjustments_counts_from_the_input(monkeypatch):
+    """With set-aside rounds the report's initial RMSRE is at the input's values (not at the last round's
+    start), the summary gives the iterations of all the adjustments, and timing_s sums their solves."""
+    from colmap_rig import pipeline
+
+    summaries = []
+
+    def recorded(*args, **kwargs):
+        solution = solve(*args, **kwargs)
+        summaries.append(solution.summary)
+        return solution
+
+    solve = pipeline.solve
+    monkeypatch.setattr(pipeline, "solve", recorded)
+    _, scene, options = _behind_block(0.05, 0)
+    outcome = refine_scene(scene, options)
+    conv, report = outcome.report["convergence"], outcome.report
+    assert conv["adjustments"] == len(summaries) >= 2
+    problem = outcome.problem                       # all the input's observations (every one re-admitted)
+    assert conv["observations"]["image_points_adjusted"] == len(problem.obs_image)
+    v0 = problem.residuals(problem.initial_state)[0] * problem.obs_sigma_px[:, None]
+    assert report["initial_rmsre_px"] == pytest.approx(np.sqrt(np.mean(v0 ** 2)), rel=1e-12)
+    assert report["initial_rmsre_px"] > 10 * report["rmsre_px"]
+    assert f"{conv['iterations_total']} iterations in {conv['adjustments']} adjustments" in refine_summary(report)
+    for stage in ("linearize", "schur", "factorize", "evaluate"):
+        assert report["timing_s"]["solve_stages"][stage] == pytest.approx(
+            sum(getattr(s.timings, stage) for s in summaries), rel=1e-12)
+    assert set(report["timing_s"]) == {"total", "grouping", "averaging", "build", "solve", "statistics",
+                                       "solve_stages"}
+
+
 def test_retriangulate_recovers_stale_points():
     """``retriangulate``: points moved far off (stale) and some rays replaced by gross outliers are
     triangulated robustly from the poses; the block then reaches the optimum."""

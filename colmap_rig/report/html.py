@@ -13,7 +13,7 @@ from pathlib import Path
 
 from colmap_rig.report import figures
 from colmap_rig.report.figure_data import FigureData
-from colmap_rig.report.summary import compare_rows
+from colmap_rig.report.summary import compare_rows, iterations_text
 
 log = logging.getLogger(__name__)
 
@@ -157,9 +157,9 @@ def _summary(report: dict) -> str:
         ("σ0 definition", _e(report.get("sigma0_definition", "")), None),
         ("RMSRE per coordinate [px], initial → final",
          _e(f"{_fmt(report['initial_rmsre_px'], '.4f')} → {_fmt(report['rmsre_px'], '.4f')}"), "rmsre"),
-        ("iterations", _e(report["iterations"]), "iterations"),
+        ("iterations", _e(iterations_text(report).removesuffix(" iterations")), "iterations"),
         ("termination", _e(f"{t['status']}: {t['message']}"), "termination"),
-        ("cost (½Σρ(r²) whitened) initial → final",
+        ("cost of the final adjustment (½Σρ(r²) whitened), start → end",
          _e(f"{_fmt(sol['initial_cost'], '.6g')} → {_fmt(sol['final_cost'], '.6g')}"), None),
         ("linear solver · reduced unknowns · rejected steps",
          _e(f"{sol['linear_solver']} · {sol['reduced_unknowns']} · {sol['rejected_steps']}"), None),
@@ -629,7 +629,7 @@ def render_report_html(report: dict, data: FigureData, *, title: str | None = No
                  + "".join(f"<li>{_e(w)}</li>" for w in warnings) + "</ul></div>") if warnings else \
         '<div class="ok" id="warnings">No warnings: converged, no point behind a camera.</div>'
     sub = (f"σ0 {_fmt(report['sigma0'], '.4f')} · RMSRE {_fmt(report['initial_rmsre_px'], '.4f')} → "
-           f"{_fmt(report['rmsre_px'], '.4f')} px · {report['iterations']} iterations · "
+           f"{_fmt(report['rmsre_px'], '.4f')} px · {iterations_text(report)} · "
            f"{report['termination']['status']}")
     figs = _figures_html(_figure_data(report, data))
     log.debug("report page rendered with %d warnings", len(warnings))

@@ -57,6 +57,15 @@ def grouping_summary(report: dict) -> str:
     return "\n".join(lines)
 
 
+def iterations_text(report: dict) -> str:
+    """"N iterations", with the adjustments when the convergence rounds ran more than one
+    (``iterations`` alone is the last adjustment's)."""
+    conv = report.get("convergence") or {}
+    if conv.get("adjustments", 1) > 1:
+        return f"{conv['iterations_total']} iterations in {conv['adjustments']} adjustments"
+    return f"{report['iterations']} iterations"
+
+
 def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
     """σ0, RMSRE, counts, termination and the per-sensor table of a ``refine`` report.
 
@@ -71,7 +80,7 @@ def refine_summary(report: dict, truth_errors: list[dict] | None = None) -> str:
         f"r = {c['redundancy']}",
         f"σ0 = {_fmt(report['sigma0'], '.4f')} (σ0_px = {_fmt(report['sigma0_px'], '.4f')} px) · "
         f"RMSRE {_fmt(report['initial_rmsre_px'], '.4f')} → {_fmt(report['rmsre_px'], '.4f')} px",
-        f"{report['iterations']} iterations, {t['status']}: {t['message']} · "
+        f"{iterations_text(report)}, {t['status']}: {t['message']} · "
         f"{report['timing_s']['total']:.2f} s ({report['solver']['linear_solver']}, "
         f"{report['solver']['reduced_unknowns']} reduced unknowns)",
     ]
