@@ -285,7 +285,7 @@ class _Spent:
         return built
 
     def solved(self, solved: SolvedAdjustment) -> SolvedAdjustment:
-        self.seconds["solve"] += solved.seconds["solve"]
+        self.seconds["solve"] += solved.solve_s
         timings = solved.solution.summary.timings
         for k in self.solve_stages:
             self.solve_stages[k] += getattr(timings, k)
@@ -366,14 +366,14 @@ class SolvedAdjustment:
     rounds need of an adjustment that is not the last (its solution and σ0) costs no report.
 
     ``initial_image_residual`` (M, 2) whitened at the initial values (the input after averaging), None when
-    the adjustment started from another state (a later round); ``seconds``: of the solve."""
+    the adjustment started from another state (a later round); ``solve_s``: seconds of the solve."""
 
     scene: Scene
     built: BuiltProblem
     solution: SolveResult
     options: RefineOptions
     initial_image_residual: np.ndarray | None
-    seconds: dict
+    solve_s: float
 
     @property
     def problem(self) -> Problem:
@@ -402,7 +402,7 @@ def _solve_adjustment(scene: Scene, options: RefineOptions, *, built: BuiltProbl
     solution = solve(problem, start, options.solver, progress=progress)
     return SolvedAdjustment(scene=scene, built=built, solution=solution, options=options,
                             initial_image_residual=image_r if initial else None,
-                            seconds={"solve": time.perf_counter() - t2})
+                            solve_s=time.perf_counter() - t2)
 
 
 def _adjustment_outcome(solved: SolvedAdjustment, *, source: Path | None) -> RefineOutcome:
