@@ -554,28 +554,116 @@ void supernodal_solve(i64 num_snodes, const i64 *snode_col, const i64 *row_ptr, 
         }
 }
 
+/* Z ← the entries of (L Lᵀ)⁻¹ on the pattern of the factor of supernodal_cholesky, in its panels' layout
+ * (the lower triangle of each diagonal block and the rows below it; Z zeroed by the caller), supernodes
+ * from the last to the first by Takahashi's equations in blocks: with Ŷ = L_RJ L_JJ⁻¹,
+ *     Z_RJ = −Z_RR Ŷ,    Z_JJ = (L_JJ L_JJᵀ)⁻¹ − Ŷᵀ Z_RJ,
+ * Z_RR gathered from the panels of the later supernodes that own R's columns (the rows R below a
+ * supernode are a clique of the filled graph: all of Z_RR is on the pattern). `snode_of` (n) gives each
+ * column's supernode; `map`, `stamp` (n) are work (stamp zeroed); `gathered` ≥ max r², `scaled` ≥
+ * max r·w doubles. Returns 0, or s + 1 when supernode s's Z_RR is not on the pattern or potri fails. */
+i64 supernodal_selected_inverse(i64 num_snodes, const i64 *snode_col, const i64 *row_ptr, const i64 *rows,
+                                const i64 *panel_offset, const i64 *snode_of, const double *L, double *Z, i64 *map,
+                                i64 *stamp, double *gathered, double *scaled, const void *trsm_ptr,
+                                const void *gemm_ptr, const void *potri_ptr)
+{
+    trsm_fn trsm = (trsm_fn)trsm_ptr;
+    gemm_fn gemm = (gemm_fn)gemm_ptr;
+    potrf_fn potri = (potrf_fn)potri_ptr;          /* the same arguments as potrf */
+    char right = 'R', lower = 'L', trans = 'T', notrans = 'N', nonunit = 'N';
+    double one = 1.0, minus_one = -1.0, zero = 0.0;
+    for (i64 s = num_snodes - 1; s >= 0; --s) {
+        const i64 c0 = snode_col[s], w = snode_col[s + 1] - c0, r = row_ptr[s + 1] - row_ptr[s], m = w + r;
+        const i64 *R = rows + row_ptr[s];
+        const double *P = L + panel_offset[s];
+        double *Q = Z + panel_offset[s];
+        int wi = (int)w, ri = (int)r, mi = (int)m, info = 0;
+        if (r > 0) {
+            for (i64 j = 0; j < w; ++j)                               /* Ŷ = L_RJ L_JJ⁻¹ (r × w) */
+                for (i64 i = 0; i < r; ++i)
+                    scaled[i + j * r] = P[w + i + j * m];
+            trsm(&right, &lower, &notrans, &nonunit, &ri, &wi, &one, (double *)P, &mi, scaled, &ri);
+            i64 owner = -1, ow = 0, om = 0;
+            const double *QK = NULL;
+            for (i64 j = 0; j < r; ++j) {                             /* Z_RR, both triangles */
+                const i64 K = snode_of[R[j]];
+                if (K != owner) {
+                    owner = K;
+                    ow = snode_col[K + 1] - snode_col[K];
+                    om = ow + row_ptr[K + 1] - row_ptr[K];
+                    QK = Z + panel_offset[K];
+                    for (i64 i = 0; i < ow; ++i) {
+                        map[snode_col[K] + i] = i;
+                        stamp[snode_col[K] + i] = K + 1;
+                    }
+                    for (i64 i = 0; i < om - ow; ++i) {
+                        map[rows[row_ptr[K] + i]] = ow + i;
+                        stamp[rows[row_ptr[K] + i]] = K + 1;
+                    }
+                }
+                const i64 jj = R[j] - snode_col[K];
+                for (i64 i = j; i < r; ++i) {
+                    if (stamp[R[i]] != K + 1 || map[R[i]] < jj)
+                        return s + 1;
+                    gathered[i + j * r] = gathered[j + i * r] = QK[map[R[i]] + jj * om];
+                }
+            }
+            gemm(&notrans, &notrans, &ri, &wi, &ri, &minus_one, gathered, &ri, scaled, &ri, &zero, Q + w, &mi);
+        }
+        for (i64 j = 0; j < w; ++j)                                   /* (L_JJ L_JJᵀ)⁻¹, lower */
+            for (i64 i = j; i < w; ++i)
+                Q[i + j * m] = P[i + j * m];
+        potri(&lower, &wi, Q, &mi, &info);
+        if (info != 0)
+            return s + 1;
+        if (r > 0)
+            gemm(&trans, &notrans, &wi, &wi, &ri, &minus_one, scaled, &ri, Q + w, &mi, &one, Q, &mi);
+    }
+    return 0;
+}
+
 /* ---- S⁻¹ blocks of the statistics (stats/schur_inverse.py) ------------------------------------- */
 
-/* out[p] = inverse[cols[p], cols[p]] (k×k) for each of num index rows cols[p] (k,), inverse n1×n1 row-major */
-void gather_square(const double *inverse, i64 n1, const i64 *cols, i64 num, i64 k, double *out, int threads)
+/* S⁻¹[r, c]: from the dense inverse (n1 × n1 row-major) or, when it is NULL, from S⁻¹ on S's symmetric
+ * pattern (CSC: indptr, ascending row indices, values) by bisection in column c; NAN off the pattern. */
+static inline double inverse_entry(const double *dense, i64 n1, const i64 *indptr, const i64 *indices,
+                                   const double *values, i64 r, i64 c)
+{
+    if (dense)
+        return dense[r * n1 + c];
+    i64 a = indptr[c], b = indptr[c + 1];
+    while (a < b) {
+        const i64 mid = a + (b - a) / 2;
+        if (indices[mid] < r)
+            a = mid + 1;
+        else
+            b = mid;
+    }
+    return a < indptr[c + 1] && indices[a] == r ? values[a] : NAN;
+}
+
+/* out[p] = S⁻¹[cols[p], cols[p]] (k×k) for each of num index rows cols[p] (k,) (inverse_entry); index
+ * n1 − 1 (padding) gives 0 */
+void gather_square(const double *inverse, i64 n1, const i64 *indptr, const i64 *indices, const double *values,
+                   const i64 *cols, i64 num, i64 k, double *out, int threads)
 {
     #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
     for (i64 p = 0; p < num; ++p) {
         const i64 *c = cols + p * k;
         double *o = out + p * k * k;
-        for (i64 i = 0; i < k; ++i) {
-            const double *row = inverse + c[i] * n1;
+        for (i64 i = 0; i < k; ++i)
             for (i64 j = 0; j < k; ++j)
-                o[i * k + j] = row[c[j]];
-        }
+                o[i * k + j] = c[i] == n1 - 1 || c[j] == n1 - 1 ? 0.0 :
+                    inverse_entry(inverse, n1, indptr, indices, values, c[i], c[j]);
     }
 }
 
 /* Per point p (entries start[p] .. start[p] + count[p]: columns column[e], W rows w[e] (3,)):
-   y[e] = Σ_f inverse[column[e], column[f]] w[f] (the rows of S⁻¹[K_p, K_p] W_p, K_p × 3) and
-   q[p] = Σ_e w[e]ᵀ y[e] (W_pᵀ S⁻¹ W_p, 3×3 row-major); inverse n1×n1 row-major (stats/schur_inverse.py) */
-void coupling_inverse(const double *inverse, i64 n1, const i64 *start, const i64 *count, i64 num_points,
-                      const i64 *column, const double *w, double *y, double *q, int threads)
+   y[e] = Σ_f S⁻¹[column[e], column[f]] w[f] (the rows of S⁻¹[K_p, K_p] W_p, K_p × 3) and
+   q[p] = Σ_e w[e]ᵀ y[e] (W_pᵀ S⁻¹ W_p, 3×3 row-major); S⁻¹ as inverse_entry reads it (stats/schur_inverse.py) */
+void coupling_inverse(const double *inverse, i64 n1, const i64 *indptr, const i64 *indices, const double *values,
+                      const i64 *start, const i64 *count, i64 num_points, const i64 *column, const double *w,
+                      double *y, double *q, int threads)
 {
     #pragma omp parallel for schedule(dynamic, 16) num_threads(threads) if (threads > 1)
     for (i64 p = 0; p < num_points; ++p) {
@@ -583,11 +671,12 @@ void coupling_inverse(const double *inverse, i64 n1, const i64 *start, const i64
         for (i64 e = 3 * s; e < 3 * (s + k); ++e)
             y[e] = 0.0;
         for (i64 e = s; e < s + k; ++e) {        /* S⁻¹ is symmetric: each entry read once, for y[e] and y[f] */
-            const double *row = inverse + column[e] * n1;
-            const double we0 = w[3 * e], we1 = w[3 * e + 1], we2 = w[3 * e + 2], v = row[column[e]];
+            const i64 ce = column[e];
+            const double we0 = w[3 * e], we1 = w[3 * e + 1], we2 = w[3 * e + 2],
+                         v = inverse_entry(inverse, n1, indptr, indices, values, ce, ce);
             double y0 = v * we0, y1 = v * we1, y2 = v * we2;
             for (i64 f = e + 1; f < s + k; ++f) {
-                const double u = row[column[f]];
+                const double u = inverse_entry(inverse, n1, indptr, indices, values, ce, column[f]);
                 y0 += u * w[3 * f];
                 y1 += u * w[3 * f + 1];
                 y2 += u * w[3 * f + 2];
@@ -623,14 +712,14 @@ static inline i64 find_column(const i64 *columns, i64 lo, i64 hi, i64 c)
 }
 
 /* Redundancy block R_m = I − H_m (2×2, symmetrised) per observation m (stats/outliers.py): C_m (2×kc) on
-   columns cols[m] (−1: none), S⁻¹ on them read in the dense inverse (n1×n1) or, when smm is not NULL, in
-   smm[m] (kc×kc), E_m (2×3), p = point[m] (−1: no point columns):
+   columns cols[m] (−1: none), S⁻¹ on them as inverse_entry reads it, E_m (2×3), p = point[m] (−1: no
+   point columns):
    H = C S⁻¹ Cᵀ + [p ≥ 0] (F Q_p Fᵀ − F Bᵀ − B Fᵀ + F Eᵀ), F = E V_p⁻¹, B = Σ_k C[:, k] y[e(p, cols[m][k])],
    e(p, c) the entry of column c among point p's count[p] entries from start[p] (columns ascending). */
-void observation_redundancy(const i64 *cols, const double *C, const double *inverse, i64 n1, const double *smm,
-                            const double *E, const i64 *point, i64 num, i64 kc, const i64 *start, const i64 *count,
-                            const i64 *column, const double *y, const double *q, const double *v_inv, double *out,
-                            int threads)
+void observation_redundancy(const i64 *cols, const double *C, const double *inverse, i64 n1, const i64 *indptr,
+                            const i64 *indices, const double *values, const double *E, const i64 *point, i64 num,
+                            i64 kc, const i64 *start, const i64 *count, const i64 *column, const double *y,
+                            const double *q, const double *v_inv, double *out, int threads)
 {
     #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
     for (i64 m = 0; m < num; ++m) {
@@ -641,20 +730,12 @@ void observation_redundancy(const i64 *cols, const double *C, const double *inve
             if (cm[k] < 0)
                 continue;
             double t0 = 0.0, t1 = 0.0;
-            if (smm) {
-                const double *row = smm + kc * (kc * m + k);
-                for (i64 l = 0; l < kc; ++l) {
-                    t0 += row[l] * c0[l];
-                    t1 += row[l] * c1[l];
+            for (i64 l = 0; l < kc; ++l)
+                if (cm[l] >= 0) {
+                    const double u = inverse_entry(inverse, n1, indptr, indices, values, cm[k], cm[l]);
+                    t0 += u * c0[l];
+                    t1 += u * c1[l];
                 }
-            } else {
-                const double *row = inverse + cm[k] * n1;
-                for (i64 l = 0; l < kc; ++l)
-                    if (cm[l] >= 0) {
-                        t0 += row[cm[l]] * c0[l];
-                        t1 += row[cm[l]] * c1[l];
-                    }
-            }
             h[0] += c0[k] * t0;
             h[1] += c0[k] * t1;
             h[2] += c1[k] * t0;

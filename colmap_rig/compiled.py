@@ -55,17 +55,19 @@ _SIGNATURES = {
     "place_blocks": "ppppppqppipqpppi",
     "gram_blocks": "pqpqppqppi",
     "min_cosine": "pppqpi",
-    "gather_square": "pqpqqpi",
-    "coupling_inverse": "pqppqppppi",
-    "observation_redundancy": "pppqpppqqpppppppi",
+    "gather_square": "pqppppqqpi",
+    "coupling_inverse": "pqpppppqppppi",
+    "observation_redundancy": "pppq" + "ppppp" + "qq" + "ppppppp" + "i",
     "trace_scene": "pppqqpqqpippppqppppi",
     "shade_pixels": "pppq" + "p" * 19 + "i",
     "minimum_degree": "pppqpp",
     "supernodal_cholesky": "qppppppppqppppppppp",
     "supernodal_solve": "qppppppqiippp",
+    "supernodal_selected_inverse": "q" + "p" * 14,
     "log_normal_sf": "pqpi",
 }
-_RESTYPES = {"count_targets": ctypes.c_int64, "minimum_degree": ctypes.c_int, "supernodal_cholesky": ctypes.c_int64}
+_RESTYPES = {"count_targets": ctypes.c_int64, "minimum_degree": ctypes.c_int, "supernodal_cholesky": ctypes.c_int64,
+             "supernodal_selected_inverse": ctypes.c_int64}
 _CTYPES = {"p": ctypes.c_void_p, "q": ctypes.c_int64, "i": ctypes.c_int}
 
 

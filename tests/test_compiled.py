@@ -79,3 +79,19 @@ def test_the_library_built_at_install_time_is_used(tmp_path):
     env = _environment(PYTHONPATH=str(site), XDG_CACHE_HOME=str(tmp_path / "xdg"))
     assert Path(_run(_LOAD, env)) == built
     assert not (tmp_path / "xdg").exists() or not any((tmp_path / "xdg").rglob("kernels-*"))
+
+
+def test_every_signature_has_the_c_functions_number_and_kinds_of_arguments():
+    """Each loop's ctypes signature matches its definition in _kernels.c: one kind per parameter, i64 as q,
+    int as i, pointers as p (a missing argument reads garbage and crashes inside the loop)."""
+    import re
+
+    from colmap_rig import compiled
+
+    source = (Path(colmap_rig.__file__).parent / "_kernels.c").read_text()
+    for name, kinds in compiled._SIGNATURES.items():
+        found = re.search(r"^\w[\w\s\*]*\b" + name + r"\(([^)]*)\)\s*\{", source, flags=re.M)
+        assert found, name
+        params = [p.strip() for p in found.group(1).split(",")]
+        expected = "".join("p" if "*" in p else "q" if p.startswith(("i64", "const i64")) else "i" for p in params)
+        assert kinds == expected, (name, kinds, expected)

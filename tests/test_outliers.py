@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.sparse
 import scipy.stats
 
 from colmap_rig.config import Loss, Mode, RefineOptions, SensorOptions, SolverOptions
@@ -83,17 +84,24 @@ def generic():
                          noise_px=0.5, seed=5)
 
 
-def test_with_priors_and_robust_loss_equals_dense(generic):
+@pytest.mark.parametrize("dense_max_unknowns", [2000, 0], ids=["dense-factor", "supernodal-factor"])
+def test_with_priors_and_robust_loss_equals_dense(generic, dense_max_unknowns):
     """Prior rows (a relative-orientation prior) and Cauchy IRLS weights: the Schur path equals the dense J,
-    on both S⁻¹ paths, and the prior rows' share closes the sum."""
+    on both S⁻¹ paths (on S's pattern: solved with a dense factor, the selected inverse of a supernodal
+    one), and the prior rows' share closes the sum."""
     solver = SolverOptions(function_tolerance=1e-15, gradient_tolerance=1e-13, parameter_tolerance=1e-13,
-                           loss=Loss.CAUCHY, loss_scale_px=1.0)
+                           loss=Loss.CAUCHY, loss_scale_px=1.0, dense_max_unknowns=dense_max_unknowns)
     names = generic.observed.layout.sensor_name
     sensors = {names[1]: SensorOptions(prior_rotation_sigma_deg=(0.01, 0.01, 0.02),
                                        prior_translation_sigma=(0.002, 0.002, 0.002))}
     out = refine_scene(generic.observed, RefineOptions(solver=solver, sensors=sensors))
+    assert out.solution.summary.linear_solver.value == ("dense" if dense_max_unknowns else "sparse")
     assert out.solution.linearization.prior_residual.shape[0] == 6
     R_dense, prior = dense_redundancy(out, Loss.CAUCHY, 1.0)
+    entries = SchurInverse(out.solution, dense_inverse_max=0).entries      # S's own pattern: symmetric, diagonal
+    pattern = scipy.sparse.csc_matrix((np.ones(entries.indices.size), entries.indices, entries.indptr),
+                                      shape=(entries.n, entries.n))
+    assert (pattern != pattern.T).nnz == 0 and np.all(pattern.diagonal() == 1.0)
     np.testing.assert_allclose(ol.redundancy_blocks(out), R_dense, atol=1e-8)
     np.testing.assert_allclose(ol.redundancy_blocks(out, dense_inverse_max=0), R_dense, atol=1e-8)
     for dim in (ol.DENSE_INVERSE_MAX, 0):

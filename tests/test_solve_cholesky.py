@@ -94,6 +94,38 @@ def test_inverse_of_dense_and_sparse_factors():
     assert linear.factorize(np.zeros((0, 0))).inverse().shape == (0, 0)
 
 
+@pytest.mark.parametrize("grid", [True, False])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_selected_inverse_is_the_inverse_on_the_factors_pattern(seed, grid):
+    """Every entry the selected inverse holds (the lower triangles of the diagonal blocks and the rows below)
+    equals numpy's inverse there; read back on S's pattern in S's own order; off the pattern: ValueError."""
+    S = random_block_spd(seed, num_blocks=40, grid=grid)
+    reference = np.linalg.inv(S.toarray())
+    factor = linear.factorize(S).factor
+    sy = factor.symbolic
+    Z = factor.selected_inverse()
+    new_rows, new_cols, positions = [], [], []
+    for s in range(sy.num_supernodes):       # every stored lower entry, in the factor's (new) order
+        c0, w = sy.snode_col[s], sy.snode_col[s + 1] - sy.snode_col[s]
+        local = np.concatenate([np.arange(c0, c0 + w), sy.rows[sy.row_ptr[s]:sy.row_ptr[s + 1]]])
+        m = local.size
+        for j in range(w):
+            new_rows.append(local[j:])
+            new_cols.append(np.full(m - j, c0 + j))
+            positions.append(sy.panel_offset[s] + j * m + np.arange(j, m))
+    a, b, at = (np.concatenate(x) for x in (new_rows, new_cols, positions))
+    assert at.size > 0.3 * sy.factor_entries
+    np.testing.assert_allclose(Z[at], reference[sy.perm[a], sy.perm[b]], rtol=0, atol=1e-10 * np.abs(reference).max())
+    coo = S.tocoo()
+    np.testing.assert_allclose(factor.pattern_entries(Z, coo.row, coo.col), reference[coo.row, coo.col],
+                               rtol=0, atol=1e-10 * np.abs(reference).max())
+    stored = np.zeros((sy.n, sy.n), bool)
+    stored[a, b] = True
+    r, c = np.argwhere(np.tril(~stored, k=-1))[0]         # a lower entry the factor does not hold
+    with pytest.raises(ValueError, match="pattern"):
+        factor.pattern_entries(Z, sy.perm[[r]], sy.perm[[c]])
+
+
 def test_analysis_is_reused_while_the_pattern_stays():
     S = random_block_spd(2)
     analysis = linear.SparseAnalysis()

@@ -270,3 +270,48 @@ class SupernodalFactor:
     def half_solve(self, A: np.ndarray) -> np.ndarray:
         """Z = L⁻¹ P A (n × m) for A (n × m): Aᵀ S⁻¹ A = Zᵀ Z."""
         return self._triangular(A, True, False)
+
+    def selected_inverse(self) -> np.ndarray:
+        """The entries of (P S Pᵀ)⁻¹ on the factor's pattern, laid out as :attr:`L` (read them with
+        :meth:`pattern_entries`): Takahashi's equations by supernodes, from the last, in about the
+        factorisation's flops (against 2n·nnz(L) for solving with the identity)."""
+        sy = self.symbolic
+        Z = np.zeros_like(self.L)
+        if sy.n == 0:
+            return Z
+        widths, heights = np.diff(sy.snode_col), np.diff(sy.row_ptr)
+        snode_of = np.repeat(np.arange(sy.num_supernodes, dtype=np.int64), widths)
+        work = np.empty(sy.n, dtype=np.int64)
+        stamp = np.zeros(sy.n, dtype=np.int64)
+        gathered = np.empty(max(int((heights ** 2).max()), 1))
+        scaled = np.empty(max(int((heights * widths).max()), 1))
+        q = np.int64
+        failed = LIBRARY.supernodal_selected_inverse(
+            sy.num_supernodes, pointer(sy.snode_col, q), pointer(sy.row_ptr, q), pointer(sy.rows, q),
+            pointer(sy.panel_offset, q), pointer(snode_of, q), pointer(self.L), pointer(Z), pointer(work, q),
+            pointer(stamp, q), pointer(gathered), pointer(scaled), ctypes.c_void_p(_BLAS["dtrsm"]),
+            ctypes.c_void_p(_BLAS["dgemm"]), ctypes.c_void_p(_BLAS["dpotri"]))
+        if failed:
+            raise np.linalg.LinAlgError(f"selected inverse failed at supernode {failed - 1}")
+        return Z
+
+    def pattern_entries(self, Z: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """S⁻¹[rows, cols] (S's own column order) from :meth:`selected_inverse`'s ``Z``, for index pairs on
+        the factor's pattern (S's pattern is on it); ValueError for a pair that is not."""
+        sy = self.symbolic
+        new = np.empty(sy.n, dtype=np.int64)
+        new[sy.perm] = np.arange(sy.n)
+        a, b = new[np.asarray(rows, dtype=np.int64)], new[np.asarray(cols, dtype=np.int64)]
+        a, b = np.maximum(a, b), np.minimum(a, b)                 # the lower triangle's entry
+        owner = np.searchsorted(sy.snode_col, b, side="right") - 1
+        c0 = sy.snode_col[owner]
+        width = sy.snode_col[owner + 1] - c0
+        height = width + sy.row_ptr[owner + 1] - sy.row_ptr[owner]
+        below = a >= c0 + width
+        row_key = np.repeat(np.arange(sy.num_supernodes), np.diff(sy.row_ptr)) * sy.n + sy.rows
+        at = np.minimum(np.searchsorted(row_key, owner * sy.n + a), max(row_key.size - 1, 0))
+        found = row_key[at] == owner * sy.n + a if row_key.size else np.zeros(a.shape, bool)
+        if np.any(below & ~found):
+            raise ValueError("an entry off the factor's pattern")
+        local = np.where(below, width + at - sy.row_ptr[owner], a - c0)
+        return Z[sy.panel_offset[owner] + local + (b - c0) * height]

@@ -51,12 +51,13 @@ from colmap_rig.scene.types import Scene
 from colmap_rig.solve.lm import SolveResult
 from colmap_rig.config import Loss
 from colmap_rig.solve.loss import RobustLoss
-from colmap_rig.stats.schur_inverse import CHUNK_FLOATS, DENSE_INVERSE_MAX, InverseEntries, PointCoupling, SchurInverse
+from colmap_rig.stats.schur_inverse import DENSE_INVERSE_MAX, InverseEntries, PointCoupling, SchurInverse
 
 logger = logging.getLogger(__name__)
 
 MIN_REDUNDANCY = 1e-6           # min eigenvalue of R_m below this: the observation is untestable
 _TIED_RTOL = 1e-6               # statistics of one point this close (relative) test the same residual
+_OBSERVATIONS_AT_ONCE = 8192    # observations whose camera-side Jacobians are stacked at once (~4 MB)
 
 
 class Adjusted(Protocol):
@@ -139,25 +140,24 @@ def _observation_blocks(out, rows, point, lin, sw, inverse: SchurInverse, c: Poi
     index ``point`` in it, −1 held; Y ``y`` and Q ``q`` of the range; ``sw`` (M,) the square roots of
     the IRLS weights): the module docstring's I − E V⁻¹ Eᵀ − G S⁻¹ Gᵀ, for a held point I − C S⁻¹ Cᵀ,
     by one compiled loop over a chunk of observations at a time (S⁻¹ on their own columns read in the
-    dense inverse, or gathered on S's pattern first)."""
+    dense inverse, or found on S's pattern)."""
     entries = inverse.entries
-    dense = entries.dense
     v_inv = np.ascontiguousarray(inverse.v_inv[c.points])
     bad = ~inverse.ok[c.points]
     Kc = sum(np.asarray(block.column).shape[1] for block in lin.camera_blocks)
-    step = max(1, CHUNK_FLOATS // (Kc * Kc + 1))                   # S⁻¹ on the own columns per chunk
-    for m0 in range(0, rows.size, step):    # a loop over chunks of observations, not over observations
-        m = rows[m0:m0 + step]
-        pt = np.ascontiguousarray(point[m0:m0 + step], dtype=np.int64)
+    cost = Kc * Kc * (1 if entries.dense is not None else 8) + 20     # S⁻¹ read in place, or found on its pattern
+    for m0 in range(0, rows.size, _OBSERVATIONS_AT_ONCE):    # a loop over chunks of observations
+        m = rows[m0:m0 + _OBSERVATIONS_AT_ONCE]
+        pt = np.ascontiguousarray(point[m0:m0 + _OBSERVATIONS_AT_ONCE], dtype=np.int64)
         cols, C = _camera_stack(lin, sw, m)                                    # (Mc,Kc), (Mc,2,Kc)
         E = sw[m, None, None] * np.asarray(lin.point_jacobian[m], dtype=np.float64)   # (Mc,2,3)
-        smm = None if dense is not None else entries.square(np.where(cols >= 0, cols, inverse.n))  # (Mc,Kc,Kc)
         block = np.empty((m.size, 2, 2))
         LIBRARY.observation_redundancy(
-            pointer(cols, np.int64), pointer(C), None if dense is None else pointer(dense), inverse.n + 1,
-            None if smm is None else pointer(smm), pointer(E), pointer(pt, np.int64), m.size, Kc,
-            pointer(c.start, np.int64), pointer(c.count, np.int64), pointer(c.column, np.int64), pointer(y),
-            pointer(q), pointer(v_inv), pointer(block), threads_for(m.size * (Kc * Kc + 20)))
+            pointer(cols, np.int64), pointer(C), *entries.compiled_arguments(), pointer(E), pointer(pt, np.int64),
+            m.size, Kc, pointer(c.start, np.int64), pointer(c.count, np.int64), pointer(c.column, np.int64),
+            pointer(y), pointer(q), pointer(v_inv), pointer(block), threads_for(m.size * cost))
+        if entries.dense is None and np.isnan(block).any():
+            raise ValueError("S^-1 entry outside S's sparsity pattern")
         if bad.size:
             block[(pt >= 0) & bad[np.maximum(pt, 0)]] = np.nan
         out[m] = block

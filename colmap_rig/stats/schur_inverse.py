@@ -11,9 +11,11 @@ to the K_p free columns its observations touch (the solver's W) and V_p its unda
 
 the point covariance is V_p⁻¹ + V_p⁻¹ Q_p V_p⁻¹, the redundancy of an observation of p takes Q_p
 and the rows of Y_p on the observation's own columns. S⁻¹ is a dense inverse up to
-``dense_inverse_max`` columns (Y and Q by one compiled loop over the points, S⁻¹[K_p, K_p] read in
-place); above, only its entries on S's sparsity pattern (which holds every K_p × K_p) are solved
-for, in batches of columns, with the solver's factorisation, and Y, Q formed in chunks of points.
+``dense_inverse_max`` columns; above, only its entries on S's sparsity pattern (which holds every
+K_p × K_p): the selected inverse of the solver's supernodal factor (Takahashi's equations, about the
+factorisation's cost; a dense factor that large is solved with, in batches of columns). Y and Q come
+from one compiled loop over the points, S⁻¹[K_p, K_p] read in the dense inverse or found on the
+pattern by bisection in its columns.
 
 A :class:`SchurInverse` is made by whoever holds the solution (the pipeline makes one for both
 statistics) and computes each part when first asked for it; Y and W's rows go range of points by
@@ -30,15 +32,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from colmap_rig.compiled import LIBRARY, pointer, threads_for
+from colmap_rig.solve.linear import LinearSolver
 from colmap_rig.solve.lm import SolveResult
 from colmap_rig.solve.schur import symmetric_inverse_3x3
 
 logger = logging.getLogger(__name__)
 
 DENSE_INVERSE_MAX = 4000        # reduced systems up to this many columns: a dense S⁻¹
-CHUNK_FLOATS = 1_000_000       # floats per chunk of gathered S⁻¹ blocks (4M: +65 MB peak)
 CHUNK_ROWS = 50_000             # rows of W per range of points whose Y is formed at once (≈ 8 MB in all)
-_COLUMN_BATCH = 256             # right-hand sides per solve on the selected-inverse path
+_COLUMN_BATCH = 256             # right-hand sides per solve of a dense factor above dense_inverse_max
+_ENTRIES_AT_ONCE = 1 << 20      # entries of S's pattern read from the selected inverse at once
 
 
 class InverseEntries:
@@ -56,34 +59,56 @@ class InverseEntries:
         import scipy.sparse as sp
 
         self.dense = None
-        pattern = sp.csc_matrix(reduced.matrix, copy=True)
-        pattern.data[:] = 1.0
-        pattern = (pattern + pattern.T + sp.identity(n, format="csc")).tocsc()
-        pattern.sort_indices()
-        values = np.empty(pattern.nnz)
-        for c0 in range(0, n, _COLUMN_BATCH):        # a loop over column batches, not observations
-            c1 = min(n, c0 + _COLUMN_BATCH)
-            unit = np.zeros((n, c1 - c0))
-            unit[np.arange(c0, c1), np.arange(c1 - c0)] = 1.0
-            X = np.asarray(factorization.solve(unit))
-            lo, hi = pattern.indptr[c0], pattern.indptr[c1]
-            col_of = np.repeat(np.arange(c0, c1), np.diff(pattern.indptr[c0:c1 + 1]))
-            values[lo:hi] = X[pattern.indices[lo:hi], col_of - c0]
-        col_of = np.repeat(np.arange(n), np.diff(pattern.indptr))
-        self.keys = col_of * n + pattern.indices     # sorted (column-major, sorted indices)
-        self.values = values
-        logger.debug("S^-1 solved on S's pattern: %d entries of %d columns", values.size, n)
+        S = reduced.matrix           # symmetric, both triangles and the diagonal stored: its CSR is its CSC
+        pattern = S if sp.issparse(S) else sp.csr_matrix(S)
+        if not pattern.has_sorted_indices:
+            pattern = pattern.sorted_indices()
+        self.indptr = pattern.indptr.astype(np.int64)
+        self.indices = pattern.indices.astype(np.int64)
+        self.values = np.empty(self.indices.size)
+        if factorization.kind is LinearSolver.SPARSE:      # the selected inverse of the supernodal factor
+            factor = factorization.factor
+            Z = factor.selected_inverse()
+            cuts = np.unique(np.concatenate([np.searchsorted(self.indptr, np.arange(0, self.indices.size,
+                                                                                     _ENTRIES_AT_ONCE)), [n]]))
+            for c0, c1 in zip(cuts[:-1], cuts[1:]):      # a loop over ranges of columns, not over entries
+                lo, hi = self.indptr[c0], self.indptr[c1]
+                self.values[lo:hi] = factor.pattern_entries(
+                    Z, self.indices[lo:hi], np.repeat(np.arange(c0, c1), np.diff(self.indptr[c0:c1 + 1])))
+        else:                     # a dense factor above dense_inverse_max: solved for, a batch of columns at a time
+            for c0 in range(0, n, _COLUMN_BATCH):        # a loop over column batches, not observations
+                c1 = min(n, c0 + _COLUMN_BATCH)
+                unit = np.zeros((n, c1 - c0))
+                unit[np.arange(c0, c1), np.arange(c1 - c0)] = 1.0
+                X = np.asarray(factorization.solve(unit))
+                lo, hi = self.indptr[c0], self.indptr[c1]
+                self.values[lo:hi] = X[self.indices[lo:hi], np.repeat(np.arange(c0, c1) - c0,
+                                                                      np.diff(self.indptr[c0:c1 + 1]))]
+        logger.debug("S^-1 on S's pattern: %d entries of %d columns", self.values.size, n)
+
+    @functools.cached_property
+    def keys(self) -> np.ndarray:
+        """(nnz,) column · n + row of the pattern's entries, ascending (for :meth:`gather`)."""
+        return np.repeat(np.arange(self.n), np.diff(self.indptr)) * self.n + self.indices
+
+    def compiled_arguments(self) -> tuple:
+        """S⁻¹ as the compiled loops read it (``inverse_entry`` in _kernels.c): the dense inverse with its
+        padding row, or the pattern's columns (CSC) and values."""
+        if self.dense is not None:
+            return pointer(self.dense), self.n + 1, None, None, None
+        return None, self.n + 1, pointer(self.indptr, np.int64), pointer(self.indices, np.int64), pointer(self.values)
 
     def square(self, cols: np.ndarray) -> np.ndarray:
-        """S⁻¹[cols[i], cols[i]] (N,K,K) for index rows cols (N,K); index n (padding) gives 0."""
+        """S⁻¹[cols[i], cols[i]] (N,K,K) for index rows cols (N,K); index n (padding) gives 0; ValueError
+        for an entry off S's pattern."""
         cols = np.ascontiguousarray(cols, dtype=np.int64)
-        if self.dense is None:
-            return self.gather(cols[:, :, None], cols[:, None, :])
         N, K = cols.shape
         out = np.empty((N, K, K))
         if out.size:
-            LIBRARY.gather_square(pointer(self.dense), self.n + 1, pointer(cols, np.int64), N, K, pointer(out),
-                                  threads_for(out.size))
+            LIBRARY.gather_square(*self.compiled_arguments(), pointer(cols, np.int64), N, K, pointer(out),
+                                  threads_for(out.size * (1 if self.dense is not None else 8)))
+            if self.dense is None and np.isnan(out).any():
+                raise ValueError("S^-1 entry outside S's sparsity pattern")
         return out
 
     def gather(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -187,7 +212,7 @@ class SchurInverse:
         q = np.empty((Pe, 3, 3)) if self._q is None else None
         for p0, p1 in zip(cuts[:-1], cuts[1:]):    # a loop over ranges of points, not over points
             c = PointCoupling.of(system, slice(int(p0), int(p1)))
-            y, qc = self._dense_products(c) if self.entries.dense is not None else self._chunked_products(c)
+            y, qc = self._products(c)
             qc = 0.5 * (qc + np.swapaxes(qc, 1, 2))
             if q is not None:
                 q[p0:p1] = qc
@@ -195,32 +220,14 @@ class SchurInverse:
         if q is not None and self._q is None:
             self._q = q
 
-    def _dense_products(self, c: PointCoupling) -> tuple[np.ndarray, np.ndarray]:
-        """Y and Q by the compiled loop over the points, S⁻¹[K_p, K_p] read in the dense inverse."""
+    def _products(self, c: PointCoupling) -> tuple[np.ndarray, np.ndarray]:
+        """Y and Q of the range of points ``c`` by the compiled loop over its points (S⁻¹[K_p, K_p] read in
+        the dense inverse, or found on S's pattern)."""
         Pc = c.count.size
         y, q = np.empty_like(c.w), np.empty((Pc, 3, 3))
-        LIBRARY.coupling_inverse(pointer(self.entries.dense), self.n + 1, pointer(c.start, np.int64),
+        LIBRARY.coupling_inverse(*self.entries.compiled_arguments(), pointer(c.start, np.int64),
                                  pointer(c.count, np.int64), Pc, pointer(c.column, np.int64), pointer(c.w),
                                  pointer(y), pointer(q), threads_for(int(np.sum(c.count ** 2))))
-        return y, q
-
-    def _chunked_products(self, c: PointCoupling) -> tuple[np.ndarray, np.ndarray]:
-        """Y and Q from S⁻¹[K_p, K_p] gathered on S's pattern, points in chunks padded to the chunk's largest K_p."""
-        y, q = np.empty_like(c.w), np.empty((c.count.size, 3, 3))
-        order = np.argsort(c.count, kind="stable")
-        at = 0
-        while at < order.size:                 # a loop over chunks of points, not over points
-            window = order[at:at + CHUNK_FLOATS]
-            K = c.count[window]
-            cost = np.arange(1, window.size + 1) * (np.maximum(K, 1) ** 2 + 6 * K + 9)
-            size = max(1, int(np.searchsorted(cost, CHUNK_FLOATS, side="right")))
-            pts = window[:size]
-            slot = np.arange(int(c.count[pts].max(initial=0)))
-            valid = slot[None, :] < c.count[pts][:, None]                             # (Pc,kmax)
-            e = np.where(valid, c.start[pts][:, None] + slot[None, :], 0)
-            W = np.where(valid[:, :, None], c.w[e], 0.0)                               # (Pc,kmax,3)
-            Y = self.entries.square(np.where(valid, c.column[e], self.n)) @ W          # (Pc,kmax,3)
-            y[e[valid]] = Y[valid]
-            q[pts] = np.swapaxes(W, 1, 2) @ Y
-            at += size
+        if self.entries.dense is None and np.isnan(q).any():
+            raise ValueError("S^-1 entry outside S's sparsity pattern")
         return y, q
