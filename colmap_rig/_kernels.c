@@ -624,13 +624,13 @@ i64 supernodal_selected_inverse(i64 num_snodes, const i64 *snode_col, const i64 
 
 /* ---- S⁻¹ blocks of the statistics (stats/schur_inverse.py) ------------------------------------- */
 
-/* S⁻¹[r, c]: from the dense inverse (n1 × n1 row-major) or, when it is NULL, from S⁻¹ on S's symmetric
+/* S⁻¹[r, c] (n × n): from the dense inverse (row-major) or, when it is NULL, from S⁻¹ on S's symmetric
  * pattern (CSC: indptr, ascending row indices, values) by bisection in column c; NAN off the pattern. */
-static inline double inverse_entry(const double *dense, i64 n1, const i64 *indptr, const i64 *indices,
+static inline double inverse_entry(const double *dense, i64 n, const i64 *indptr, const i64 *indices,
                                    const double *values, i64 r, i64 c)
 {
     if (dense)
-        return dense[r * n1 + c];
+        return dense[r * n + c];
     i64 a = indptr[c], b = indptr[c + 1];
     while (a < b) {
         const i64 mid = a + (b - a) / 2;
@@ -642,9 +642,9 @@ static inline double inverse_entry(const double *dense, i64 n1, const i64 *indpt
     return a < indptr[c + 1] && indices[a] == r ? values[a] : NAN;
 }
 
-/* out[p] = S⁻¹[cols[p], cols[p]] (k×k) for each of num index rows cols[p] (k,) (inverse_entry); index
- * n1 − 1 (padding) gives 0 */
-void gather_square(const double *inverse, i64 n1, const i64 *indptr, const i64 *indices, const double *values,
+/* out[p] = S⁻¹[cols[p], cols[p]] (k×k) for each of num index rows cols[p] (k,) (inverse_entry); an index
+ * ≥ n (padding) gives 0 */
+void gather_square(const double *inverse, i64 n, const i64 *indptr, const i64 *indices, const double *values,
                    const i64 *cols, i64 num, i64 k, double *out, int threads)
 {
     #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
@@ -653,15 +653,15 @@ void gather_square(const double *inverse, i64 n1, const i64 *indptr, const i64 *
         double *o = out + p * k * k;
         for (i64 i = 0; i < k; ++i)
             for (i64 j = 0; j < k; ++j)
-                o[i * k + j] = c[i] == n1 - 1 || c[j] == n1 - 1 ? 0.0 :
-                    inverse_entry(inverse, n1, indptr, indices, values, c[i], c[j]);
+                o[i * k + j] = c[i] >= n || c[j] >= n ? 0.0 :
+                    inverse_entry(inverse, n, indptr, indices, values, c[i], c[j]);
     }
 }
 
 /* Per point p (entries start[p] .. start[p] + count[p]: columns column[e], W rows w[e] (3,)):
    y[e] = Σ_f S⁻¹[column[e], column[f]] w[f] (the rows of S⁻¹[K_p, K_p] W_p, K_p × 3) and
    q[p] = Σ_e w[e]ᵀ y[e] (W_pᵀ S⁻¹ W_p, 3×3 row-major); S⁻¹ as inverse_entry reads it (stats/schur_inverse.py) */
-void coupling_inverse(const double *inverse, i64 n1, const i64 *indptr, const i64 *indices, const double *values,
+void coupling_inverse(const double *inverse, i64 n, const i64 *indptr, const i64 *indices, const double *values,
                       const i64 *start, const i64 *count, i64 num_points, const i64 *column, const double *w,
                       double *y, double *q, int threads)
 {
@@ -673,10 +673,10 @@ void coupling_inverse(const double *inverse, i64 n1, const i64 *indptr, const i6
         for (i64 e = s; e < s + k; ++e) {        /* S⁻¹ is symmetric: each entry read once, for y[e] and y[f] */
             const i64 ce = column[e];
             const double we0 = w[3 * e], we1 = w[3 * e + 1], we2 = w[3 * e + 2],
-                         v = inverse_entry(inverse, n1, indptr, indices, values, ce, ce);
+                         v = inverse_entry(inverse, n, indptr, indices, values, ce, ce);
             double y0 = v * we0, y1 = v * we1, y2 = v * we2;
             for (i64 f = e + 1; f < s + k; ++f) {
-                const double u = inverse_entry(inverse, n1, indptr, indices, values, ce, column[f]);
+                const double u = inverse_entry(inverse, n, indptr, indices, values, ce, column[f]);
                 y0 += u * w[3 * f];
                 y1 += u * w[3 * f + 1];
                 y2 += u * w[3 * f + 2];
@@ -716,7 +716,7 @@ static inline i64 find_column(const i64 *columns, i64 lo, i64 hi, i64 c)
    point columns):
    H = C S⁻¹ Cᵀ + [p ≥ 0] (F Q_p Fᵀ − F Bᵀ − B Fᵀ + F Eᵀ), F = E V_p⁻¹, B = Σ_k C[:, k] y[e(p, cols[m][k])],
    e(p, c) the entry of column c among point p's count[p] entries from start[p] (columns ascending). */
-void observation_redundancy(const i64 *cols, const double *C, const double *inverse, i64 n1, const i64 *indptr,
+void observation_redundancy(const i64 *cols, const double *C, const double *inverse, i64 n, const i64 *indptr,
                             const i64 *indices, const double *values, const double *E, const i64 *point, i64 num,
                             i64 kc, const i64 *start, const i64 *count, const i64 *column, const double *y,
                             const double *q, const double *v_inv, double *out, int threads)
@@ -732,7 +732,7 @@ void observation_redundancy(const i64 *cols, const double *C, const double *inve
             double t0 = 0.0, t1 = 0.0;
             for (i64 l = 0; l < kc; ++l)
                 if (cm[l] >= 0) {
-                    const double u = inverse_entry(inverse, n1, indptr, indices, values, cm[k], cm[l]);
+                    const double u = inverse_entry(inverse, n, indptr, indices, values, cm[k], cm[l]);
                     t0 += u * c0[l];
                     t1 += u * c1[l];
                 }

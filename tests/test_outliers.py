@@ -254,7 +254,8 @@ def test_square_blocks_of_s_inverse_equal_numpy_indexing(outcome):
     cols = np.random.default_rng(3).integers(0, n + 1, (40, 9))
     cols[:, -1] = n
     blocks = dense.square(cols)
-    np.testing.assert_array_equal(blocks, dense.dense[cols[:, :, None], cols[:, None, :]])
+    padded = np.pad(dense.dense, ((0, 1), (0, 1)))                        # row and column n: 0
+    np.testing.assert_array_equal(blocks, padded[cols[:, :, None], cols[:, None, :]])
     assert np.all(blocks[:, -1, :] == 0.0) and np.all(blocks[:, :, -1] == 0.0)
     assert dense.square(np.zeros((0, 4), dtype=np.int64)).shape == (0, 4, 4)
 

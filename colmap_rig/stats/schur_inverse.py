@@ -53,8 +53,8 @@ class InverseEntries:
     def __init__(self, reduced, factorization, dense_inverse_max: int):
         n = self.n = factorization.size
         if n <= dense_inverse_max:
-            self.dense = np.zeros((n + 1, n + 1))    # row/column n: the padding slot (0)
-            self.dense[:n, :n] = factorization.inverse()
+            inverse = factorization.inverse()            # exactly symmetric: its transpose is itself
+            self.dense = np.ascontiguousarray(inverse.T if inverse.flags.f_contiguous else inverse)   # (n, n)
             return
         import scipy.sparse as sp
 
@@ -92,11 +92,11 @@ class InverseEntries:
         return np.repeat(np.arange(self.n), np.diff(self.indptr)) * self.n + self.indices
 
     def compiled_arguments(self) -> tuple:
-        """S⁻¹ as the compiled loops read it (``inverse_entry`` in _kernels.c): the dense inverse with its
-        padding row, or the pattern's columns (CSC) and values."""
+        """S⁻¹ as the compiled loops read it (``inverse_entry`` in _kernels.c): the dense inverse, or the
+        pattern's columns (CSC) and values."""
         if self.dense is not None:
-            return pointer(self.dense), self.n + 1, None, None, None
-        return None, self.n + 1, pointer(self.indptr, np.int64), pointer(self.indices, np.int64), pointer(self.values)
+            return pointer(self.dense), self.n, None, None, None
+        return None, self.n, pointer(self.indptr, np.int64), pointer(self.indices, np.int64), pointer(self.values)
 
     def square(self, cols: np.ndarray) -> np.ndarray:
         """S⁻¹[cols[i], cols[i]] (N,K,K) for index rows cols (N,K); index n (padding) gives 0; ValueError
@@ -113,11 +113,11 @@ class InverseEntries:
 
     def gather(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """S⁻¹[rows, cols] for broadcastable index arrays; index n (padding) gives 0."""
-        if self.dense is not None:
-            return self.dense[rows, cols]
         rows, cols = np.broadcast_arrays(rows, cols)
         pad = (rows >= self.n) | (cols >= self.n)
         a, b = np.minimum(rows, self.n - 1), np.minimum(cols, self.n - 1)
+        if self.dense is not None:
+            return np.where(pad, 0.0, self.dense[a, b])
         key = np.minimum(a, b) * self.n + np.maximum(a, b)       # symmetric: the lower triangle's entry
         pos = np.minimum(np.searchsorted(self.keys, key), self.keys.size - 1)
         found = self.keys[pos] == key
