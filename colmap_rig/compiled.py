@@ -55,7 +55,6 @@ _SIGNATURES = {
     "place_blocks": "ppppppqppipqpppi",
     "gram_blocks": "pqpqppqppi",
     "min_cosine": "pppqpi",
-    "gather_square": "pqppppqqpi",
     "coupling_inverse": "pqpppppqppppi",
     "observation_redundancy": "pppq" + "ppppp" + "qq" + "ppppppp" + "i",
     "trace_scene": "pppqqpqqpippppqppppi",

@@ -247,19 +247,6 @@ def test_ranges_of_points_give_what_one_range_gives(outcome, monkeypatch):
     np.testing.assert_array_equal(pieces.q, whole.q)
 
 
-def test_square_blocks_of_s_inverse_equal_numpy_indexing(outcome):
-    """The compiled gather of S⁻¹[K, K] blocks (dense inverse) equals numpy's indexing, padding index n → 0."""
-    dense = SchurInverse(outcome.solution).entries
-    n = dense.n
-    cols = np.random.default_rng(3).integers(0, n + 1, (40, 9))
-    cols[:, -1] = n
-    blocks = dense.square(cols)
-    padded = np.pad(dense.dense, ((0, 1), (0, 1)))                        # row and column n: 0
-    np.testing.assert_array_equal(blocks, padded[cols[:, :, None], cols[:, None, :]])
-    assert np.all(blocks[:, -1, :] == 0.0) and np.all(blocks[:, :, -1] == 0.0)
-    assert dense.square(np.zeros((0, 4), dtype=np.int64)).shape == (0, 4, 4)
-
-
 def test_coupling_rows_sorted_by_column_within_each_point(outcome):
     """W's rows come point-major; where a point's columns are not ascending they are sorted (the compiled
     loops look them up by bisection), with the same products."""

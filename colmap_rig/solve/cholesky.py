@@ -14,6 +14,7 @@ syrk from scipy's own BLAS), passing each update matrix to its parent on a stack
 from __future__ import annotations
 
 import ctypes
+import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -281,26 +282,34 @@ class SupernodalFactor:
             return Z
         widths, heights = np.diff(sy.snode_col), np.diff(sy.row_ptr)
         snode_of = np.repeat(np.arange(sy.num_supernodes, dtype=np.int64), widths)
-        work = np.empty(sy.n, dtype=np.int64)
+        position = np.empty(sy.n, dtype=np.int64)            # of a column's rows in its owner's panel
         stamp = np.zeros(sy.n, dtype=np.int64)
         gathered = np.empty(max(int((heights ** 2).max()), 1))
         scaled = np.empty(max(int((heights * widths).max()), 1))
         q = np.int64
         failed = LIBRARY.supernodal_selected_inverse(
             sy.num_supernodes, pointer(sy.snode_col, q), pointer(sy.row_ptr, q), pointer(sy.rows, q),
-            pointer(sy.panel_offset, q), pointer(snode_of, q), pointer(self.L), pointer(Z), pointer(work, q),
+            pointer(sy.panel_offset, q), pointer(snode_of, q), pointer(self.L), pointer(Z), pointer(position, q),
             pointer(stamp, q), pointer(gathered), pointer(scaled), ctypes.c_void_p(_BLAS["dtrsm"]),
             ctypes.c_void_p(_BLAS["dgemm"]), ctypes.c_void_p(_BLAS["dpotri"]))
         if failed:
             raise np.linalg.LinAlgError(f"selected inverse failed at supernode {failed - 1}")
         return Z
 
+    @functools.cached_property
+    def _entry_index(self) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) the factor's column of each of S's, and (Σr,) supernode · n + row of the rows below the
+        supernodes, ascending: what :meth:`pattern_entries` looks entries up by."""
+        sy = self.symbolic
+        new = np.empty(sy.n, dtype=np.int64)
+        new[sy.perm] = np.arange(sy.n)
+        return new, np.repeat(np.arange(sy.num_supernodes), np.diff(sy.row_ptr)) * sy.n + sy.rows
+
     def pattern_entries(self, Z: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """S⁻¹[rows, cols] (S's own column order) from :meth:`selected_inverse`'s ``Z``, for index pairs on
         the factor's pattern (S's pattern is on it); ValueError for a pair that is not."""
         sy = self.symbolic
-        new = np.empty(sy.n, dtype=np.int64)
-        new[sy.perm] = np.arange(sy.n)
+        new, row_key = self._entry_index
         a, b = new[np.asarray(rows, dtype=np.int64)], new[np.asarray(cols, dtype=np.int64)]
         a, b = np.maximum(a, b), np.minimum(a, b)                 # the lower triangle's entry
         owner = np.searchsorted(sy.snode_col, b, side="right") - 1
@@ -308,7 +317,6 @@ class SupernodalFactor:
         width = sy.snode_col[owner + 1] - c0
         height = width + sy.row_ptr[owner + 1] - sy.row_ptr[owner]
         below = a >= c0 + width
-        row_key = np.repeat(np.arange(sy.num_supernodes), np.diff(sy.row_ptr)) * sy.n + sy.rows
         at = np.minimum(np.searchsorted(row_key, owner * sy.n + a), max(row_key.size - 1, 0))
         found = row_key[at] == owner * sy.n + a if row_key.size else np.zeros(a.shape, bool)
         if np.any(below & ~found):

@@ -156,8 +156,7 @@ def _observation_blocks(out, rows, point, lin, sw, inverse: SchurInverse, c: Poi
             pointer(cols, np.int64), pointer(C), *entries.compiled_arguments(), pointer(E), pointer(pt, np.int64),
             m.size, Kc, pointer(c.start, np.int64), pointer(c.count, np.int64), pointer(c.column, np.int64),
             pointer(y), pointer(q), pointer(v_inv), pointer(block), threads_for(m.size * cost))
-        if entries.dense is None and np.isnan(block).any():
-            raise ValueError("S^-1 entry outside S's sparsity pattern")
+        entries.check_found(block)
         if bad.size:
             block[(pt >= 0) & bad[np.maximum(pt, 0)]] = np.nan
         out[m] = block

@@ -98,18 +98,10 @@ class InverseEntries:
             return pointer(self.dense), self.n, None, None, None
         return None, self.n, pointer(self.indptr, np.int64), pointer(self.indices, np.int64), pointer(self.values)
 
-    def square(self, cols: np.ndarray) -> np.ndarray:
-        """S⁻¹[cols[i], cols[i]] (N,K,K) for index rows cols (N,K); index n (padding) gives 0; ValueError
-        for an entry off S's pattern."""
-        cols = np.ascontiguousarray(cols, dtype=np.int64)
-        N, K = cols.shape
-        out = np.empty((N, K, K))
-        if out.size:
-            LIBRARY.gather_square(*self.compiled_arguments(), pointer(cols, np.int64), N, K, pointer(out),
-                                  threads_for(out.size * (1 if self.dense is not None else 8)))
-            if self.dense is None and np.isnan(out).any():
-                raise ValueError("S^-1 entry outside S's sparsity pattern")
-        return out
+    def check_found(self, values: np.ndarray) -> None:
+        """ValueError when a compiled loop met an entry off S's pattern (``inverse_entry`` gave NaN)."""
+        if self.dense is None and np.isnan(values).any():
+            raise ValueError("S^-1 entry outside S's sparsity pattern")
 
     def gather(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """S⁻¹[rows, cols] for broadcastable index arrays; index n (padding) gives 0."""
@@ -228,6 +220,5 @@ class SchurInverse:
         LIBRARY.coupling_inverse(*self.entries.compiled_arguments(), pointer(c.start, np.int64),
                                  pointer(c.count, np.int64), Pc, pointer(c.column, np.int64), pointer(c.w),
                                  pointer(y), pointer(q), threads_for(int(np.sum(c.count ** 2))))
-        if self.entries.dense is None and np.isnan(q).any():
-            raise ValueError("S^-1 entry outside S's sparsity pattern")
+        self.entries.check_found(q)
         return y, q
