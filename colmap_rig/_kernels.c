@@ -624,14 +624,15 @@ i64 supernodal_selected_inverse(i64 num_snodes, const i64 *snode_col, const i64 
 
 /* ---- S⁻¹ blocks of the statistics (stats/schur_inverse.py) ------------------------------------- */
 
-/* S⁻¹[r, c] (n × n): from the dense inverse (row-major) or, when it is NULL, from S⁻¹ on S's symmetric
- * pattern (CSC: indptr, ascending row indices, values) by bisection in column c; NAN off the pattern.
+/* S⁻¹[r, c] (n × n): from the dense inverse (its strict upper triangle, row-major, and its diagonal
+ * apart: Factorization.invert_in_place) or, when it is NULL, from S⁻¹ on S's symmetric pattern (CSC:
+ * indptr, ascending row indices, values) by bisection in column c; NAN off the pattern.
  * (A lower bound, not find_column's: this form ran the outlier tests of a sparse block 1.6× as fast.) */
-static inline double inverse_entry(const double *dense, i64 n, const i64 *indptr, const i64 *indices,
-                                   const double *values, i64 r, i64 c)
+static inline double inverse_entry(const double *dense, const double *diagonal, i64 n, const i64 *indptr,
+                                   const i64 *indices, const double *values, i64 r, i64 c)
 {
     if (dense)
-        return dense[r * n + c];
+        return r == c ? diagonal[r] : r < c ? dense[r * n + c] : dense[c * n + r];
     i64 a = indptr[c], b = indptr[c + 1];
     while (a < b) {
         const i64 mid = a + (b - a) / 2;
@@ -646,9 +647,9 @@ static inline double inverse_entry(const double *dense, i64 n, const i64 *indptr
 /* Per point p (entries start[p] .. start[p] + count[p]: columns column[e], W rows w[e] (3,)):
    y[e] = Σ_f S⁻¹[column[e], column[f]] w[f] (the rows of S⁻¹[K_p, K_p] W_p, K_p × 3) and
    q[p] = Σ_e w[e]ᵀ y[e] (W_pᵀ S⁻¹ W_p, 3×3 row-major); S⁻¹ as inverse_entry reads it (stats/schur_inverse.py) */
-void coupling_inverse(const double *inverse, i64 n, const i64 *indptr, const i64 *indices, const double *values,
-                      const i64 *start, const i64 *count, i64 num_points, const i64 *column, const double *w,
-                      double *y, double *q, int threads)
+void coupling_inverse(const double *inverse, const double *diagonal, i64 n, const i64 *indptr, const i64 *indices,
+                      const double *values, const i64 *start, const i64 *count, i64 num_points, const i64 *column,
+                      const double *w, double *y, double *q, int threads)
 {
     #pragma omp parallel for schedule(dynamic, 16) num_threads(threads) if (threads > 1)
     for (i64 p = 0; p < num_points; ++p) {
@@ -658,10 +659,10 @@ void coupling_inverse(const double *inverse, i64 n, const i64 *indptr, const i64
         for (i64 e = s; e < s + k; ++e) {        /* S⁻¹ is symmetric: each entry read once, for y[e] and y[f] */
             const i64 ce = column[e];
             const double we0 = w[3 * e], we1 = w[3 * e + 1], we2 = w[3 * e + 2],
-                         v = inverse_entry(inverse, n, indptr, indices, values, ce, ce);
+                         v = inverse_entry(inverse, diagonal, n, indptr, indices, values, ce, ce);
             double y0 = v * we0, y1 = v * we1, y2 = v * we2;
             for (i64 f = e + 1; f < s + k; ++f) {
-                const double u = inverse_entry(inverse, n, indptr, indices, values, ce, column[f]);
+                const double u = inverse_entry(inverse, diagonal, n, indptr, indices, values, ce, column[f]);
                 y0 += u * w[3 * f];
                 y1 += u * w[3 * f + 1];
                 y2 += u * w[3 * f + 2];
@@ -701,8 +702,8 @@ static inline i64 find_column(const i64 *columns, i64 lo, i64 hi, i64 c)
    point columns):
    H = C S⁻¹ Cᵀ + [p ≥ 0] (F Q_p Fᵀ − F Bᵀ − B Fᵀ + F Eᵀ), F = E V_p⁻¹, B = Σ_k C[:, k] y[e(p, cols[m][k])],
    e(p, c) the entry of column c among point p's count[p] entries from start[p] (columns ascending). */
-void observation_redundancy(const i64 *cols, const double *C, const double *inverse, i64 n, const i64 *indptr,
-                            const i64 *indices, const double *values, const double *E, const i64 *point, i64 num,
+void observation_redundancy(const i64 *cols, const double *C, const double *inverse, const double *diagonal,
+                            i64 n, const i64 *indptr, const i64 *indices, const double *values, const double *E, const i64 *point, i64 num,
                             i64 kc, const i64 *start, const i64 *count, const i64 *column, const double *y,
                             const double *q, const double *v_inv, double *out, int threads)
 {
@@ -717,7 +718,7 @@ void observation_redundancy(const i64 *cols, const double *C, const double *inve
             double t0 = 0.0, t1 = 0.0;
             for (i64 l = 0; l < kc; ++l)
                 if (cm[l] >= 0) {
-                    const double u = inverse_entry(inverse, n, indptr, indices, values, cm[k], cm[l]);
+                    const double u = inverse_entry(inverse, diagonal, n, indptr, indices, values, cm[k], cm[l]);
                     t0 += u * c0[l];
                     t1 += u * c1[l];
                 }

@@ -81,17 +81,29 @@ def test_factor_equals_dense_cholesky_and_solves(seed, grid):
     np.testing.assert_allclose(f.inverse_form(B), B.T @ lu.solve(B), rtol=1e-10, atol=1e-12)
 
 
-def test_inverse_of_dense_and_sparse_factors():
-    """Factorization.inverse: potri on a dense factor (also one sharing S's memory), a solve on a sparse one;
-    each exactly symmetric and equal to numpy's inverse."""
-    S = random_block_spd(3, num_blocks=12)
-    reference = np.linalg.inv(S.toarray())
-    shared = np.ascontiguousarray(S.toarray())
-    for f in (linear.factorize(S.toarray()), linear.factorize(shared, share=True), linear.factorize(S)):
-        inverse = f.inverse()
-        np.testing.assert_array_equal(inverse, inverse.T)
+def test_dense_factor_inverted_in_place():
+    """Factorization.invert_in_place, on a dense factor and on one sharing S's memory: S⁻¹ in the factor's
+    strict lower triangle (the view's upper) and a diagonal apart, equal to numpy's inverse; the factor
+    still solves exactly as before, S is rebuilt as UᵀU, and a second call gives the same arrays."""
+    S = random_block_spd(3, num_blocks=12).toarray()
+    reference = np.linalg.inv(S)
+    b = np.arange(S.shape[0], dtype=np.float64)
+    for f in (linear.factorize(S), linear.factorize(S.copy(), share=True)):
+        before, U = f.solve(b), np.triu(f.factor)
+        A, d = f.invert_in_place()
+        upper = np.triu(np.ones_like(S, dtype=bool), k=1)
+        inverse = np.where(upper, A, A.T)
+        np.fill_diagonal(inverse, d)
         np.testing.assert_allclose(inverse, reference, rtol=0, atol=1e-10 * np.abs(reference).max())
-    assert linear.factorize(np.zeros((0, 0))).inverse().shape == (0, 0)
+        np.testing.assert_array_equal(np.triu(f.factor), U)
+        np.testing.assert_array_equal(f.solve(b), before)
+        assert f.diagonal is None
+        np.testing.assert_allclose(f.matrix(), S, rtol=0, atol=1e-12 * np.abs(S).max())
+        again = f.invert_in_place()
+        assert np.shares_memory(again[0], A) and again[1] is d
+    assert linear.factorize(np.zeros((0, 0))).invert_in_place()[1].shape == (0,)
+    with pytest.raises(ValueError, match="dense"):
+        linear.factorize(sp.csr_matrix(random_block_spd(3, num_blocks=12))).invert_in_place()
 
 
 @pytest.mark.parametrize("grid", [True, False])

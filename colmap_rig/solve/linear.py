@@ -31,22 +31,30 @@ class LinearSolver(enum.StrEnum):
     SPARSE = "sparse"
 
 
-@dataclass(frozen=True)
+@dataclass(eq=False)
 class Factorization:
     """A positive-definite reduced system S (n × n) factorised; ``solve(b (n,)) -> (n,)``.
 
     ``factor``: dense, the Fortran-ordered n × n U of S = UᵀU (LAPACK's potrf; its strict lower
-    triangle holds what was there before); sparse, a :class:`colmap_rig.solve.cholesky.SupernodalFactor`."""
+    triangle holds what was there before, or S⁻¹'s after :meth:`invert_in_place`); sparse, a
+    :class:`colmap_rig.solve.cholesky.SupernodalFactor`."""
 
     kind: LinearSolver
     size: int
     factor: object
     diagonal: np.ndarray | None = None    # S's diagonal when the factor shares S's memory (factorize(share=True))
+    inverse_diagonal: np.ndarray | None = None   # S⁻¹'s diagonal once the strict lower triangle holds S⁻¹
 
     def matrix(self) -> np.ndarray:
         """S rebuilt from a factorisation that shares its memory (``factorize(S, share=True)``): S's strict
         upper triangle is where LAPACK left it (the Fortran-ordered factor's strict lower), its diagonal
-        apart; S as it was when its triangles were equal (as :meth:`ReducedSystem.reduce` makes them)."""
+        apart; S as it was when its triangles were equal (as :meth:`ReducedSystem.reduce` makes them).
+        Once that triangle holds S⁻¹ (:meth:`invert_in_place`), S is UᵀU (equal to rounding)."""
+        if self.inverse_diagonal is not None:
+            U = np.triu(self.factor)
+            S = U.T @ U
+            mirror_upper(S)
+            return S
         if self.diagonal is None:
             raise ValueError("the factorisation does not hold S")
         S = np.array(self.factor.T)
@@ -98,18 +106,26 @@ class Factorization:
         Z = self.half_solve(A)
         return Z.T @ Z
 
-    def inverse(self) -> np.ndarray:
-        """S⁻¹ (n × n), exactly symmetric: from a dense factor by LAPACK's potri (⅔n³ flops against 2n³
-        for a solve with the identity; 8 against 16 ms at n = 497), else solved for with the identity."""
-        if self.kind is LinearSolver.DENSE and self.size:
-            X = np.array(self.factor, order="F")
-            info = lapack.potri(X)
+    def invert_in_place(self) -> tuple[np.ndarray, np.ndarray]:
+        """S⁻¹ in a dense factorisation's own n × n array, without a second one: U's strict upper triangle
+        is copied onto the strict lower one (where S's was) and LAPACK's potri turns that triangle, Uᵀ,
+        into S⁻¹'s (⅔n³ flops), U's diagonal kept aside and put back. (A, d): A the C-ordered (n, n) view
+        whose strict upper triangle is S⁻¹'s (its strict lower is U's), d (n,) S⁻¹'s diagonal. The factor
+        still solves; S is no longer held (:meth:`matrix` rebuilds it). A second call returns the same."""
+        if self.kind is not LinearSolver.DENSE:
+            raise ValueError("only a dense factorisation is inverted in place")
+        U = self.factor
+        if self.inverse_diagonal is None:
+            u_diagonal = np.diagonal(U).copy()
+            mirror_upper(U)
+            self.diagonal = None
+            info = lapack.potri(U, uplo="L") if self.size else 0
+            inverse_diagonal = np.diagonal(U).copy()
+            np.fill_diagonal(U, u_diagonal)
             if info != 0:
                 raise np.linalg.LinAlgError(f"potri failed ({info=})")
-            mirror_upper(X)            # potri fills the upper triangle; the lower holds what S had
-            return X
-        X = self.solve(np.eye(self.size))
-        return 0.5 * (X + X.T)
+            self.inverse_diagonal = inverse_diagonal
+        return U.T, self.inverse_diagonal
 
 
 def choose_solver(num_columns: int, dense_max_unknowns: int) -> LinearSolver:

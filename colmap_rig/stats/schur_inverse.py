@@ -10,10 +10,11 @@ to the K_p free columns its observations touch (the solver's W) and V_p its unda
     Y_p = S⁻¹[K_p, K_p] W_p  (K_p × 3),    Q_p = W_pᵀ S⁻¹ W_p = W_pᵀ Y_p  (3 × 3):
 
 the point covariance is V_p⁻¹ + V_p⁻¹ Q_p V_p⁻¹, the redundancy of an observation of p takes Q_p
-and the rows of Y_p on the observation's own columns. S⁻¹ is a dense inverse up to
-``dense_inverse_max`` columns; above, only its entries on S's sparsity pattern (which holds every
-K_p × K_p): the selected inverse of the solver's supernodal factor (Takahashi's equations, about the
-factorisation's cost; a dense factor that large is solved with, in batches of columns). Y and Q come
+and the rows of Y_p on the observation's own columns. S⁻¹ is a dense inverse, in the dense factor's
+own memory, up to ``dense_inverse_max`` columns; above, or from a sparse factor, only its entries on
+S's sparsity pattern (which holds every K_p × K_p): the selected inverse of the solver's supernodal
+factor (Takahashi's equations, about the factorisation's cost; a dense factor that large is solved
+with, in batches of columns). Y and Q come
 from one compiled loop over the points, S⁻¹[K_p, K_p] read in the dense inverse or found on the
 pattern by bisection in its columns.
 
@@ -47,18 +48,19 @@ _ENTRIES_AT_ONCE = 1 << 20      # entries of S's pattern read from the selected 
 class InverseEntries:
     """Entries of S⁻¹ (n×n) at (rows, cols): a dense inverse, or solved on S's sparsity pattern.
 
-    ``reduced``: the :class:`~colmap_rig.solve.schur.Reduced` system S (read for its pattern only:
-    the dense S the solver keeps at the solution is rebuilt from its factor when read)."""
+    ``reduced``: the :class:`~colmap_rig.solve.schur.Reduced` system S (read for its pattern only).
+    The dense inverse takes the dense factor's own memory (:meth:`Factorization.invert_in_place`:
+    ``dense`` (n, n) holds it in its strict upper triangle, ``diagonal`` (n,) its diagonal); a copy
+    was 25 MiB of the L benchmark's peak."""
 
     def __init__(self, reduced, factorization, dense_inverse_max: int):
         n = self.n = factorization.size
-        if n <= dense_inverse_max:
-            inverse = factorization.inverse()            # exactly symmetric: its transpose is itself
-            self.dense = np.ascontiguousarray(inverse.T if inverse.flags.f_contiguous else inverse)   # (n, n)
+        if n <= dense_inverse_max and factorization.kind is LinearSolver.DENSE:
+            self.dense, self.diagonal = factorization.invert_in_place()
             return
         import scipy.sparse as sp
 
-        self.dense = None
+        self.dense = self.diagonal = None
         S = reduced.matrix           # symmetric, both triangles and the diagonal stored: its CSR is its CSC
         pattern = S if sp.issparse(S) else sp.csr_matrix(S)
         if not pattern.has_sorted_indices:
@@ -92,11 +94,11 @@ class InverseEntries:
         return np.repeat(np.arange(self.n), np.diff(self.indptr)) * self.n + self.indices
 
     def compiled_arguments(self) -> tuple:
-        """S⁻¹ as the compiled loops read it (``inverse_entry`` in _kernels.c): the dense inverse, or the
-        pattern's columns (CSC) and values."""
+        """S⁻¹ as the compiled loops read it (``inverse_entry`` in _kernels.c): the dense inverse's upper
+        triangle and diagonal, or the pattern's columns (CSC) and values."""
         if self.dense is not None:
-            return pointer(self.dense), self.n, None, None, None
-        return None, self.n, pointer(self.indptr, np.int64), pointer(self.indices, np.int64), pointer(self.values)
+            return pointer(self.dense), pointer(self.diagonal), self.n, None, None, None
+        return None, None, self.n, pointer(self.indptr, np.int64), pointer(self.indices, np.int64), pointer(self.values)
 
     def check_found(self, values: np.ndarray) -> None:
         """ValueError when a compiled loop met an entry off S's pattern (``inverse_entry`` gave NaN)."""
@@ -108,9 +110,10 @@ class InverseEntries:
         rows, cols = np.broadcast_arrays(rows, cols)
         pad = (rows >= self.n) | (cols >= self.n)
         a, b = np.minimum(rows, self.n - 1), np.minimum(cols, self.n - 1)
+        lo, hi = np.minimum(a, b), np.maximum(a, b)              # symmetric: the upper triangle's entry
         if self.dense is not None:
-            return np.where(pad, 0.0, self.dense[a, b])
-        key = np.minimum(a, b) * self.n + np.maximum(a, b)       # symmetric: the lower triangle's entry
+            return np.where(pad, 0.0, np.where(lo == hi, self.diagonal[lo], self.dense[lo, hi]))
+        key = lo * self.n + hi
         pos = np.minimum(np.searchsorted(self.keys, key), self.keys.size - 1)
         found = self.keys[pos] == key
         if np.any(~found & ~pad):
