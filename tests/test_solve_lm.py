@@ -353,6 +353,12 @@ def test_termination_reasons(name, overrides, status):
     if status.converged:   # close to the optimum, not stopped at the start
         ref, res = toy.scipy_solve(toy.initial_state(seed=8))
         assert s.final_cost == pytest.approx(res.cost, rel=1e-4)
+    # however it stopped, the undamped S at the solution shares the factor's memory and is S
+    S = result.system.reduce(0.0, False).matrix
+    assert result.factorization.diagonal is not None
+    np.testing.assert_allclose(result.reduced.matrix, S, rtol=0, atol=1e-12 * np.abs(S).max())
+    v = np.linspace(-1.0, 1.0, S.shape[0])
+    np.testing.assert_allclose(result.factorization.solve(S @ v), v, rtol=0, atol=1e-8)
 
 
 def test_large_initial_lambda_does_not_stop_early():

@@ -351,8 +351,12 @@ def _solve(problem: Problem, initial_state: Any, options: SolverOptions,
         reduced, factorization = clock("schur", system.reduce, 0.0, sparse), None
     deficiency, smallest = None, ()
     finite = bool(np.isfinite(cost)) and bool(np.all(np.isfinite(reduced.rhs)))
-    if finite and factorization is None:
-        factorization = clock("factorize", factorize, reduced.matrix, analysis=analysis)
+    if finite and factorization is None:      # in S's own memory, as _step keeps it (no second n × n array)
+        factorization = clock("factorize", factorize, reduced.matrix, share=True, analysis=analysis)
+        if factorization is None and not sparse:      # not positive definite: potrf left S half-factorised
+            reduced = clock("schur", system.reduce, 0.0, sparse)
+        elif factorization is not None and factorization.diagonal is not None:
+            reduced = dataclasses.replace(reduced, stored=factorization.matrix)
     if finite and num_columns <= options.rank_check_max_unknowns:      # by size, whichever the solver
         matrix = reduced.matrix.toarray() if sparse else reduced.stored      # (S rebuilt only if needed)
         deficiency, eig = clock("factorize", rank_deficiency, matrix, options.rank_tolerance,
