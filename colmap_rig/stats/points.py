@@ -48,11 +48,11 @@ class Adjusted(Protocol):
     report: dict           # "sigma0": a-posteriori σ0 (unit weight)
 
 
-def _free_v_inverse(inverse: SchurInverse) -> np.ndarray:
+def _free_v_inverse(outcome: Adjusted, inverse: SchurInverse) -> np.ndarray:
     """V_p⁻¹ (Pe,3,3) with the rows and columns of held point axes 0 (their covariance)."""
     v_inv = inverse.v_inv
-    held = inverse.solution.linearization.point_axis_held
-    if held is None:
+    held = outcome.problem.point_priors.held
+    if not held.any():
         return v_inv
     free = ~np.asarray(held, dtype=bool)[inverse.solution.system.structure.eliminated]          # (Pe,3)
     return v_inv * (free[:, :, None] & free[:, None, :])
@@ -136,7 +136,7 @@ def _covariances(outcome: Adjusted, index: np.ndarray, s0: float, inverse: Schur
     pe_of[st.eliminated] = np.arange(Pe)
     mine = np.flatnonzero(pe_of[index] >= 0)
     p = pe_of[index[mine]]
-    v_inv = _free_v_inverse(inverse)
+    v_inv = _free_v_inverse(outcome, inverse)
     bad = ~inverse.ok[p]
     if inner:          # the gauge's null space G_p and (ΣG)_p = V_p⁻¹(G_p + (Wᵀ S⁻¹ W V⁻¹ G)_p), column by column
         d = int(outcome.problem.counts["datum_defect"])
