@@ -40,7 +40,7 @@ from colmap_rig.solve.schur import symmetric_inverse_3x3
 logger = logging.getLogger(__name__)
 
 DENSE_INVERSE_MAX = 4000        # reduced systems up to this many columns: a dense S⁻¹
-CHUNK_ROWS = 50_000             # rows of W per range of points whose Y is formed at once (≈ 8 MB in all)
+CHUNK_ROWS = 16_384             # rows of W per range of points whose Y is formed at once (≈ 3 MB in all)
 _COLUMN_BATCH = 256             # right-hand sides per solve of a dense factor above dense_inverse_max
 _ENTRIES_AT_ONCE = 1 << 20      # entries of S's pattern read from the selected inverse at once
 
