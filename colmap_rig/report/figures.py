@@ -323,9 +323,11 @@ def matches_matrix(obs_image: np.ndarray, obs_point: np.ndarray, image_sensor: n
     seen = dense > 0
     lo = max(float(dense[seen].min()) if seen.any() else 1.0, 1.0)
     hi = max(float(dense.max()), lo * 2.0, 2.0)
-    with np.errstate(divide="ignore"):
-        t = (np.log10(np.maximum(dense, lo)) - math.log10(lo)) / (math.log10(hi) - math.log10(lo))
-    rgb = colormap("viridis", np.where(seen, t, np.nan))
+    rgb = np.empty((bins, bins, 3), dtype=np.uint8)
+    for r in range(0, bins, _ROWS_AT_ONCE):          # a loop over bands of rows: no (bins, bins) float arrays
+        band = dense[r:r + _ROWS_AT_ONCE]
+        t = (np.log10(np.maximum(band, lo)) - math.log10(lo)) / (math.log10(hi) - math.log10(lo))
+        rgb[r:r + _ROWS_AT_ONCE] = colormap("viridis", np.where(band > 0, t, np.nan))
     ax = fig.axes(*box, (0.0, float(I)), (0.0, float(I)), y_down=True)
     ax.raster(rgb, (0.0, float(I), 0.0, float(I)))
     counts = np.bincount(image_sensor, minlength=len(sensor_names))
@@ -342,6 +344,9 @@ def matches_matrix(obs_image: np.ndarray, obs_point: np.ndarray, image_sensor: n
     fig.colourbar(box[0] + box[2] + 16, box[1], box[3], "viridis", lo, hi,
                   "points shared" + (" (pooled)" if bins < I else ""), log=True)
     return fig.svg()
+
+
+_ROWS_AT_ONCE = 64       # rows of the matches matrix coloured at once (800 × 800 at once: 5 MiB of floats)
 
 
 # ---------------------------------------------------------------- cost history
