@@ -254,7 +254,6 @@ def _refine_scene(scene: Scene, options: RefineOptions, *, source: Path | None, 
         outcome.report["outliers"]["removed_after_tests"] = dropped
         outcome.report["outliers"]["readmitted"] = outcome.report.pop("outliers_readmitted", [])
         outcome = dataclasses.replace(outcome, observation_tests=tests)
-    outcome.solution.forget_linearization()     # the tests were the last to need the Jacobians (L: 43 MiB)
     if stats.point_covariances:
         with stage("point covariances"):
             outcome.report["points"], _ = point_precision_report(outcome, inverse=inverse)

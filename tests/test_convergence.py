@@ -47,7 +47,7 @@ def test_hard_starts_reach_the_optimum_from_the_truth(perturbation):
     outcome = refine_scene(block.observed, options)
     _assert_same_optimum(outcome, _from_truth(block, options))
     assert outcome.report["convergence"]["observations"]["excluded"] == 0
-    assert "linearization" not in outcome.solution.__dict__     # freed after the outlier tests
+    assert "linearization" not in outcome.solution.__dict__     # the tests linearise range by range
 
 
 def _behind_block(fraction: float, seed: int):

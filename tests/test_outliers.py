@@ -298,7 +298,8 @@ def test_rejection_of_tied_statistics_does_not_follow_round_off(flip):
     obs_point = np.array([0, 1, 0, 1, 1, 2, 2])
     residual = np.array([[7.43, 0.1], [1.0, 1.0], [0.19, 7.35], [4.0, 0.0], [3.0, 0.0], [0.1, 0.1], [9.0, 9.0]])
     outcome = SimpleNamespace(
-        problem=SimpleNamespace(obs_point=obs_point, obs_index=np.arange(7) + 100, obs_sigma_px=np.full(7, 0.5)),
-        solution=SimpleNamespace(linearization=SimpleNamespace(residual=residual)))
+        problem=SimpleNamespace(obs_point=obs_point, obs_index=np.arange(7) + 100, obs_sigma_px=np.full(7, 0.5),
+                                linearize=lambda state, rows: SimpleNamespace(residual=residual[rows])),
+        solution=SimpleNamespace(state=None))
     rows = ol.rejected_observations(outcome, {"statistic": stat, "threshold": 13.8})
     np.testing.assert_array_equal(rows, [100, 103])      # point 0: the larger residual; 1: the largest statistic

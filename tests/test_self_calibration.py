@@ -220,3 +220,31 @@ def test_observation_rays_of_rows_are_those_of_all(photogrammetric):
     np.testing.assert_allclose(sub_rays, rays[rows], rtol=1e-12, atol=0)
     np.testing.assert_allclose(sub_per_px, per_px[rows], rtol=1e-12, atol=0)
     assert not np.array_equal(rays, problem.observation_rays(problem.initial_state)[0])    # the deltas count
+
+
+@pytest.mark.parametrize("mode", [Mode.CONSTRAINED, Mode.UNCONSTRAINED])
+@pytest.mark.parametrize("photogrammetric", [False, True])
+def test_linearization_of_rows_is_those_rows_of_all(mode, photogrammetric):
+    """Problem.linearize(state, rows): residuals, point and camera-side Jacobians and their blocks of the
+    observations ``rows`` (any order), bit for bit those rows of the whole linearisation: adjusted and
+    image-variant intrinsics, held point axes (control), exposure priors; the prior rows all of them."""
+    scene = make_scene(1, n_frames=4, n_points=30)
+    problem = build_problem(scene, RefineOptions(mode=mode, cameras=_cameras(photogrammetric)),
+                            control=_control(scene), exposure=_exposure(scene))
+    rng = np.random.default_rng(3)
+    state = problem.retract(problem.initial_state, rng.normal(0, 1e-3, problem.num_columns),
+                            rng.normal(0, 0.01, problem.initial_state.points.shape))
+    full = problem.linearize(state)
+    assert len(full.camera_blocks) > 3 and full.point_axis_held is not None
+    for rows in (rng.permutation(problem.num_observations)[:57], np.arange(0), np.arange(problem.num_observations)):
+        sub = problem.linearize(state, rows)
+        np.testing.assert_array_equal(sub.residual, full.residual[rows])
+        np.testing.assert_array_equal(sub.obs_point, full.obs_point[rows])
+        np.testing.assert_array_equal(sub.point_jacobian, full.point_jacobian[rows])
+        assert [b.name for b in sub.camera_blocks] == [b.name for b in full.camera_blocks]
+        for a, b in zip(sub.camera_blocks, full.camera_blocks):
+            np.testing.assert_array_equal(a.obs_block, b.obs_block[rows])
+            mine = b.obs_block[rows] >= 0
+            np.testing.assert_array_equal(a.jacobian[mine], b.jacobian[rows][mine])
+        np.testing.assert_array_equal(sub.prior_residual, full.prior_residual)
+        assert (sub.prior_jacobian != full.prior_jacobian).nnz == 0

@@ -457,17 +457,3 @@ def test_points_only_when_every_camera_dof_is_held():
     assert result.summary.final_cost <= res.cost * (1 + 1e-14)
     np.testing.assert_allclose(result.state, ref, rtol=0, atol=1e-6)
 
-
-def test_forgotten_linearization_is_formed_again_the_same():
-    """SolveResult.forget_linearization frees the cached Jacobians; the next use forms them again, bit for bit."""
-    toy = ToyRig(seed=7)
-    result = solve(toy, toy.initial_state(seed=8), SolverOptions())
-    first = result.linearization
-    result.forget_linearization()
-    assert "linearization" not in result.__dict__
-    again = result.linearization
-    assert again is not first
-    np.testing.assert_array_equal(again.residual, first.residual)
-    np.testing.assert_array_equal(again.point_jacobian, first.point_jacobian)
-    for a, b in zip(again.camera_blocks, first.camera_blocks):
-        np.testing.assert_array_equal(a.jacobian, b.jacobian)

@@ -41,7 +41,7 @@ class IntrinsicsGroup:
 
     calibration: Calibration
     cameras: np.ndarray          # (C_g,) scene camera index
-    obs: np.ndarray              # (M_g,) problem observation rows
+    obs: np.ndarray              # (M_g,) problem observation rows, ascending
     obs_camera: np.ndarray       # (M_g,) row of ``cameras``
     columns: np.ndarray          # (C_g, P) int64 reduced-system column, −1 held
     delta_columns: np.ndarray    # (G_g, P) int64 column of each image-variant delta, −1 none

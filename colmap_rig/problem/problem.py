@@ -168,41 +168,45 @@ class Problem:
         return replace(state, intrinsics=self.initial_state.intrinsics,
                        intrinsics_delta=self.initial_state.intrinsics_delta)
 
-    def _project(self, p_cam: np.ndarray, state: State, jacobian: bool
-                 ) -> tuple[np.ndarray, np.ndarray | None, list[np.ndarray | None]]:
+    def _project(self, p_cam: np.ndarray, state: State, jacobian: bool, rows: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray | None, list[np.ndarray | None], list[tuple]]:
         """Whitened residuals (M,2), whitened ∂r/∂p_cam (M,2,3) (None without jacobian) and per
-        intrinsics group the whitened ∂r/∂params (M_g,2,P) of its observations (None when held)."""
+        intrinsics group the whitened ∂r/∂params (M_g,2,P) of its observations (None when held), and
+        where each group's observations are: (at, out), ``at`` their rows of the group's arrays and
+        ``out`` of the result. ``rows``: of those observations only ((M,) distinct, p_cam theirs)."""
         M = len(p_cam)
         res = np.empty((M, 2))
         J = np.empty((M, 2, 3)) if jacobian else None
+        inv_sigma = self._inv_sigma if rows is None else self._inv_sigma[rows]
         J_params: list[np.ndarray | None] = []
+        members = [_group_members(group.obs, rows) for group in self.intrinsics.groups]
         whiten = np.ones(M, dtype=bool)             # rows not whitened by the fused kernel
-        for g, group in enumerate(self.intrinsics.groups):
-            observed = self.obs_xy[group.obs]
+        for g, (group, (at, out)) in enumerate(zip(self.intrinsics.groups, members)):
+            observed = self.obs_xy[group.obs[at]]
             if group.fused and not group.delta_columns.size:     # whitened in the kernel
-                fused_residuals(group.calibration.name, p_cam, state.intrinsics[g], group.obs_camera, group.obs,
-                                observed, self._inv_sigma, res, J)
-                whiten[group.obs] = False
+                fused_residuals(group.calibration.name, p_cam, state.intrinsics[g], group.obs_camera[at], out,
+                                observed, inv_sigma, res, J)
+                whiten[out] = False
                 J_params.append(None)
                 continue
-            params = _observation_params(group, state.intrinsics[g], state.intrinsics_delta[g])
+            params = _observation_params(group, state.intrinsics[g], state.intrinsics_delta[g], at)
             if group.fused:
-                uv, Jg = project_fused(group.calibration.name, p_cam[group.obs], params, jacobian)
-                res[group.obs] = uv - observed
+                uv, Jg = project_fused(group.calibration.name, p_cam[out], params, jacobian)
+                res[out] = uv - observed
                 Jp = None
             else:
-                r, Jg, Jp = group.calibration.residual(p_cam[group.obs], observed, params)
-                res[group.obs] = r
-                Jp = Jp * self._inv_sigma[group.obs, None, None] if (jacobian and group.adjusted) else None
+                r, Jg, Jp = group.calibration.residual(p_cam[out], observed, params)
+                res[out] = r
+                Jp = Jp * inv_sigma[out, None, None] if (jacobian and group.adjusted) else None
             if jacobian:
-                J[group.obs] = Jg
+                J[out] = Jg
             J_params.append(Jp)
         if whiten.any():
-            rows = np.flatnonzero(whiten)
-            res[rows] *= self._inv_sigma[rows, None]
+            unwhitened = np.flatnonzero(whiten)
+            res[unwhitened] *= inv_sigma[unwhitened, None]
             if jacobian:
-                J[rows] *= self._inv_sigma[rows, None, None]
-        return res, J, J_params
+                J[unwhitened] *= inv_sigma[unwhitened, None, None]
+        return res, J, J_params, members
 
     def _prior_residual(self, state: State) -> np.ndarray:
         """Whitened camera-side prior rows (Q,): rig, intrinsics, exposure positions."""
@@ -235,40 +239,44 @@ class Problem:
         """:meth:`residuals` and :meth:`cheirality` from one pose composition: (M,2), (Q + 3K,), (M,) bool."""
         state = self._complete(state)
         p_cam = points_in_cam(state, self.obs_sensor, self.obs_frame, self.obs_point)
-        res, _, _ = self._project(p_cam, state, jacobian=False)
+        res = self._project(p_cam, state, jacobian=False)[0]
         prior = np.concatenate([self._prior_residual(state), self.point_priors.residual(state.points).ravel()])
         return res, prior, p_cam[:, 2] > 0
 
-    def linearize(self, state: State) -> Linearization:
-        """Residuals and Jacobians (of the local increments) at ``state``."""
+    def linearize(self, state: State, rows: np.ndarray | None = None) -> Linearization:
+        """Residuals and Jacobians (of the local increments) at ``state``; of the image observations
+        ``rows`` only ((R,) distinct, in their order) when given, the same numbers as those rows of the
+        whole, with every prior row (the outlier tests take them range by range: at once they were
+        43 MiB of L's command)."""
         state = self._complete(state)
-        p_cam = points_in_cam(state, self.obs_sensor, self.obs_frame, self.obs_point)
-        res, J_cam, J_params = self._project(p_cam, state, jacobian=True)
-        J_frame, J_sensor, point_jacobian = chain_jacobians(state, self.obs_sensor, self.obs_frame,
-                                                            self.obs_point, J_cam)
+        at = slice(None) if rows is None else np.asarray(rows, dtype=np.int64)
+        obs_sensor, obs_frame, obs_point = self.obs_sensor[at], self.obs_frame[at], self.obs_point[at]
+        p_cam = points_in_cam(state, obs_sensor, obs_frame, obs_point)
+        res, J_cam, J_params, members = self._project(p_cam, state, jacobian=True, rows=None if rows is None else at)
+        J_frame, J_sensor, point_jacobian = chain_jacobians(state, obs_sensor, obs_frame, obs_point, J_cam)
         M = len(p_cam)
-        blocks = [CameraBlock(name="rig_from_world", obs_block=self.obs_frame,
+        blocks = [CameraBlock(name="rig_from_world", obs_block=obs_frame,
                               jacobian=J_frame, column=self.frame_columns)]
         if self._with_sensor_block:
-            blocks.append(CameraBlock(name="sensor_from_rig", obs_block=self._obs_sensor_block,
+            blocks.append(CameraBlock(name="sensor_from_rig", obs_block=self._obs_sensor_block[at],
                                       jacobian=J_sensor, column=self.sensor_columns))
-        for g, (group, Jp) in enumerate(zip(self.intrinsics.groups, J_params)):
+        for g, (group, Jp, (mine, out)) in enumerate(zip(self.intrinsics.groups, J_params, members)):
             if Jp is None:
                 continue
             jac = np.zeros((M, 2, Jp.shape[2]))
-            jac[group.obs] = Jp
-            for name, rows, columns in ((f"intrinsics {g}", group.obs_camera, group.columns),
-                                        (f"intrinsics deltas {g}", group.obs_delta, group.delta_columns)):
+            jac[out] = Jp
+            for name, instance, columns in ((f"intrinsics {g}", group.obs_camera, group.columns),
+                                            (f"intrinsics deltas {g}", group.obs_delta, group.delta_columns)):
                 if not np.any(columns >= 0):
                     continue
                 obs_block = np.full(M, -1, dtype=np.int64)
-                obs_block[group.obs] = rows
+                obs_block[out] = instance[mine]
                 blocks.append(CameraBlock(name=name, obs_block=obs_block, jacobian=jac, column=columns))
         if self._point_axis_held is not None:
-            point_jacobian *= ~self._point_axis_held[self.obs_point][:, None, :]
+            point_jacobian *= ~self._point_axis_held[obs_point][:, None, :]
         pp = self.point_priors
         return Linearization(
-            residual=res, obs_point=self.obs_point, point_jacobian=point_jacobian,
+            residual=res, obs_point=obs_point, point_jacobian=point_jacobian,
             point_free=self.point_free, camera_blocks=tuple(blocks),
             prior_residual=self._prior_residual(state), prior_jacobian=self._prior_jacobian(state),
             num_columns=self.num_columns, point_prior_point=pp.point,
@@ -379,6 +387,16 @@ class Problem:
         return scene.with_changes(layout=trivial, sensor_from_rig=Rigid.identity(C),
                                   rig_from_world=state.rig_from_world, frame_posed=scene.image_posed.copy(),
                                   points_in_world=state.points)
+
+
+def _group_members(group_obs: np.ndarray, rows: np.ndarray | None) -> tuple[slice | np.ndarray, np.ndarray]:
+    """(at, out): a group's observations among ``rows`` ((R,) distinct; None: all observations), ``at``
+    their rows of the group's arrays and ``out`` their places in ``rows`` (``group_obs`` ascending)."""
+    if rows is None:
+        return slice(None), group_obs
+    pos = np.minimum(np.searchsorted(group_obs, rows), max(group_obs.size - 1, 0))
+    out = np.flatnonzero(group_obs[pos] == rows) if group_obs.size else np.zeros(0, dtype=np.int64)
+    return pos[out], out
 
 
 def _observation_params(group, values: np.ndarray, deltas: np.ndarray, at: slice | np.ndarray = slice(None)

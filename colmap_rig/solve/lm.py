@@ -98,10 +98,6 @@ class SolveResult:
     def linearization(self) -> Linearization:
         return self.linearize(self.state)
 
-    def forget_linearization(self) -> None:
-        """Free the Jacobians at the solution once no statistic needs them (computed again if asked for)."""
-        self.__dict__.pop("linearization", None)
-
 
 @dataclass(frozen=True)
 class _Step:

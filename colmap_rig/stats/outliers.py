@@ -69,24 +69,32 @@ class Adjusted(Protocol):
     report: dict           # "sigma0": a-posteriori σ0 (unit weight); "counts": {"redundancy": r}
 
 
-def observation_weights(outcome: Adjusted) -> np.ndarray:
-    """IRLS weights (M,) of the image observations at the solution, as in the solve (1 for the trivial loss)."""
+def residuals(outcome: Adjusted, rows: np.ndarray | None = None) -> np.ndarray:
+    """Whitened image residuals (M,2) at the solution, of the observations ``rows`` (R,) only when given."""
+    problem, state = outcome.problem, outcome.solution.state
+    return problem.residuals(state)[0] if rows is None else problem.linearize(state, rows).residual
+
+
+def observation_weights(outcome: Adjusted, residual: np.ndarray | None = None) -> np.ndarray:
+    """IRLS weights (M,) of the image observations at the solution, as in the solve (1 for the trivial loss);
+    ``residual``: :func:`residuals` when at hand."""
     summary = outcome.solution.summary
     loss = RobustLoss.from_pixels(summary.loss, summary.loss_scale_px, outcome.problem.obs_sigma_px)
-    return loss.cost_and_weights(outcome.solution.linearization.residual)[1]
+    return loss.cost_and_weights(residuals(outcome) if residual is None else residual)[1]
 
 
-def _camera_stack(lin, scale: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-side columns (R, Kc) (−1 none) and Jacobians (R, 2, Kc) times ``scale`` (M,) of the
-    observations ``rows`` (R,), all block types (the Jacobians of held columns are left as they are: unused)."""
+def _camera_stack(lin, scale: np.ndarray, rows: slice) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-side columns (R, Kc) (−1 none) and Jacobians (R, 2, Kc) times ``scale`` (R,) of the rows
+    ``rows`` of ``lin``, all block types (the Jacobians of held columns are left as they are: unused)."""
     widths = [np.asarray(block.column).shape[1] for block in lin.camera_blocks]
-    cols, jacs = np.empty((rows.size, sum(widths)), np.int64), np.empty((rows.size, 2, sum(widths)))
+    R = len(scale)
+    cols, jacs = np.empty((R, sum(widths)), np.int64), np.empty((R, 2, sum(widths)))
     k0 = 0
     for block, k in zip(lin.camera_blocks, widths):
         ob = np.asarray(block.obs_block, dtype=np.int64)[rows]
         column = np.asarray(block.column, dtype=np.int64)
         cols[:, k0:k0 + k] = np.where((ob >= 0)[:, None], column[np.maximum(ob, 0)], -1)
-        np.multiply(scale[rows, None, None], block.jacobian[rows], out=jacs[:, :, k0:k0 + k])
+        np.multiply(scale[:, None, None], block.jacobian[rows], out=jacs[:, :, k0:k0 + k])
         k0 += k
     return cols, jacs
 
@@ -108,10 +116,9 @@ def _schur_inverse(outcome: Adjusted, inverse: SchurInverse | None, dense_invers
 def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, float]:
     """(R (M,2,2), the prior rows' redundancy share) — see :func:`redundancy_blocks`. The observations
     go range of eliminated points by range (:meth:`SchurInverse.coupling_products`), those of held
-    points after them."""
-    sol = outcome.solution
-    lin = sol.linearization
-    M = lin.residual.shape[0]
+    points after them, each range with its own Jacobians (``Problem.linearize`` of its rows)."""
+    sol, problem = outcome.solution, outcome.problem
+    M = problem.num_observations
     out = np.full((M, 2, 2), np.nan)
     if not inverse.usable:
         logger.warning("the reduced system at the solution is not an undamped factorised system (gauge freedom?): "
@@ -121,12 +128,14 @@ def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, f
     sw = np.sqrt(observation_weights(outcome))
     pe = np.full(st.num_points, -1, dtype=np.int64)
     pe[st.eliminated] = np.arange(st.num_eliminated)
-    obs_pe = pe[lin.obs_point]                                      # −1: a held point (no point columns)
+    obs_pe = pe[problem.obs_point]                                  # −1: a held point (no point columns)
     for c, y, q in inverse.coupling_products():
         rows = st.point_obs[st.point_obs_ptr[c.points.start]:st.point_obs_ptr[c.points.stop]]
-        _observation_blocks(out, rows, obs_pe[rows] - c.points.start, lin, sw, inverse, c, y, q)
+        _observation_blocks(out, rows, obs_pe[rows] - c.points.start, problem.linearize(sol.state, rows), sw,
+                            inverse, c, y, q)
     held = np.flatnonzero(obs_pe < 0)
     none = PointCoupling.empty()
+    lin = problem.linearize(sol.state, held)                        # (and every prior row)
     _observation_blocks(out, held, np.full(held.size, -1, np.int64), lin, sw, inverse, none, none.w,
                         np.zeros((0, 3, 3)))
     prior = _prior_share(lin, inverse.entries)
@@ -136,9 +145,9 @@ def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, f
 
 
 def _observation_blocks(out, rows, point, lin, sw, inverse: SchurInverse, c: PointCoupling, y, q) -> None:
-    """R_m into ``out[rows]`` for the observations ``rows`` (R,) of the range of points ``c`` (their
-    index ``point`` in it, −1 held; Y ``y`` and Q ``q`` of the range; ``sw`` (M,) the square roots of
-    the IRLS weights): the module docstring's I − E V⁻¹ Eᵀ − G S⁻¹ Gᵀ, for a held point I − C S⁻¹ Cᵀ,
+    """R_m into ``out[rows]`` for the observations ``rows`` (R,) of the range of points ``c`` (``lin``
+    their linearisation, their index ``point`` in it, −1 held; Y ``y`` and Q ``q`` of the range; ``sw``
+    (M,) the square roots of the IRLS weights): the module docstring's I − E V⁻¹ Eᵀ − G S⁻¹ Gᵀ, for a held point I − C S⁻¹ Cᵀ,
     by one compiled loop over a chunk of observations at a time (S⁻¹ on their own columns read in the
     dense inverse, or found on S's pattern)."""
     entries = inverse.entries
@@ -147,10 +156,11 @@ def _observation_blocks(out, rows, point, lin, sw, inverse: SchurInverse, c: Poi
     Kc = sum(np.asarray(block.column).shape[1] for block in lin.camera_blocks)
     cost = Kc * Kc * (1 if entries.dense is not None else 8) + 20     # S⁻¹ read in place, or found on its pattern
     for m0 in range(0, rows.size, _OBSERVATIONS_AT_ONCE):    # a loop over chunks of observations
-        m = rows[m0:m0 + _OBSERVATIONS_AT_ONCE]
-        pt = np.ascontiguousarray(point[m0:m0 + _OBSERVATIONS_AT_ONCE], dtype=np.int64)
-        cols, C = _camera_stack(lin, sw, m)                                    # (Mc,Kc), (Mc,2,Kc)
-        E = sw[m, None, None] * np.asarray(lin.point_jacobian[m], dtype=np.float64)   # (Mc,2,3)
+        local = slice(m0, m0 + _OBSERVATIONS_AT_ONCE)                          # of ``lin``
+        m = rows[local]
+        pt = np.ascontiguousarray(point[local], dtype=np.int64)
+        cols, C = _camera_stack(lin, sw[m], local)                             # (Mc,Kc), (Mc,2,Kc)
+        E = sw[m, None, None] * np.asarray(lin.point_jacobian[local], dtype=np.float64)   # (Mc,2,3)
         block = np.empty((m.size, 2, 2))
         LIBRARY.observation_redundancy(
             pointer(cols, np.int64), pointer(C), *entries.compiled_arguments(), pointer(E), pointer(pt, np.int64),
@@ -203,11 +213,11 @@ def point_tests(outcome: Adjusted, *, alpha: float = 0.001, min_redundancy: floa
     if not 0.0 < alpha < 1.0:
         raise ValueError(f"{alpha=} but expected 0 < alpha < 1")
     R = redundancy_blocks(outcome, inverse=inverse) if blocks is None else _check_blocks(blocks)
-    lin = outcome.solution.linearization
-    if R.shape[0] != lin.residual.shape[0]:
-        raise ValueError(f"{R.shape=} but expected ({lin.residual.shape[0]},2,2)")
+    r = residuals(outcome)
+    if R.shape[0] != r.shape[0]:
+        raise ValueError(f"{R.shape=} but expected ({r.shape[0]},2,2)")
     robust = outcome.solution.summary.loss is not Loss.TRIVIAL
-    v = lin.residual if robust else np.sqrt(observation_weights(outcome))[:, None] * lin.residual   # (M,2)
+    v = r if robust else np.sqrt(observation_weights(outcome, r))[:, None] * r   # (M,2)
     finite = np.all(np.isfinite(R), axis=(1, 2))
     Rf = np.where(finite[:, None, None], R, np.eye(2))
     a, b, d = Rf[:, 0, 0], Rf[:, 0, 1], Rf[:, 1, 1]
@@ -263,7 +273,7 @@ def outlier_table(outcome: Adjusted, tests: dict, threshold: float | None = None
     above = np.flatnonzero(np.nan_to_num(stat, nan=-np.inf) > thr)
     above = above[np.argsort(-stat[above], kind="stable")]
     problem = outcome.problem
-    residual_px = outcome.solution.linearization.residual[above] * problem.obs_sigma_px[above, None]
+    residual_px = residuals(outcome, above) * problem.obs_sigma_px[above, None]
     image = problem.obs_image[above]
     point = problem.obs_point[above]
     names = outcome.scene.image_name
@@ -292,7 +302,7 @@ def rejected_observations(outcome: Adjusted, tests: dict, threshold: float | Non
     best = np.full(int(obs_point.max(initial=-1)) + 1, -np.inf)
     np.maximum.at(best, obs_point[above], stat[above])
     tied = above[stat[above] >= best[obs_point[above]] * (1.0 - _TIED_RTOL)]
-    residual_px = outcome.solution.linearization.residual[tied] * outcome.problem.obs_sigma_px[tied, None]
+    residual_px = residuals(outcome, tied) * outcome.problem.obs_sigma_px[tied, None]
     order = tied[np.lexsort((-np.hypot(residual_px[:, 0], residual_px[:, 1]), obs_point[tied]))]
     _, first = np.unique(obs_point[order], return_index=True)
     return np.sort(outcome.problem.obs_index[order[first]])
