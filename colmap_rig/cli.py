@@ -214,10 +214,14 @@ def _simulate_images(args: argparse.Namespace) -> int:
 
 
 def _progress_bar():
-    """A tqdm bar over LM iterations on stderr (the solver calls it once per trial step)."""
+    """A tqdm bar over LM iterations on a terminal's stderr (the solver calls it once per trial step), and
+    its update; (None, None) elsewhere, where the log lines say what is done (tqdm, 3.4 MiB of imports
+    with its importlib.metadata, is not loaded)."""
+    if not sys.stderr.isatty():
+        return None, None
     from tqdm import tqdm
 
-    bar = tqdm(desc="adjusting", unit="it", file=sys.stderr, leave=False, disable=None)
+    bar = tqdm(desc="adjusting", unit="it", file=sys.stderr, leave=False)
 
     def update(record) -> None:
         bar.update(1)
@@ -237,7 +241,8 @@ def cmd_refine(args: argparse.Namespace) -> int:
                                         compare_colmap=args.compare_colmap, progress=update, images=args.images,
                                         show_images=tuple(args.show_images), worst_images=args.worst_images)
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
     print(summary.refine_summary(outcome.report))
     if args.compare_colmap:
         print()
@@ -282,7 +287,8 @@ def cmd_sfm(args: argparse.Namespace) -> int:
     finally:
         for b in mapping:
             b.close()
-        bar.close()
+        if bar is not None:
+            bar.close()
     print(summary.sfm_summary(report))
     for entry in report["refined"]:
         print()

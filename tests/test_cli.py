@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pycolmap
@@ -188,3 +190,22 @@ def test_report_is_drawn_again_from_the_saved_state(maltese_dir, tmp_path, capsy
     assert main(["-q", "report", str(maltese_dir / "model"), "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "report.json" in err[0]
+
+
+def test_progress_bar_only_on_a_terminal(monkeypatch):
+    """The LM bar is drawn on a terminal's stderr; elsewhere there is none (the log lines report progress)."""
+    import io
+
+    from colmap_rig import cli as cli_module
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
+    assert cli_module._progress_bar() == (None, None)
+    monkeypatch.setattr(sys, "stderr", Terminal())
+    bar, update = cli_module._progress_bar()
+    update(SimpleNamespace(cost=1.5, lam=1e-3))
+    assert bar.n == 1
+    bar.close()
