@@ -249,10 +249,11 @@ class Problem:
         whole, with every prior row (the outlier tests take them range by range: at once they were
         43 MiB of L's command)."""
         state = self._complete(state)
-        at = slice(None) if rows is None else np.asarray(rows, dtype=np.int64)
+        rows = None if rows is None else np.asarray(rows, dtype=np.int64)
+        at = slice(None) if rows is None else rows
         obs_sensor, obs_frame, obs_point = self.obs_sensor[at], self.obs_frame[at], self.obs_point[at]
         p_cam = points_in_cam(state, obs_sensor, obs_frame, obs_point)
-        res, J_cam, J_params, members = self._project(p_cam, state, jacobian=True, rows=None if rows is None else at)
+        res, J_cam, J_params, members = self._project(p_cam, state, jacobian=True, rows=rows)
         J_frame, J_sensor, point_jacobian = chain_jacobians(state, obs_sensor, obs_frame, obs_point, J_cam)
         M = len(p_cam)
         blocks = [CameraBlock(name="rig_from_world", obs_block=obs_frame,
@@ -323,15 +324,11 @@ class Problem:
         observations ``rows`` only ((K,) distinct, in their order) when given (the same to round-off: a
         distortion's Newton inverse stops when all rays of its batch have converged)."""
         state = self._complete(state)
-        local = None
-        if rows is not None:
-            local = np.full(self.num_observations, -1, dtype=np.int64)
-            local[rows] = np.arange(len(rows))
+        rows = None if rows is None else np.asarray(rows, dtype=np.int64)
         M = self.num_observations if rows is None else len(rows)
         rays, ray_dx = np.empty((M, 3)), np.empty((M, 3))
         for g, group in enumerate(self.intrinsics.groups):
-            at = slice(None) if local is None else np.flatnonzero(local[group.obs] >= 0)    # of the group's
-            out = group.obs if local is None else local[group.obs[at]]
+            at, out = _group_members(group.obs, rows)
             params = _observation_params(group, state.intrinsics[g], state.intrinsics_delta[g], at)
             xy = self.obs_xy[group.obs[at]]
             rays[out] = group.calibration.unproject(xy, params)
