@@ -651,7 +651,7 @@ void coupling_inverse(const double *inverse, const double *diagonal, i64 n, cons
                       const double *values, const i64 *start, const i64 *count, i64 num_points, const i64 *column,
                       const double *w, double *y, double *q, int threads)
 {
-    #pragma omp parallel for schedule(dynamic, 16) num_threads(threads) if (threads > 1)
+    #pragma omp parallel for schedule(dynamic, 1) num_threads(threads) if (threads > 1)
     for (i64 p = 0; p < num_points; ++p) {
         const i64 s = start[p], k = count[p];
         for (i64 e = 3 * s; e < 3 * (s + k); ++e)
