@@ -248,3 +248,17 @@ def test_linearization_of_rows_is_those_rows_of_all(mode, photogrammetric):
             np.testing.assert_array_equal(a.jacobian[mine], b.jacobian[rows][mine])
         np.testing.assert_array_equal(sub.prior_residual, full.prior_residual)
         assert (sub.prior_jacobian != full.prior_jacobian).nnz == 0
+
+
+def test_group_members_of_rows():
+    """_group_members(group_obs, rows): exactly the rows in the group, ``rows[out] == group_obs[at]``, for a
+    group of every observation (0 … M_g − 1, found without a search) and for one of some."""
+    from colmap_rig.problem.problem import _group_members
+
+    rows = np.random.default_rng(4).permutation(20)[:9]
+    for group_obs in (np.arange(20), np.array([1, 4, 5, 9, 12, 13, 19]), np.zeros(0, dtype=np.int64)):
+        at, out = _group_members(group_obs, rows)
+        np.testing.assert_array_equal(rows[out], group_obs[at])
+        np.testing.assert_array_equal(np.sort(rows[out]), np.intersect1d(rows, group_obs))
+    at, out = _group_members(np.arange(20), None)
+    assert at == slice(None)

@@ -391,6 +391,8 @@ def _group_members(group_obs: np.ndarray, rows: np.ndarray | None) -> tuple[slic
     their rows of the group's arrays and ``out`` their places in ``rows`` (``group_obs`` ascending)."""
     if rows is None:
         return slice(None), group_obs
+    if group_obs.size and group_obs[0] == 0 and group_obs[-1] == group_obs.size - 1:     # 0 … M_g − 1: all
+        return rows, np.arange(rows.size)
     pos = np.minimum(np.searchsorted(group_obs, rows), max(group_obs.size - 1, 0))
     out = np.flatnonzero(group_obs[pos] == rows) if group_obs.size else np.zeros(0, dtype=np.int64)
     return pos[out], out
