@@ -113,10 +113,12 @@ def _schur_inverse(outcome: Adjusted, inverse: SchurInverse | None, dense_invers
     return SchurInverse(outcome.solution, dense_inverse_max) if inverse is None else inverse
 
 
-def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, float]:
+def _redundancy(outcome: Adjusted, inverse: SchurInverse, residual: np.ndarray | None = None
+                ) -> tuple[np.ndarray, float]:
     """(R (M,2,2), the prior rows' redundancy share) — see :func:`redundancy_blocks`. The observations
     go range of eliminated points by range (:meth:`SchurInverse.coupling_products`), those of held
-    points after them, each range with its own Jacobians (``Problem.linearize`` of its rows)."""
+    points after them, each range with its own Jacobians (``Problem.linearize`` of its rows);
+    ``residual``: :func:`residuals` when at hand (for the IRLS weights)."""
     sol, problem = outcome.solution, outcome.problem
     M = problem.num_observations
     out = np.full((M, 2, 2), np.nan)
@@ -125,7 +127,7 @@ def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, f
                        "redundancy numbers are NaN")
         return out, float("nan")
     st = sol.system.structure
-    sw = np.sqrt(observation_weights(outcome))
+    sw = np.sqrt(observation_weights(outcome, residual))
     pe = np.full(st.num_points, -1, dtype=np.int64)
     pe[st.eliminated] = np.arange(st.num_eliminated)
     obs_pe = pe[problem.obs_point]                                  # −1: a held point (no point columns)
@@ -147,9 +149,9 @@ def _redundancy(outcome: Adjusted, inverse: SchurInverse) -> tuple[np.ndarray, f
 def _observation_blocks(out, rows, point, lin, sw, inverse: SchurInverse, c: PointCoupling, y, q) -> None:
     """R_m into ``out[rows]`` for the observations ``rows`` (R,) of the range of points ``c`` (``lin``
     their linearisation, their index ``point`` in it, −1 held; Y ``y`` and Q ``q`` of the range; ``sw``
-    (M,) the square roots of the IRLS weights): the module docstring's I − E V⁻¹ Eᵀ − G S⁻¹ Gᵀ, for a held point I − C S⁻¹ Cᵀ,
-    by one compiled loop over a chunk of observations at a time (S⁻¹ on their own columns read in the
-    dense inverse, or found on S's pattern)."""
+    (M,) the square roots of the IRLS weights): the module docstring's I − E V⁻¹ Eᵀ − G S⁻¹ Gᵀ, for a
+    held point I − C S⁻¹ Cᵀ, by one compiled loop over a chunk of observations at a time (S⁻¹ on their
+    own columns read in the dense inverse, or found on S's pattern)."""
     entries = inverse.entries
     v_inv = np.ascontiguousarray(inverse.v_inv[c.points])
     bad = ~inverse.ok[c.points]
@@ -199,7 +201,8 @@ def redundancy_check(outcome: Adjusted, *, dense_inverse_max: int = DENSE_INVERS
 
 
 def point_tests(outcome: Adjusted, *, alpha: float = 0.001, min_redundancy: float = MIN_REDUNDANCY,
-                blocks: np.ndarray | None = None, inverse: SchurInverse | None = None) -> dict:
+                blocks: np.ndarray | None = None, inverse: SchurInverse | None = None,
+                residual: np.ndarray | None = None) -> dict:
     """χ²₂ tests of every image observation's 2-D residual.
 
     Returns arrays over the M observations: ``redundancy`` (M,2,2) R_m, ``redundancy_numbers``
@@ -208,12 +211,13 @@ def point_tests(outcome: Adjusted, *, alpha: float = 0.001, min_redundancy: floa
     ``flagged`` (M,) bool (testable and T_m > ``threshold``), ``flagged_apriori``; scalars
     ``alpha``, ``threshold`` = chi2.ppf(1 − alpha, 2), ``sigma0``. Untestable observations have NaN
     statistics and p-values and are never flagged. ``blocks``: R_m computed before; ``inverse``: the
-    S⁻¹ products to compute them from (default: computed here).
+    S⁻¹ products to compute them from (default: computed here); ``residual``: :func:`residuals` when at hand.
     """
     if not 0.0 < alpha < 1.0:
         raise ValueError(f"{alpha=} but expected 0 < alpha < 1")
-    R = redundancy_blocks(outcome, inverse=inverse) if blocks is None else _check_blocks(blocks)
-    r = residuals(outcome)
+    r = residuals(outcome) if residual is None else residual
+    R = _redundancy(outcome, _schur_inverse(outcome, inverse, DENSE_INVERSE_MAX), r)[0] if blocks is None \
+        else _check_blocks(blocks)
     if R.shape[0] != r.shape[0]:
         raise ValueError(f"{R.shape=} but expected ({r.shape[0]},2,2)")
     robust = outcome.solution.summary.loss is not Loss.TRIVIAL
@@ -321,8 +325,9 @@ def outlier_report_and_tests(outcome: Adjusted, *, alpha: float = 0.001, thresho
                              inverse: SchurInverse | None = None) -> tuple[dict, dict]:
     """:func:`outlier_report` and the :func:`point_tests` arrays it was made from; ``inverse``: the S⁻¹
     products at the solution, shared with the point covariances (default: computed here)."""
-    R, prior = _redundancy(outcome, _schur_inverse(outcome, inverse, dense_inverse_max))
-    tests = point_tests(outcome, alpha=alpha, blocks=R)
+    r = residuals(outcome)
+    R, prior = _redundancy(outcome, _schur_inverse(outcome, inverse, dense_inverse_max), r)
+    tests = point_tests(outcome, alpha=alpha, blocks=R, residual=r)
     thr = tests["threshold"] if threshold is None else float(threshold)
     rows = outlier_table(outcome, tests, thr)
     image = float(np.nansum(np.trace(R, axis1=1, axis2=2)))

@@ -106,19 +106,16 @@ class InverseEntries:
             raise ValueError("S^-1 entry outside S's sparsity pattern")
 
     def gather(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        """S⁻¹[rows, cols] for broadcastable index arrays; index n (padding) gives 0."""
+        """S⁻¹[rows, cols] for broadcastable index arrays (ValueError for an entry off S's pattern)."""
         rows, cols = np.broadcast_arrays(rows, cols)
-        pad = (rows >= self.n) | (cols >= self.n)
-        a, b = np.minimum(rows, self.n - 1), np.minimum(cols, self.n - 1)
-        lo, hi = np.minimum(a, b), np.maximum(a, b)              # symmetric: the upper triangle's entry
+        lo, hi = np.minimum(rows, cols), np.maximum(rows, cols)   # symmetric: the upper triangle's entry
         if self.dense is not None:
-            return np.where(pad, 0.0, np.where(lo == hi, self.diagonal[lo], self.dense[lo, hi]))
+            return np.where(lo == hi, self.diagonal[lo], self.dense[lo, hi])
         key = lo * self.n + hi
         pos = np.minimum(np.searchsorted(self.keys, key), self.keys.size - 1)
-        found = self.keys[pos] == key
-        if np.any(~found & ~pad):
+        if not np.all(self.keys[pos] == key):
             raise ValueError("S^-1 entry outside S's sparsity pattern")
-        return np.where(pad, 0.0, self.values[pos])
+        return self.values[pos]
 
 
 @dataclass(frozen=True)
@@ -164,7 +161,6 @@ class SchurInverse:
     def __init__(self, solution: SolveResult, dense_inverse_max: int = DENSE_INVERSE_MAX):
         self.solution = solution
         self.dense_inverse_max = int(dense_inverse_max)
-        self.n = solution.system.structure.num_columns
         self.usable = solution.factorization is not None and solution.reduced.lam == 0.0
         self._q: np.ndarray | None = None
 
